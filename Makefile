@@ -1,0 +1,49 @@
+# rowpilot: `make demo` and `make test` work on a fresh clone (Python >= 3.11).
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+PIP := $(PY) -m pip --disable-pip-version-check -q
+
+.PHONY: demo test lint typecheck unit bench system-deps clean
+
+$(VENV)/.runtime: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PIP) install -e .
+	touch $@
+
+$(VENV)/.test: pyproject.toml $(VENV)/.runtime
+	$(PIP) install -e '.[test]'
+	touch $@
+
+## demo: closed-loop run on the simulated field (the embedded default)
+demo: $(VENV)/.runtime
+	$(VENV)/bin/rowpilot run --duration 5
+
+## system-deps: socat (slcan across processes) and systemd-analyze, from apt when missing
+system-deps:
+	@missing=""; \
+	command -v socat >/dev/null || missing="$$missing socat"; \
+	command -v systemd-analyze >/dev/null || missing="$$missing systemd"; \
+	if [ -n "$$missing" ]; then \
+	  if [ "$$(id -u)" = 0 ]; then SUDO=""; else SUDO="sudo"; fi; \
+	  echo "installing:$$missing"; \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$missing >/dev/null; \
+	fi
+
+lint: $(VENV)/.test
+	$(VENV)/bin/ruff check drivers pipeline firmware_bridge hil_tests bench
+
+typecheck: $(VENV)/.test
+	$(VENV)/bin/mypy drivers pipeline firmware_bridge
+
+unit: $(VENV)/.test system-deps
+	$(VENV)/bin/pytest -q
+
+## test: lint, type-check (strict on pipeline/ and drivers/) and the whole suite
+test: lint typecheck unit
+
+bench: $(VENV)/.runtime
+	$(PY) bench/loop.py
+
+clean:
+	rm -rf $(VENV) .mypy_cache .pytest_cache .ruff_cache

@@ -1,0 +1,100 @@
+# John Deere 9660 STS combine with an 8-row corn header following the
+# cut/uncut edge, as in seed paper 000 (Rovira-Mas et al., ASABE 2007).
+# Vehicle frame: ISO 8855, origin on the ground under the centre of the
+# front (drive) axle. Camera on an arm 1.42 m out from the header's left
+# end, 1.66 m high, panned 30 deg toward the standing crop (to the right).
+name: jd9660sts-corn
+description: JD 9660 STS combine, rear-wheel steer, OAK-D stereo cut-edge guidance
+
+vehicle:
+  kind: combine
+  steered_axle: rear
+  wheelbase_m: 3.6              # assumed
+  rear_axle_x_m: -3.6
+  max_wheel_angle_deg: 45.0     # assumed
+  max_wheel_rate_deg_s: 25.0    # assumed
+  track_width_m: 3.0            # assumed
+  tyre_width_m: 0.8             # assumed
+  header_width_m: 5.842         # L_W in 000
+  min_engage_speed_mps: 0.4
+  max_engage_speed_mps: 2.5
+
+camera:
+  driver: oakd
+  width_px: 640
+  height_px: 400
+  rate_hz: 15
+  max_age_s: 0.3
+  min_disparity_px: 0.5
+  calibration:
+    file: ../../../shared/data/oakd/OAK-D_BW1098OBC_14442C10218CCCD200.json
+    baseline: measured
+    fallback: {fx_px: 430.345, fy_px: 430.205, cx_px: 322.046, cy_px: 199.183,
+               baseline_m: 0.07551, width_px: 640, height_px: 400}
+  # 1.42 m (L_c) outside the header's left end (5.842 / 2 = 2.921 m), 1.66 m
+  # high (h_c), panned theta = 30 deg toward the crop, tilted down 5 deg.
+  mount: {roll_deg: 0.0, tilt_deg: 5.0, pan_deg: -30.0, x_m: 2.5, y_m: 4.341, z_m: 1.66}
+  subpixel: true
+  lr_check: true
+  confidence_threshold: 200
+  median_filter: 7x7
+
+gnss:
+  driver: nmea_serial
+  port: /dev/ttyACM0
+  baud: 115200
+  rate_hz: 10
+  max_age_s: 0.35
+  antenna: {x_m: -1.0, y_m: 0.0, z_m: 3.9}  # on the cab roof (assumed)
+
+vcu:
+  driver: canopen
+  bus: {interface: socketcan, channel: can0, bitrate: 250000}
+  node_id: 0x20
+  rate_hz: 50
+  max_age_s: 0.1
+  heartbeat_timeout_s: 0.08
+  host_heartbeat_ms: 50
+  host_timeout_ms: 300
+  status_period_ms: 20
+  limits: {max_angle_deg: 40.0, max_angle_rate_deg_s: 25.0}
+  gains: {kp_pct_per_deg: 6.0, ki_pct_per_deg_s: 1.5, min_pwm_pct: 15.0, max_pwm_pct: 80.0,
+          deadband_deg: 0.3}
+
+wheel_angle:
+  driver: vcu
+  rate_hz: 50
+  max_age_s: 0.1
+  calibration: {counts_per_deg: -18.0, zero_counts: 2010, ackermann_gain: 0.0,
+                min_counts: 1100, max_counts: 2950}
+
+perception:
+  mode: edge
+  edge:
+    # Spec section 3: x in [-2.5, 2.5] m lateral, [0, 15] m ahead, height
+    # band [0.5, 2.0] m, a 37 x 50 grid, 5 % gradient threshold.
+    lateral_min_m: -2.5
+    lateral_max_m: 2.5
+    forward_min_m: 0.0
+    forward_max_m: 15.0
+    band_min_m: 0.5
+    band_max_m: 2.0
+    cells_lateral: 37
+    cells_forward: 50
+    gradient_fraction: 0.05
+    reduction_coefficient: 0.5
+    border_fraction: 0.2
+    range_compensation: false
+    uncut_side: right
+    target_y_m: 2.921           # the header's left end, where the edge should run
+    min_cells: 5
+    min_ci: 0.3
+
+control:
+  law: proportional
+  proportional_gain: 1.0
+
+service:
+  rate_hz: 5.0
+  status_period_s: 1.0
+  max_consecutive_overruns: 2

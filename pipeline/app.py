@@ -1,0 +1,30 @@
+"""Assembly: machine config to devices, guide, pipeline and service."""
+
+from __future__ import annotations
+
+from typing import Any, cast
+
+from drivers import registry
+from drivers.base import GnssReceiver, SteeringVCU, StereoCamera, WheelAngleSensor
+from drivers.clock import Clock
+from drivers.registry import DriverContext
+from pipeline.config.machine import MachineConfig
+from pipeline.guidance.core import Guide, NoGuide
+from pipeline.service import Devices
+
+
+def build_devices(machine: MachineConfig, clock: Clock,
+                  context: DriverContext | None = None) -> Devices:
+    """Build (not open) every device named in the machine file."""
+    ctx = context or DriverContext()
+    vcu = cast(SteeringVCU, registry.create("vcu", machine.vcu, clock, ctx))
+    ctx.vcu = vcu
+    was = cast(WheelAngleSensor, registry.create("was", machine.wheel_angle, clock, ctx))
+    gnss = cast(GnssReceiver, registry.create("gnss", machine.gnss, clock, ctx))
+    camera = cast(StereoCamera, registry.create("camera", machine.camera, clock, ctx))
+    return Devices(camera=camera, gnss=gnss, vcu=vcu, was=was)
+
+
+def build_guide(machine: MachineConfig, calibration: Any = None) -> Guide:
+    """The guidance source the machine file asks for."""
+    return NoGuide()

@@ -1,0 +1,443 @@
+"""Strict YAML loading into frozen dataclasses.
+
+Every problem names the file, the line and the dotted key: an unknown key, a
+missing key, a duplicate key, a wrong type, a value out of range, a NaN. All
+problems of a file are collected before :class:`ConfigError` is raised, so
+``rowpilot check-config`` can print them all at once.
+
+Supported field types: ``bool``, ``int``, ``float``, ``str``, ``Path``
+(resolved against the YAML file's folder), ``Literal[...]``, ``X | None``,
+``tuple[T, ...]``, ``tuple[T1, T2]``, nested dataclasses, and unions of
+dataclasses told apart by a ``Literal`` field named ``driver``, ``kind`` or
+``mode`` (the discriminator). A dataclass may define ``check(self)`` returning
+``[(relative_key, message), ...]`` for rules across fields.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import operator
+import types
+import typing
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal, TypeVar, get_args, get_origin, get_type_hints
+
+import yaml
+from yaml.nodes import MappingNode, Node, ScalarNode, SequenceNode
+
+T = TypeVar("T")
+
+DISCRIMINATORS = ("driver", "kind", "mode")
+_INT_TAG = "tag:yaml.org,2002:int"
+_FLOAT_TAG = "tag:yaml.org,2002:float"
+_BOOL_TAG = "tag:yaml.org,2002:bool"
+_NULL_TAG = "tag:yaml.org,2002:null"
+_STR_TAG = "tag:yaml.org,2002:str"
+
+
+@dataclass(frozen=True)
+class ConfigProblem:
+    """One thing wrong with a configuration, located in its source."""
+
+    file: str
+    line: int
+    key: str
+    message: str
+
+    def __str__(self) -> str:
+        key = f" {self.key}:" if self.key else ""
+        return f"{self.file}:{self.line}:{key} {self.message}"
+
+
+class ConfigError(Exception):
+    """A configuration that cannot be used; ``problems`` lists every reason."""
+
+    def __init__(self, problems: list[ConfigProblem]) -> None:
+        self.problems = problems
+        super().__init__("\n".join(str(p) for p in problems))
+
+
+@dataclass
+class Source:
+    """Where each key of a loaded document came from (for later errors)."""
+
+    file: str
+    lines: dict[str, tuple[str, int]] = dataclasses.field(default_factory=dict)
+
+    def where(self, key: str) -> tuple[str, int]:
+        """File and line of ``key`` or of its nearest parent that was read."""
+        k = key
+        while k:
+            if k in self.lines:
+                return self.lines[k]
+            k = k.rpartition(".")[0]
+        return self.lines.get("", (self.file, 1))
+
+    def problem(self, key: str, message: str) -> ConfigProblem:
+        file, line = self.where(key)
+        return ConfigProblem(file, line, key, message)
+
+
+# --------------------------------------------------------------------------- parsing
+
+
+def _line(node: Node) -> int:
+    return int(node.start_mark.line) + 1
+
+
+def compose_text(text: str, name: str) -> Node:
+    """Parse YAML text into a node tree, rejecting duplicate keys and anchors.
+
+    :raises ConfigError: on a syntax error, an empty document or a duplicate key.
+    """
+    loader = yaml.SafeLoader(text)
+    loader.name = name  # every mark (and so every error) names the file
+    try:
+        node = loader.get_single_node()
+    except yaml.MarkedYAMLError as exc:
+        mark = exc.problem_mark or exc.context_mark
+        line = int(mark.line) + 1 if mark is not None else 1
+        msg = f"YAML syntax: {exc.problem or exc}"
+        raise ConfigError([ConfigProblem(name, line, "", msg)]) from exc
+    except yaml.YAMLError as exc:
+        raise ConfigError([ConfigProblem(name, 1, "", f"YAML: {exc}")]) from exc
+    finally:
+        loader.dispose()
+    if node is None:
+        raise ConfigError([ConfigProblem(name, 1, "", "the document is empty")])
+    problems: list[ConfigProblem] = []
+    _check_duplicates(node, "", name, problems)
+    if problems:
+        raise ConfigError(problems)
+    return node
+
+
+def _check_duplicates(node: Node, prefix: str, name: str, out: list[ConfigProblem]) -> None:
+    if isinstance(node, MappingNode):
+        seen: dict[str, int] = {}
+        for k, v in node.value:
+            key = str(k.value)
+            full = f"{prefix}.{key}" if prefix else key
+            if key in seen:
+                out.append(
+                    ConfigProblem(name, _line(k), full,
+                                  f"duplicate key (first at line {seen[key]})")
+                )
+            else:
+                seen[key] = _line(k)
+            _check_duplicates(v, full, name, out)
+    elif isinstance(node, SequenceNode):
+        for i, item in enumerate(node.value):
+            _check_duplicates(item, f"{prefix}[{i}]", name, out)
+
+
+def compose_file(path: Path) -> Node:
+    """Read and parse a YAML file (see :func:`compose_text`)."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError([ConfigProblem(str(path), 1, "", f"cannot read: {exc}")]) from exc
+    return compose_text(text, str(path))
+
+
+def mapping_get(node: Node, key: str) -> Node | None:
+    """The value node of ``key`` in a mapping node, or None."""
+    if isinstance(node, MappingNode):
+        for k, v in node.value:
+            if k.value == key:
+                return typing.cast(Node, v)
+    return None
+
+
+def set_path(root: Node, dotted: str, value_text: str, origin: str) -> None:
+    """Override ``dotted`` (``a.b.c``) in a mapping tree with a YAML scalar or flow value.
+
+    Missing intermediate mappings are created; unknown keys are left for the
+    schema check to report. ``origin`` names the override in error messages.
+
+    :raises ConfigError: when a path component crosses a non-mapping or the
+        value is not valid YAML.
+    """
+    value = compose_text(value_text if value_text.strip() else "''", origin)
+    parts = dotted.split(".")
+    if not all(parts):
+        raise ConfigError([ConfigProblem(origin, 1, dotted, "empty key in the dotted path")])
+    node = root
+    for i, part in enumerate(parts):
+        if not isinstance(node, MappingNode):
+            where = ".".join(parts[:i])
+            raise ConfigError([ConfigProblem(origin, 1, dotted, f"{where} is not a mapping")])
+        child = mapping_get(node, part)
+        last = i == len(parts) - 1
+        if last:
+            key_node = ScalarNode(_STR_TAG, part, value.start_mark, value.end_mark)
+            node.value = [(k, v) for k, v in node.value if k.value != part]
+            node.value.append((key_node, value))
+        elif child is None:
+            child = MappingNode("tag:yaml.org,2002:map", [], value.start_mark, value.end_mark)
+            key_node = ScalarNode(_STR_TAG, part, value.start_mark, value.end_mark)
+            node.value.append((key_node, child))
+            node = child
+        else:
+            node = child
+
+
+# --------------------------------------------------------------------------- building
+
+
+class _Builder:
+    def __init__(self, source: Source, base_dir: Path) -> None:
+        self.source = source
+        self.base_dir = base_dir
+        self.problems: list[ConfigProblem] = []
+
+    def fail(self, node: Node, key: str, message: str) -> None:
+        self.problems.append(ConfigProblem(str(node.start_mark.name), _line(node), key, message))
+
+    def build(self, tp: Any, node: Node, key: str) -> Any:
+        self.source.lines.setdefault(key, (str(node.start_mark.name), _line(node)))
+        origin = get_origin(tp)
+        args = get_args(tp)
+        if origin in (typing.Union, types.UnionType):
+            return self._union(args, node, key)
+        if origin is Literal:
+            return self._literal(args, node, key)
+        if origin is tuple:
+            return self._tuple(args, node, key)
+        if dataclasses.is_dataclass(tp) and isinstance(tp, type):
+            return self._dataclass(tp, node, key)
+        if tp is bool:
+            return self._scalar(node, key, (_BOOL_TAG,), "a boolean (true/false)")
+        if tp is int:
+            v = self._scalar(node, key, (_INT_TAG,), "an integer")
+            return v
+        if tp is float:
+            v = self._scalar(node, key, (_INT_TAG, _FLOAT_TAG), "a number")
+            if v is _BAD:
+                return v
+            f = float(v)
+            if not math.isfinite(f):
+                self.fail(node, key, f"{_describe(node)} is not a finite number")
+                return _BAD
+            return f
+        if tp is str:
+            if isinstance(node, ScalarNode) and node.tag != _NULL_TAG:
+                return str(node.value)
+            self.fail(node, key, f"expected a string, got {_describe(node)}")
+            return _BAD
+        if tp is Path:
+            if isinstance(node, ScalarNode) and node.tag == _STR_TAG and node.value:
+                p = Path(str(node.value)).expanduser()
+                if p.is_absolute():
+                    return p
+                # relative to the file the value was written in (extends, --set)
+                origin = Path(str(node.start_mark.name))
+                base = origin.parent if origin.is_file() else self.base_dir
+                return base / p
+            self.fail(node, key, f"expected a path, got {_describe(node)}")
+            return _BAD
+        raise TypeError(f"unsupported config type {tp!r} at {key}")
+
+    def _scalar(self, node: Node, key: str, tags: tuple[str, ...], what: str) -> Any:
+        if not isinstance(node, ScalarNode) or node.tag not in tags:
+            self.fail(node, key, f"expected {what}, got {_describe(node)}")
+            return _BAD
+        return _construct(node)
+
+    def _literal(self, choices: tuple[Any, ...], node: Node, key: str) -> Any:
+        if isinstance(node, ScalarNode):
+            v = node.value if node.tag == _STR_TAG else self._raw(node)
+            for c in choices:
+                if v == c and type(v) is type(c):
+                    return c
+        allowed = ", ".join(repr(c) for c in choices)
+        self.fail(node, key, f"{_describe(node)} is not one of {allowed}")
+        return _BAD
+
+    def _raw(self, node: ScalarNode) -> Any:
+        return _construct(node)
+
+    def _tuple(self, args: tuple[Any, ...], node: Node, key: str) -> Any:
+        if not isinstance(node, SequenceNode):
+            self.fail(node, key, f"expected a list, got {_describe(node)}")
+            return _BAD
+        items = node.value
+        if len(args) == 2 and args[1] is Ellipsis:
+            types_ = [args[0]] * len(items)
+        else:
+            types_ = list(args)
+            if len(items) != len(types_):
+                self.fail(node, key, f"expected {len(types_)} items, got {len(items)}")
+                return _BAD
+        pairs = enumerate(zip(types_, items, strict=True))
+        out = [self.build(t, item, f"{key}[{i}]") for i, (t, item) in pairs]
+        return _BAD if any(v is _BAD for v in out) else tuple(out)
+
+    def _union(self, args: tuple[Any, ...], node: Node, key: str) -> Any:
+        optional = type(None) in args
+        members = [a for a in args if a is not type(None)]
+        if optional and isinstance(node, ScalarNode) and node.tag == _NULL_TAG:
+            return None
+        if len(members) == 1:
+            return self.build(members[0], node, key)
+        if all(dataclasses.is_dataclass(m) for m in members):
+            return self._tagged(members, node, key)
+        raise TypeError(f"unsupported union {args!r} at {key}")
+
+    def _tagged(self, members: list[Any], node: Node, key: str) -> Any:
+        if not isinstance(node, MappingNode):
+            self.fail(node, key, f"expected a mapping, got {_describe(node)}")
+            return _BAD
+        for disc in DISCRIMINATORS:
+            table: dict[str, Any] = {}
+            for m in members:
+                hint = get_type_hints(m).get(disc)
+                if hint is not None and get_origin(hint) is Literal:
+                    for c in get_args(hint):
+                        table[c] = m
+            if table:
+                break
+        else:
+            raise TypeError(f"union at {key} has no discriminator field")
+        tag_node = mapping_get(node, disc)
+        sub = f"{key}.{disc}" if key else disc
+        if tag_node is None:
+            self.fail(node, sub, f"missing key (one of {', '.join(map(repr, table))})")
+            return _BAD
+        if not isinstance(tag_node, ScalarNode) or tag_node.value not in table:
+            self.fail(tag_node, sub, f"{_describe(tag_node)} is not one of "
+                      f"{', '.join(map(repr, table))}")
+            return _BAD
+        return self._dataclass(table[tag_node.value], node, key)
+
+    def _dataclass(self, cls: type, node: Node, key: str) -> Any:
+        if not isinstance(node, MappingNode):
+            self.fail(node, key or "(top level)", f"expected a mapping, got {_describe(node)}")
+            return _BAD
+        hints = get_type_hints(cls)
+        fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+        given: dict[str, Node] = {}
+        for k, v in node.value:
+            name = str(k.value)
+            sub = f"{key}.{name}" if key else name
+            if name not in fields:
+                near = _closest(name, list(fields))
+                hint = f" (did you mean {near!r}?)" if near else ""
+                self.fail(k, sub, f"unknown key{hint}")
+                continue
+            given.setdefault(name, v)
+            self.source.lines.setdefault(sub, (str(k.start_mark.name), _line(k)))
+        values: dict[str, Any] = {}
+        bad = False
+        for name, f in fields.items():
+            sub = f"{key}.{name}" if key else name
+            if name not in given:
+                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                    self.fail(node, sub, "missing key")
+                    bad = True
+                continue
+            v = self.build(hints[name], given[name], sub)
+            if v is _BAD:
+                bad = True
+                continue
+            if not self._bounds(f, v, given[name], sub):
+                bad = True
+                continue
+            values[name] = v
+        if bad:
+            return _BAD
+        obj = cls(**values)
+        check = getattr(obj, "check", None)
+        if callable(check):
+            for rel, msg in check():
+                sub = f"{key}.{rel}" if key else rel
+                file, line = self.source.where(sub)
+                self.problems.append(ConfigProblem(file, line, sub, msg))
+        return obj
+
+    def _bounds(self, f: dataclasses.Field[Any], v: Any, node: Node, key: str) -> bool:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            return True
+        m = f.metadata
+        shown = node.value if isinstance(node, ScalarNode) else v
+        checks: tuple[tuple[str, Callable[[float, float], bool], str], ...] = (
+            ("ge", operator.ge, "below the minimum"),
+            ("le", operator.le, "above the maximum"),
+            ("gt", operator.gt, "must be greater than"),
+            ("lt", operator.lt, "must be less than"),
+        )
+        for name, ok, word in checks:
+            bound = m.get(name)
+            if bound is not None and not ok(v, bound):
+                self.fail(node, key, f"{shown} is {word} {bound}" if name in ("ge", "le")
+                          else f"{shown} {word} {bound}")
+                return False
+        return True
+
+
+class _Bad:
+    def __repr__(self) -> str:
+        return "<bad>"
+
+
+_BAD: Any = _Bad()
+
+
+def _construct(node: Node) -> Any:
+    """The Python value of a resolved scalar node (YAML 1.1 rules, as PyYAML)."""
+    ctor: Any = yaml.constructor.SafeConstructor()
+    return ctor.construct_object(node, deep=True)
+
+
+def _describe(node: Node) -> str:
+    if isinstance(node, MappingNode):
+        return "a mapping"
+    if isinstance(node, SequenceNode):
+        return "a list"
+    if isinstance(node, ScalarNode):
+        if node.tag == _NULL_TAG:
+            return "nothing (null)"
+        if node.tag == _STR_TAG:
+            return repr(str(node.value))
+        return str(node.value)
+    return "an unknown node"
+
+
+def _closest(name: str, options: list[str]) -> str | None:
+    import difflib
+
+    hits = difflib.get_close_matches(name, options, n=1, cutoff=0.75)
+    return hits[0] if hits else None
+
+
+def build(cls: type[T], node: Node, source: Source, base_dir: Path) -> T:
+    """Build ``cls`` from a node tree.
+
+    :raises ConfigError: listing every problem found.
+    """
+    b = _Builder(source, base_dir)
+    value = b.build(cls, node, "")
+    if b.problems or value is _BAD:
+        if not b.problems:  # pragma: no cover - defensive
+            b.problems.append(ConfigProblem(source.file, 1, "", "invalid configuration"))
+        raise ConfigError(b.problems)
+    return typing.cast(T, value)
+
+
+def load(cls: type[T], path: Path) -> tuple[T, Source]:
+    """Load ``path`` strictly into ``cls``; returns the value and its key lines."""
+    node = compose_file(path)
+    source = Source(str(path))
+    return build(cls, node, source, path.parent), source
+
+
+def walk_keys(node: Node, prefix: str = "") -> Iterator[tuple[str, int]]:
+    """Every dotted key of a mapping tree with its line (for tests and docs)."""
+    if isinstance(node, MappingNode):
+        for k, v in node.value:
+            full = f"{prefix}.{k.value}" if prefix else str(k.value)
+            yield full, _line(k)
+            yield from walk_keys(v, full)

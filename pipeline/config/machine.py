@@ -1,0 +1,253 @@
+"""The machine YAML: one file describes one vehicle, its sensors and its tuning.
+
+Every number the methods use is here, with its unit in its name. Load with
+:func:`load_machine`; a broken file raises :class:`ConfigError` naming the
+file, line and key of every problem, before any device is opened.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+from yaml.nodes import MappingNode, Node, ScalarNode
+
+from drivers.settings import (
+    CameraCommon,
+    CameraSettings,
+    GnssCommon,
+    GnssSettings,
+    VcuCommon,
+    VcuSettings,
+    WasCommon,
+    WasSettings,
+    param,
+)
+from pipeline.config.loader import ConfigError, Source, build, compose_file
+
+
+@dataclass(frozen=True, kw_only=True)
+class VehicleConfig:
+    """Geometry and limits of the vehicle. Origin: the vehicle reference point."""
+
+    kind: Literal["tractor", "combine", "sprayer", "robot"]
+    steered_axle: Literal["front", "rear"]
+    wheelbase_m: float = param(gt=0.3, le=12)
+    rear_axle_x_m: float = param(ge=-12, le=12, doc="rear axle x in the vehicle frame")
+    max_wheel_angle_deg: float = param(gt=1, le=60)
+    max_wheel_rate_deg_s: float = param(gt=1, le=200)
+    track_width_m: float = param(gt=0.3, le=6)
+    tyre_width_m: float = param(gt=0.05, le=2)
+    header_width_m: float | None = param(None, doc="combine header or implement width")
+    min_engage_speed_mps: float = param(ge=0, le=10)
+    max_engage_speed_mps: float = param(gt=0, le=20)
+
+    def check(self) -> list[tuple[str, str]]:
+        out: list[tuple[str, str]] = []
+        if self.tyre_width_m >= self.track_width_m:
+            out.append(("tyre_width_m", "must be narrower than the track width"))
+        if self.max_engage_speed_mps <= self.min_engage_speed_mps:
+            out.append(("max_engage_speed_mps", "must be above min_engage_speed_mps"))
+        return out
+
+    @property
+    def front_axle_x_m(self) -> float:
+        return self.rear_axle_x_m + self.wheelbase_m
+
+    @property
+    def steered_axle_x_m(self) -> float:
+        return self.front_axle_x_m if self.steered_axle == "front" else self.rear_axle_x_m
+
+    @property
+    def fixed_axle_x_m(self) -> float:
+        return self.rear_axle_x_m if self.steered_axle == "front" else self.front_axle_x_m
+
+
+@dataclass(frozen=True, kw_only=True)
+class RowsConfig:
+    """Crop-row detection from an elevation map (spec section 2, seed 001)."""
+
+    row_spacing_m: float = param(gt=0.1, le=3.0)
+    cell_m: float = param(gt=0.002, le=0.2)
+    map_cells_forward: int = param(ge=8, le=1000)
+    map_cells_lateral: int = param(ge=8, le=1000)
+    lookahead_m: float = param(gt=0.5, le=30, doc="forward distance of the map centre")
+    threshold: float = param(gt=0, lt=1, doc="correlation a cross-section must exceed")
+    model: Literal["cosine", "rectangular"] = param("cosine")
+    model_periods: int = param(3, ge=1, le=8)
+    rect_row_fraction: float = param(0.4, gt=0, lt=1, doc="share of a period that is row")
+    height_stat: Literal["max", "p90"] = param("max")
+    min_height_m: float = param(-0.5, ge=-5, le=0, doc="points below: noise")
+    max_height_m: float = param(1.5, gt=0, le=10, doc="points above: not crop")
+    min_valid_fraction: float = param(0.6, gt=0, le=1, doc="non-blank share of a window")
+    heading_stride_cells: int = param(5, ge=1, le=100, doc="cross-sections sampled for heading")
+    min_heading_sections: int = param(4, ge=2, le=1000)
+
+
+@dataclass(frozen=True, kw_only=True)
+class EdgeConfig:
+    """Cut/uncut crop edge from a density grid (spec section 3, seed 000).
+
+    The grid lies in the ground plane under the lens, axes as the vehicle.
+    """
+
+    lateral_min_m: float = param(ge=-20, le=20)
+    lateral_max_m: float = param(ge=-20, le=20)
+    forward_min_m: float = param(ge=0, le=50)
+    forward_max_m: float = param(gt=0, le=100)
+    band_min_m: float = param(ge=-1, le=10, doc="height band of the grid, lower end")
+    band_max_m: float = param(gt=0, le=10)
+    cells_lateral: int = param(ge=5, le=500)
+    cells_forward: int = param(ge=3, le=500)
+    gradient_fraction: float = param(0.05, gt=0, lt=1, doc="rows below this share are dropped")
+    reduction_coefficient: float = param(0.5, ge=0, le=1, doc="weight of rows past the edge")
+    border_fraction: float = param(0.2, ge=0, lt=0.5, doc="ignored at each side of the profile")
+    range_compensation: bool = param(False)
+    uncut_side: Literal["left", "right"] = param(doc="side of the edge with standing crop")
+    target_y_m: float = param(ge=-20, le=20, doc="where the edge should lie, vehicle frame y")
+    min_cells: int = param(5, ge=2, le=10000, doc="fewer valid cells: no estimate")
+    min_ci: float = param(0.3, ge=0, le=1, doc="CI below this: not found")
+
+    def check(self) -> list[tuple[str, str]]:
+        out: list[tuple[str, str]] = []
+        if self.lateral_max_m <= self.lateral_min_m:
+            out.append(("lateral_max_m", "must be above lateral_min_m"))
+        if self.forward_max_m <= self.forward_min_m:
+            out.append(("forward_max_m", "must be above forward_min_m"))
+        if self.band_max_m <= self.band_min_m:
+            out.append(("band_max_m", "must be above band_min_m"))
+        return out
+
+
+@dataclass(frozen=True, kw_only=True)
+class PerceptionConfig:
+    mode: Literal["rows", "edge"]
+    rows: RowsConfig | None = param(None)
+    edge: EdgeConfig | None = param(None)
+
+    def check(self) -> list[tuple[str, str]]:
+        if self.mode == "rows" and self.rows is None:
+            return [("rows", "mode is rows but there is no rows section")]
+        if self.mode == "edge" and self.edge is None:
+            return [("edge", "mode is edge but there is no edge section")]
+        return []
+
+
+@dataclass(frozen=True, kw_only=True)
+class ControlConfig:
+    """Outer-loop steering law (run at the service rate)."""
+
+    law: Literal["proportional", "pure_pursuit", "stanley"] = param("pure_pursuit")
+    proportional_gain: float = param(1.0, gt=0, le=10, doc="seed 001's a in delta = a*phi")
+    lookahead_min_m: float = param(3.0, gt=0.5, le=50)
+    lookahead_time_s: float = param(1.2, ge=0, le=10, doc="look-ahead grows with speed")
+    lookahead_max_m: float = param(8.0, gt=0.5, le=100)
+    stanley_gain: float = param(1.0, gt=0, le=20)
+    stanley_softening_mps: float = param(0.5, gt=0, le=10)
+    latency_compensation: bool = param(True)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ServiceConfig:
+    rate_hz: float = param(5.0, gt=0.5, le=100)
+    status_period_s: float = param(1.0, gt=0, le=60, doc="how often a status line is printed")
+    max_consecutive_overruns: int = param(2, ge=1, le=100, doc="this many in a row: disengage")
+
+
+@dataclass(frozen=True, kw_only=True)
+class MachineConfig:
+    """The whole machine file."""
+
+    name: str
+    description: str = param("")
+    vehicle: VehicleConfig
+    camera: CameraSettings
+    gnss: GnssSettings
+    vcu: VcuSettings
+    wheel_angle: WasSettings
+    perception: PerceptionConfig
+    control: ControlConfig
+    service: ServiceConfig
+
+    def check(self) -> list[tuple[str, str]]:
+        out: list[tuple[str, str]] = []
+        lim = self.vcu.limits.max_angle_deg
+        if lim > self.vehicle.max_wheel_angle_deg:
+            out.append(("vcu.limits.max_angle_deg", "exceeds vehicle.max_wheel_angle_deg"))
+        return out
+
+
+#: keys every backend of a device section has; see :func:`_merge`
+DEVICE_COMMON_KEYS: dict[str, frozenset[str]] = {
+    section: frozenset(f.name for f in dataclasses.fields(common))
+    for section, common in (("camera", CameraCommon), ("gnss", GnssCommon),
+                            ("vcu", VcuCommon), ("wheel_angle", WasCommon))
+}
+
+
+def _driver_of(node: Node) -> str | None:
+    if isinstance(node, MappingNode):
+        for k, v in node.value:
+            if k.value == "driver" and isinstance(v, ScalarNode):
+                return str(v.value)
+    return None
+
+
+def _merge(base: Node, over: Node, section: str = "") -> Node:
+    """Deep-merge two mapping trees; ``over`` wins, lists are replaced.
+
+    When ``over`` changes a device section's ``driver``, the base's
+    backend-specific keys of that section are dropped (they belong to the
+    other backend); the keys common to all backends (mount, calibration,
+    rates ...) are kept.
+    """
+    if not (isinstance(base, MappingNode) and isinstance(over, MappingNode)):
+        return over
+    merged = list(base.value)
+    if section in DEVICE_COMMON_KEYS:
+        new_driver, old_driver = _driver_of(over), _driver_of(base)
+        if new_driver is not None and new_driver != old_driver:
+            keep = DEVICE_COMMON_KEYS[section]
+            merged = [(k, v) for k, v in merged if k.value in keep]
+    for k, v in over.value:
+        for i, (bk, bv) in enumerate(merged):
+            if bk.value == k.value:
+                child = str(k.value) if not section else ""
+                merged[i] = (k, _merge(bv, v, child))
+                break
+        else:
+            merged.append((k, v))
+    return MappingNode(base.tag, merged, base.start_mark, base.end_mark)
+
+
+def compose_machine(path: Path, _depth: int = 0) -> Node:
+    """Parse a machine file, resolving ``extends: OTHER.yaml`` (deep merge)."""
+    node = compose_file(path)
+    if not isinstance(node, MappingNode):
+        return node
+    for i, (k, v) in enumerate(node.value):
+        if k.value == "extends":
+            if _depth > 4 or not isinstance(v, ScalarNode):
+                raise ConfigError([Source(str(path)).problem("extends", "bad or too deep")])
+            base_path = (path.parent / str(v.value)).resolve()
+            base = compose_machine(base_path, _depth + 1)
+            rest = MappingNode(node.tag, node.value[:i] + node.value[i + 1 :],
+                               node.start_mark, node.end_mark)
+            return _merge(base, rest)
+    return node
+
+
+def build_machine(node: Node, path: Path) -> tuple[MachineConfig, Source]:
+    source = Source(str(path))
+    return build(MachineConfig, node, source, path.parent), source
+
+
+def load_machine(path: Path) -> MachineConfig:
+    """Load and check a machine file.
+
+    :raises ConfigError: every problem, with file, line and key.
+    """
+    node = compose_machine(path)
+    return build_machine(node, path)[0]

@@ -1,0 +1,255 @@
+"""The 5 Hz service: the I/O shell around the pure step.
+
+Each tick: take the newest sample of every input (a driver error is counted
+and the input treated as absent), run ``step``, send the steering command and
+the host heartbeat *from the loop itself* (a hung loop stops both, and the
+VCU neutralises the valve), kick the systemd watchdog, publish a status line.
+On SIGTERM/SIGINT: disengage and command the valve neutral first, then flush
+the recording and logs, close the devices and return 0.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import signal
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from types import FrameType
+from typing import Any, Protocol
+
+from drivers.base import GnssReceiver, SteeringVCU, StereoCamera, WheelAngleSensor
+from drivers.clock import Clock
+from drivers.errors import DriverError
+from pipeline.notify import Notifier
+from pipeline.ratekeeper import RateKeeper
+from pipeline.step import Inputs, Outputs, Pipeline, State
+
+log = logging.getLogger("rowpilot.service")
+
+SHUTDOWN_BUDGET_S = 1.0  # SIGTERM to exit, including the disengage and the flush
+COMPUTE_WINDOW_TICKS = 3000
+
+
+@dataclass
+class Devices:
+    camera: StereoCamera
+    gnss: GnssReceiver
+    vcu: SteeringVCU
+    was: WheelAngleSensor
+
+    def all(self) -> tuple[Any, ...]:
+        return (self.vcu, self.was, self.gnss, self.camera)
+
+
+class Recorder(Protocol):
+    def write_tick(self, inputs: Inputs, outputs: Outputs) -> None: ...
+
+    def close(self) -> None: ...
+
+
+TickHook = Callable[["Service", Inputs, Outputs], None]
+
+
+class Service:
+    """Runs the pipeline at the configured rate on the given devices and clock."""
+
+    def __init__(self, pipeline: Pipeline, devices: Devices, clock: Clock,
+                 notifier: Notifier | None = None, recorder: Recorder | None = None,
+                 status_sink: Callable[[str], None] | None = None) -> None:
+        self.pipeline = pipeline
+        self.devices = devices
+        self.clock = clock
+        self.notifier = notifier if notifier is not None else Notifier()
+        self.recorder = recorder
+        self.status_sink = status_sink
+        self.hooks: list[TickHook] = []
+        self.counters: Counter[str] = Counter()
+        self.state: State = pipeline.initial_state()
+        self.last_outputs: Outputs | None = None
+        self.compute_s: deque[float] = deque(maxlen=COMPUTE_WINDOW_TICKS)
+        self.rate: RateKeeper | None = None
+        self.actions: list[str] = []  # the order of shutdown actions (tests read it)
+        self._stop = threading.Event()
+        self._engage_request = False
+        self._disengage_request = False
+        self._stop_reason = ""
+
+    # ----------------------------------------------------------------- control
+
+    def request_engage(self) -> None:
+        """The operator asks to engage (taken at the next tick)."""
+        self._engage_request = True
+
+    def request_disengage(self) -> None:
+        self._disengage_request = True
+
+    def request_stop(self, reason: str = "stop requested") -> None:
+        """Stop after the current tick (safe from a signal handler)."""
+        self._stop_reason = reason
+        self._stop.set()
+        self.clock.wake()
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop.is_set()
+
+    def _on_signal(self, signum: int, frame: FrameType | None) -> None:
+        self.request_stop(signal.Signals(signum).name)
+
+    # ----------------------------------------------------------------- loop
+
+    def open_devices(self) -> None:
+        """Open every device (VCU first); raises the first DriverError."""
+        for dev in self.devices.all():
+            dev.open()
+
+    def collect(self, now_ns: int) -> Inputs:
+        """The newest sample of every input; errors counted, never raised."""
+        errors: list[str] = []
+        d = self.devices
+
+        def read(name: str, fn: Callable[[], Any]) -> Any:
+            try:
+                return fn()
+            except DriverError as exc:
+                errors.append(f"{name}:{type(exc).__name__}")
+                self.counters[f"input_error:{name}"] += 1
+                log.debug("%s: %s", name, exc)
+                return None
+
+        vcu = read("vcu", d.vcu.status)
+        was = read("was", d.was.latest)
+        fix = read("gnss", d.gnss.latest)
+        frame = read("camera", d.camera.latest)
+        engage, self._engage_request = self._engage_request, False
+        disengage, self._disengage_request = self._disengage_request, False
+        overruns = self.rate.consecutive_overruns if self.rate is not None else 0
+        return Inputs(t_ns=now_ns, frame=frame, fix=fix, vcu=vcu, was=was,
+                      operator_engage=engage, operator_disengage=disengage,
+                      overruns=overruns, errors=tuple(errors))
+
+    def act(self, out: Outputs) -> None:
+        """Send the command and the heartbeat; a failure is counted."""
+        vcu = self.devices.vcu
+        try:
+            vcu.send(out.command)
+        except DriverError as exc:
+            self.counters["command_error"] += 1
+            log.warning("command not sent: %s", exc)
+        try:
+            vcu.send_heartbeat()
+        except DriverError as exc:
+            self.counters["heartbeat_error"] += 1
+            log.warning("heartbeat not sent: %s", exc)
+
+    def tick(self, now_ns: int) -> Outputs | None:
+        """Collect, step, act, record. Returns the outputs (None if the step failed)."""
+        t0 = time.thread_time()
+        inputs = self.collect(now_ns)
+        try:
+            self.state, out = self.pipeline.step(self.state, inputs, now_ns)
+        except Exception:
+            # a bug in the step must not leave the valve steering
+            self.counters["step_error"] += 1
+            log.exception("step failed; disengaging")
+            self.devices.vcu.safe_state(self.state.seq + 1)
+            self.state = self.pipeline.initial_state()
+            return None
+        self.act(out)
+        self.last_outputs = out
+        for ev in out.events:
+            self.counters[f"event:{ev.code}"] += 1
+            log.info("event %s (%s): %s", ev.code, ev.severity.value, ev.message)
+        if self.recorder is not None:
+            try:
+                self.recorder.write_tick(inputs, out)
+            except Exception:
+                self.counters["record_error"] += 1
+                log.exception("recording failed; steering goes on")
+        for hook in self.hooks:
+            hook(self, inputs, out)
+        self.compute_s.append(time.thread_time() - t0)
+        return out
+
+    def status_line(self) -> str:
+        out = self.last_outputs
+        rk = self.rate
+        p50, p99, mx = rk.jitter_stats_ms() if rk is not None else (0.0, 0.0, 0.0)
+        if out is None:
+            return "starting"
+        g = out.guidance
+        alive = "".join(c if a else "-" for c, a in zip("CGVW", out.inputs_alive, strict=False))
+        off = f"{g.lateral_offset_m:+.3f}m" if g.lateral_offset_m is not None else "-"
+        q = f"{g.quality:.2f}" if g.quality is not None else "-"
+        spd = f"{out.speed_mps:.2f}" if out.speed_mps is not None else "-"
+        blockers = ",".join(out.decision.blockers) or "-"
+        return (f"tick={out.tick} state={out.decision.state.value} mode={g.mode}/{g.reason} "
+                f"offset={off} q={q} angle={out.command.target_angle_deg:+.2f}deg "
+                f"speed={spd}mps inputs={alive} blockers={blockers} "
+                f"overruns={rk.overruns if rk else 0} jitter_ms={p50:.2f}/{p99:.2f}/{mx:.2f}")
+
+    def run(self, duration_s: float | None = None, install_signals: bool = True) -> int:
+        """Open devices, loop until stopped or ``duration_s`` of clock time, shut down.
+
+        :returns: the process exit code (0 on a clean stop).
+        """
+        if install_signals and threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, self._on_signal)
+            signal.signal(signal.SIGINT, self._on_signal)
+        try:
+            self.open_devices()
+        except DriverError as exc:
+            log.error("bring-up failed: %s", exc)
+            self._shutdown()
+            return 1
+        self.notifier.ready("drivers up")
+        period = self.pipeline.machine.service.rate_hz
+        self.rate = RateKeeper(period, self.clock)
+        end_ns = (None if duration_s is None
+                  else self.clock.monotonic_ns() + int(round(duration_s * 1e9)))
+        status_every = max(1, int(round(self.pipeline.machine.service.status_period_s * period)))
+        while not self._stop.is_set():
+            deadline = self.rate.start_tick()
+            if end_ns is not None and deadline >= end_ns:
+                break
+            out = self.tick(self.clock.monotonic_ns())
+            if self.rate.frame % status_every == 0:
+                self._publish_status()
+            if self._stop.is_set():
+                break
+            overran = self.rate.keep_time()
+            if out is not None and not overran:
+                self.notifier.watchdog()
+        self._shutdown()
+        return 0
+
+    def _publish_status(self) -> None:
+        line = self.status_line()
+        self.notifier.status(line)
+        if self.status_sink is not None:
+            self.status_sink(line)
+
+    def _shutdown(self) -> None:
+        """Safe state first, then flush and close; bounded in time."""
+        seq = self.state.seq + 1
+        self.actions.append("disengage")
+        self.devices.vcu.safe_state(seq)
+        with contextlib.suppress(DriverError):
+            self.devices.vcu.send_heartbeat()
+        self.actions.append("stopping")
+        self.notifier.stopping()
+        if self.recorder is not None:
+            self.actions.append("flush")
+            try:
+                self.recorder.close()
+            except Exception:
+                log.exception("closing the recording failed")
+        for h in logging.getLogger().handlers:
+            h.flush()
+        self.actions.append("close")
+        for dev in reversed(self.devices.all()):
+            dev.close()
