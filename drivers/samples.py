@@ -10,6 +10,7 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -100,7 +101,7 @@ class DepthFrame:
         device provides one (depthai does), else None.
     """
 
-    data: npt.NDArray[np.generic]
+    data: npt.NDArray[Any]
     unit: DepthUnit
     t_rx_ns: int
     seq: int

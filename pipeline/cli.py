@@ -11,6 +11,7 @@ import logging
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 from pipeline.config.loader import ConfigError
 
@@ -85,12 +86,20 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a key (scenario: dotted path; machine.KEY for the machine)")
 
-    for extra in _EXTRA_PARSERS:
-        extra(sub)
+    for module in _command_modules():
+        module.add_parser(sub)
+        _COMMANDS[module.NAME] = module.run
     return p
 
 
-_EXTRA_PARSERS: list[Callable[[argparse._SubParsersAction[argparse.ArgumentParser]], None]] = []
+def _command_modules() -> list[Any]:
+    import importlib
+
+    return [importlib.import_module(f"pipeline.commands.{m}") for m in COMMAND_MODULES]
+
+
+#: subcommands that live in pipeline/commands/ (imported when the parser is built)
+COMMAND_MODULES = ("perceive",)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

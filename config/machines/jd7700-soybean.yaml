@@ -81,10 +81,10 @@ perception:
     model: cosine
     model_periods: 3
     height_stat: max
-    min_height_m: -0.5
-    max_height_m: 1.5
+    min_height_m: -0.3
+    max_height_m: 1.0
     min_valid_fraction: 0.6
-    heading_stride_cells: 5
+    heading_stride_cells: 10
     min_heading_sections: 4
 
 control:

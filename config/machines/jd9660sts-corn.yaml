@@ -71,24 +71,31 @@ wheel_angle:
 perception:
   mode: edge
   edge:
-    # Spec section 3: x in [-2.5, 2.5] m lateral, [0, 15] m ahead, height
-    # band [0.5, 2.0] m, a 37 x 50 grid, 5 % gradient threshold.
-    lateral_min_m: -2.5
-    lateral_max_m: 2.5
+    # Spec section 3: a 5 m lateral window ([-2.5, 2.5] m about its centre;
+    # here centred on the expected edge, 1.5 m inside the lens on the arm),
+    # [0, 15] m ahead, height band [0.5, 2.0] m, 50 cells forward, 5 %
+    # threshold. 000 used 37 lateral cells (13.5 cm); 100 cells of 5 cm and
+    # range compensation give the centimetres and the far rows guidance needs
+    # (hil_tests/test_edge.py measures both).
+    lateral_min_m: -4.0
+    lateral_max_m: 1.0
     forward_min_m: 0.0
     forward_max_m: 15.0
     band_min_m: 0.5
     band_max_m: 2.0
-    cells_lateral: 37
+    cells_lateral: 100
     cells_forward: 50
     gradient_fraction: 0.05
     reduction_coefficient: 0.5
     border_fraction: 0.2
-    range_compensation: false
+    range_compensation: true
     uncut_side: right
-    target_y_m: 2.921           # the header's left end, where the edge should run
+    # where the standing crop's face lies, in the vehicle frame, with the header's
+    # left end (2.921 m) on the edge: calibrate on the machine by driving it
+    target_y_m: 2.94
     min_cells: 5
     min_ci: 0.3
+    lookahead_m: 6.0
 
 control:
   law: proportional

@@ -109,6 +109,7 @@ class EdgeConfig:
     target_y_m: float = param(ge=-20, le=20, doc="where the edge should lie, vehicle frame y")
     min_cells: int = param(5, ge=2, le=10000, doc="fewer valid cells: no estimate")
     min_ci: float = param(0.3, ge=0, le=1, doc="CI below this: not found")
+    lookahead_m: float = param(6.0, gt=0.5, le=50, doc="forward distance of the nav point")
 
     def check(self) -> list[tuple[str, str]]:
         out: list[tuple[str, str]] = []

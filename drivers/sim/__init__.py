@@ -1,0 +1,1 @@
+"""The simulated world: field, vehicle, steering plant, sensors, one clock."""

@@ -1,0 +1,309 @@
+"""A simulated field: crop rows along a centre path, weeds, gaps, a standing-corn
+block with a cut edge, and ground with roll, pitch and bumps.
+
+World frame: X along the field (the direction of travel at the start), Y to
+the left, Z up; metres. The field's *centre path* is the line the vehicle's
+reference point should follow; rows are planted parallel to it (offset along
+its normal), half a spacing either side of it and every spacing beyond, as a
+planter would. The whole surface (ground plus canopy) is rasterised once into
+a height grid that the camera renders by ray casting.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from drivers.jit import jit
+
+F32 = npt.NDArray[np.float32]
+F64 = npt.NDArray[Any]  # float64 arrays
+
+
+@dataclass(frozen=True)
+class PathSpec:
+    """The centre path: ``straight``, ``sine`` (amplitude, period) or ``arc`` (radius)."""
+
+    kind: str = "straight"
+    amplitude_m: float = 0.0
+    period_m: float = 50.0
+    radius_m: float = 100.0
+    heading_deg: float = 0.0
+    start_straight_m: float = 0.0
+
+
+@dataclass(frozen=True)
+class FieldSpec:
+    """Everything that shapes the field (all lengths in metres)."""
+
+    length_m: float = 120.0
+    row_spacing_m: float = 0.75
+    rows_each_side: int = 5
+    plant_height_m: float = 0.4
+    plant_height_sd_m: float = 0.04
+    canopy_width_m: float = 0.35
+    plant_spacing_m: float = 0.05
+    gap_fraction: float = 0.0
+    gap_length_m: float = 1.5
+    gaps: tuple[tuple[float, float], ...] = ()  # explicit (start, end) distances with no plants
+    weeds_per_m2: float = 0.0
+    weed_height_m: float = 0.25
+    weed_width_m: float = 0.25
+    path: PathSpec = field(default_factory=PathSpec)
+    ground_roll_deg: float = 0.0
+    ground_pitch_deg: float = 0.0
+    bump_height_m: float = 0.0
+    bump_length_m: float = 4.0
+    # combine: standing crop on one side of an edge line parallel to the path
+    crop: str = "soybean"  # soybean | corn
+    edge_offset_m: float | None = None  # lateral offset of the cut edge from the path
+    uncut_side: str = "right"
+    stubble_height_m: float = 0.25
+    cell_m: float = 0.02
+    margin_m: float = 12.0
+    start_x_m: float = -6.0
+
+
+class CentrePath:
+    """A dense polyline with arc length, tangent and normal."""
+
+    STEP_M = 0.05
+
+    def __init__(self, spec: PathSpec, length_m: float, start_x_m: float) -> None:
+        self.spec = spec
+        n = int(math.ceil((length_m - start_x_m) / self.STEP_M)) + 1
+        s = start_x_m + np.arange(n) * self.STEP_M
+        if spec.kind == "straight":
+            x, y = s.copy(), np.zeros_like(s)
+        elif spec.kind == "sine":
+            x = s.copy()
+            ds = np.clip(s - spec.start_straight_m, 0, None)
+            y = spec.amplitude_m * np.sin(2 * np.pi * ds / spec.period_m)
+        elif spec.kind == "arc":
+            r = spec.radius_m
+            a = np.clip(s - spec.start_straight_m, 0, None) / r
+            x = np.where(s < spec.start_straight_m, s, spec.start_straight_m + r * np.sin(a))
+            y = np.where(s < spec.start_straight_m, 0.0, r * (1 - np.cos(a)))
+        else:
+            raise ValueError(f"unknown path kind {spec.kind!r}")
+        h = math.radians(spec.heading_deg)
+        c, sn = math.cos(h), math.sin(h)
+        self.x = c * x - sn * y
+        self.y = sn * x + c * y
+        dx, dy = np.gradient(self.x), np.gradient(self.y)
+        norm = np.hypot(dx, dy)
+        self.tx, self.ty = dx / norm, dy / norm
+        self.nx, self.ny = -self.ty, self.tx  # left normal
+        seg = np.hypot(np.diff(self.x), np.diff(self.y))
+        self.s = np.concatenate([[0.0], np.cumsum(seg)]) + start_x_m
+
+    def point(self, s_m: float) -> tuple[float, float, float]:
+        """(x, y, heading_rad) at arc length s."""
+        i = float(np.clip((s_m - self.s[0]) / self.STEP_M, 0, len(self.s) - 1.001))
+        k = int(i)
+        f = i - k
+        x = self.x[k] + f * (self.x[k + 1] - self.x[k])
+        y = self.y[k] + f * (self.y[k + 1] - self.y[k])
+        return float(x), float(y), float(math.atan2(self.ty[k], self.tx[k]))
+
+    def project(self, x: float, y: float, hint: int | None = None) -> tuple[float, float, float]:
+        """(signed lateral offset, left positive; arc length; path heading) of a point."""
+        if hint is None:
+            lo, hi = 0, len(self.x)
+        else:
+            lo, hi = max(0, hint - 400), min(len(self.x), hint + 400)
+        d2 = (self.x[lo:hi] - x) ** 2 + (self.y[lo:hi] - y) ** 2
+        k = lo + int(np.argmin(d2))
+        k = min(max(k, 0), len(self.x) - 2)
+        # refine on the segment k..k+1 (and k-1..k)
+        best = (math.inf, 0.0, 0.0, 0.0)
+        for j in (k - 1, k):
+            if j < 0 or j + 1 >= len(self.x):
+                continue
+            ax, ay = self.x[j], self.y[j]
+            bx, by = self.x[j + 1], self.y[j + 1]
+            vx, vy = bx - ax, by - ay
+            L2 = vx * vx + vy * vy
+            t = min(1.0, max(0.0, ((x - ax) * vx + (y - ay) * vy) / L2))
+            px, py = ax + t * vx, ay + t * vy
+            d2j = (x - px) ** 2 + (y - py) ** 2
+            if d2j < best[0]:
+                cross = vx * (y - ay) - vy * (x - ax)
+                L = math.sqrt(L2)
+                best = (d2j, math.copysign(math.sqrt(d2j), cross), self.s[j] + t * L,
+                        math.atan2(vy, vx))
+        return best[1], best[2], best[3]
+
+
+@dataclass
+class Plants:
+    """Plant centres, heights and canopy radii (world frame)."""
+
+    x: F64
+    y: F64
+    height: F64
+    radius: F64
+    row: npt.NDArray[np.int32]  # row index (-n..n-1), or a large value for weeds
+    s: F64  # arc length along the path
+
+    WEED_ROW = 999
+
+
+def plant_rows(spec: FieldSpec, path: CentrePath, rng: np.random.Generator) -> Plants:
+    """Crop plants along every row, with gaps removed, and weeds between rows."""
+    n_rows = spec.rows_each_side
+    offsets = (np.arange(-n_rows, n_rows) + 0.5) * spec.row_spacing_m
+    s_all = np.arange(path.s[0] + 0.5, spec.length_m, spec.plant_spacing_m)
+    idx = np.clip(((s_all - path.s[0]) / CentrePath.STEP_M).astype(int), 0, len(path.s) - 1)
+    cx, cy, nx, ny = path.x[idx], path.y[idx], path.nx[idx], path.ny[idx]
+    keep = np.ones(s_all.size, bool)
+    if spec.gap_fraction > 0:
+        n_gaps = int(spec.gap_fraction * spec.length_m / spec.gap_length_m)
+        for g0 in rng.uniform(5.0, spec.length_m - spec.gap_length_m, n_gaps):
+            keep &= ~((s_all >= g0) & (s_all < g0 + spec.gap_length_m))
+    for g0, g1 in spec.gaps:
+        keep &= ~((s_all >= g0) & (s_all < g1))
+    xs, ys, hs, rs, rows, ss = [], [], [], [], [], []
+    half = spec.canopy_width_m / 2
+    for k, off in enumerate(offsets):
+        row_keep = keep.copy()
+        if spec.edge_offset_m is not None:
+            standing = off < spec.edge_offset_m if spec.uncut_side == "right" \
+                else off > spec.edge_offset_m
+            if not standing:
+                continue
+        m = int(row_keep.sum())
+        jitter = rng.normal(0, 0.01, m)
+        xs.append(cx[row_keep] + nx[row_keep] * (off + jitter))
+        ys.append(cy[row_keep] + ny[row_keep] * (off + jitter))
+        hs.append(np.clip(rng.normal(spec.plant_height_m, spec.plant_height_sd_m, m), 0.05, None))
+        rs.append(np.clip(rng.normal(half, 0.1 * half, m), 0.02, None))
+        rows.append(np.full(m, k - n_rows, np.int32))
+        ss.append(s_all[row_keep])
+    if spec.weeds_per_m2 > 0:
+        width = 2 * n_rows * spec.row_spacing_m
+        n = rng.poisson(spec.weeds_per_m2 * width * spec.length_m)
+        ws = rng.uniform(path.s[0] + 2.0, spec.length_m, n)
+        # between rows: centred on an inter-row line, away from the crop
+        lane = rng.integers(-n_rows + 1, n_rows, n) * spec.row_spacing_m
+        lat = lane + rng.uniform(-0.15, 0.15, n) * spec.row_spacing_m
+        wi = np.clip(((ws - path.s[0]) / CentrePath.STEP_M).astype(int), 0, len(path.s) - 1)
+        xs.append(path.x[wi] + path.nx[wi] * lat)
+        ys.append(path.y[wi] + path.ny[wi] * lat)
+        hs.append(np.clip(rng.normal(spec.weed_height_m, 0.05, n), 0.03, None))
+        rs.append(np.clip(rng.normal(spec.weed_width_m / 2, 0.03, n), 0.03, None))
+        rows.append(np.full(n, Plants.WEED_ROW, np.int32))
+        ss.append(ws)
+    if not xs:  # a bare field
+        e = np.zeros(0)
+        return Plants(e, e, e, e, np.zeros(0, np.int32), e)
+    cat = np.concatenate
+    return Plants(cat(xs), cat(ys), cat(hs), cat(rs), cat(rows), cat(ss))
+
+
+def _stamp_loop(grid: F32, x0: float, y0: float, cell: float, px: F64, py: F64, ph: F64,
+                pr: F64, ground: F32, profile: int) -> None:
+    """Rasterise domes (max-combined) onto the grid, above the local ground."""
+    ny, nx = grid.shape
+    for k in range(px.shape[0]):
+        r = pr[k]
+        ci = (px[k] - x0) / cell
+        cj = (py[k] - y0) / cell
+        rr = r / cell
+        i0 = max(0, int(ci - rr) - 1)
+        i1 = min(nx, int(ci + rr) + 2)
+        j0 = max(0, int(cj - rr) - 1)
+        j1 = min(ny, int(cj + rr) + 2)
+        for j in range(j0, j1):
+            for i in range(i0, i1):
+                dx = (i - ci) * cell
+                dy = (j - cj) * cell
+                q = (dx * dx + dy * dy) / (r * r)
+                if q >= 1.0:
+                    continue
+                # soybean: a dome; corn: a steep-sided column
+                h = ph[k] * math.sqrt(1.0 - q) if profile == 0 else ph[k] * (1.0 - q * q)
+                z = ground[j, i] + h
+                if z > grid[j, i]:
+                    grid[j, i] = z
+
+
+_stamp = jit(_stamp_loop)
+
+
+class Field:
+    """The rasterised field, ready to be rendered."""
+
+    def __init__(self, spec: FieldSpec, seed: int) -> None:
+        self.spec = spec
+        rng = np.random.default_rng(seed)
+        self.path = CentrePath(spec.path, spec.length_m + 20.0, spec.start_x_m)
+        self.plants = plant_rows(spec, self.path, rng)
+        cell = spec.cell_m
+        m = spec.margin_m
+        px, py = self.path.x, self.path.y
+        self.x0 = float(px.min() - m)
+        self.y0 = float(py.min() - m)
+        nx = int(math.ceil((px.max() + m - self.x0) / cell)) + 1
+        ny = int(math.ceil((py.max() + m - self.y0) / cell)) + 1
+        self.cell = cell
+        xs = self.x0 + np.arange(nx) * cell
+        ys = self.y0 + np.arange(ny) * cell
+        self.ground = self._ground(xs, ys, rng).astype(np.float32)
+        grid = self.ground.copy()
+        if spec.crop == "corn" and spec.edge_offset_m is not None:
+            self._stubble(grid, xs, ys)
+        profile = 1 if spec.crop == "corn" else 0
+        p = self.plants
+        _stamp(grid, self.x0, self.y0, cell, p.x, p.y, p.height, p.radius, self.ground, profile)
+        self.height = grid
+        self.z_min = float(self.ground.min()) - 0.01
+        self.z_max = float(grid.max()) + 0.01
+
+    def _ground(self, xs: F64, ys: F64, rng: np.random.Generator) -> F64:
+        s = self.spec
+        g = (np.tan(np.radians(s.ground_pitch_deg)) * xs[None, :]
+             + np.tan(np.radians(s.ground_roll_deg)) * ys[:, None])
+        if s.bump_height_m > 0:
+            for _ in range(6):
+                kx = 2 * np.pi / (s.bump_length_m * rng.uniform(0.6, 1.6))
+                ky = 2 * np.pi / (s.bump_length_m * rng.uniform(0.6, 1.6))
+                a = s.bump_height_m / 3 * rng.uniform(0.5, 1.0)
+                ph1, ph2 = rng.uniform(0, 2 * np.pi, 2)
+                g = g + a * np.sin(kx * xs[None, :] + ph1) * np.sin(ky * ys[:, None] + ph2)
+        return np.asarray(g)
+
+    def _stubble(self, grid: F32, xs: F64, ys: F64) -> None:
+        """Cut side of the edge: stubble rows at the crop's spacing."""
+        s = self.spec
+        assert s.edge_offset_m is not None
+        # lateral coordinate of every cell relative to the path (straight paths)
+        lat = ys[:, None] - np.interp(xs, self.path.x, self.path.y)[None, :]
+        rel = lat - s.edge_offset_m
+        cut = rel > 0 if s.uncut_side == "right" else rel < 0
+        phase = np.abs(((lat / s.row_spacing_m) - 0.5) % 1.0 - 0.5)
+        stub = np.where(cut & (phase < 0.08), s.stubble_height_m, 0.0)
+        np.maximum(grid, self.ground + stub.astype(np.float32), out=grid)
+
+    def height_at(self, x: float, y: float) -> float:
+        """Surface height (ground + canopy) by bilinear interpolation."""
+        return _bilinear(self.height, self.x0, self.y0, self.cell, x, y)
+
+    def ground_at(self, x: float, y: float) -> float:
+        return _bilinear(self.ground, self.x0, self.y0, self.cell, x, y)
+
+
+def _bilinear(g: F32, x0: float, y0: float, cell: float, x: float, y: float) -> float:
+    fi = (x - x0) / cell
+    fj = (y - y0) / cell
+    ny, nx = g.shape
+    i = min(max(int(fi), 0), nx - 2)
+    j = min(max(int(fj), 0), ny - 2)
+    a, b = fi - i, fj - j
+    v = ((1 - a) * (1 - b) * g[j, i] + a * (1 - b) * g[j, i + 1]
+         + (1 - a) * b * g[j + 1, i] + a * b * g[j + 1, i + 1])
+    return float(v)

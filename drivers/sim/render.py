@@ -1,0 +1,218 @@
+"""An OAK-D-like stereo camera rendered by ray casting against the field's heights.
+
+For each pixel of the left (reference) camera, the ray is marched through the
+slab of heights the field spans and stopped where it first goes below the
+surface (secant refinement between the last two samples). The column's
+pixels are processed bottom to top, each starting just before the hit of the
+pixel below it: in a height field the hit distance grows up a column, so the
+march is short. With ``render_scale = 2`` the rays are cast at half
+resolution, through the centres of 2 x 2 pixel blocks, and each block takes its
+ray's depth before noise and the left-right check are applied per pixel: four
+times faster, and no coarser than the device's own 7 x 7 median filter.
+Camera depth becomes disparity ``f * b / z`` with Gaussian disparity noise
+(so depth noise grows with the square of range), pixels hidden from the right
+camera are invalidated (left-right check), small disparities
+(far range, sky) are invalid, and the result is quantised to 1/8 px as the
+OAK-D's subpixel mode delivers it (uint16, raw = 8 * d).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from drivers import geometry
+from drivers.jit import jit, jit_parallel, prange
+from drivers.samples import CameraCalibration
+from drivers.settings import Mount
+from drivers.sim.field import Field
+
+SUBPX = 8.0
+NOISE_BANK_FRAMES = 4
+MARGIN_STEPS = 3
+
+
+def _height(g: npt.NDArray[np.float32], x0: float, y0: float, inv: float, x: float,
+            y: float) -> float:
+    fi = (x - x0) * inv
+    fj = (y - y0) * inv
+    ny, nx = g.shape
+    if fi < 0.0 or fj < 0.0 or fi >= nx - 1 or fj >= ny - 1:
+        return -1e9
+    i = int(fi)
+    j = int(fj)
+    a = fi - i
+    b = fj - j
+    return float((1 - a) * (1 - b) * g[j, i] + a * (1 - b) * g[j, i + 1]
+                 + (1 - a) * b * g[j + 1, i] + a * b * g[j + 1, i + 1])
+
+
+_height_jit = jit(_height)
+
+
+def _raycast_loop(g: npt.NDArray[np.float32], x0: float, y0: float, cell: float,
+                  zmin: float, zmax: float, ox: float, oy: float, oz: float,
+                  R: npt.NDArray[np.float64], rays: npt.NDArray[np.float32], max_s: float,
+                  out: npt.NDArray[np.float32]) -> None:
+    H = out.shape[0]
+    W = out.shape[1]
+    inv = 1.0 / cell
+    for u in prange(W):
+        prev = -1.0
+        for v in range(H - 1, -1, -1):
+            rx = float(rays[v, u, 0])
+            ry = float(rays[v, u, 1])
+            rz = float(rays[v, u, 2])
+            dx = R[0, 0] * rx + R[0, 1] * ry + R[0, 2] * rz
+            dy = R[1, 0] * rx + R[1, 1] * ry + R[1, 2] * rz
+            dz = R[2, 0] * rx + R[2, 1] * ry + R[2, 2] * rz
+            if oz > zmax:
+                if dz >= 0.0:
+                    out[v, u] = 0.0
+                    prev = -1.0
+                    continue
+                s0 = (zmax - oz) / dz
+            else:
+                s0 = 0.0
+            s1 = max_s
+            if dz < 0.0:
+                s1 = min(max_s, (zmin - oz) / dz)
+            if s1 <= s0:
+                out[v, u] = 0.0
+                prev = -1.0
+                continue
+            hor = math.sqrt(dx * dx + dy * dy)
+            step = cell / max(hor, 1e-6)
+            s = s0
+            if prev > 0.0:
+                s = max(s0, prev - MARGIN_STEPS * step)
+            f = oz + s * dz - _height_jit(g, x0, y0, inv, ox + s * dx, oy + s * dy)
+            while f <= 0.0 and s > s0:  # started below the surface: back off
+                s = max(s0, s - 4.0 * step)
+                f = oz + s * dz - _height_jit(g, x0, y0, inv, ox + s * dx, oy + s * dy)
+            hit = -1.0
+            if f <= 0.0:
+                hit = s
+            else:
+                while s < s1:
+                    s2 = s + step
+                    f2 = oz + s2 * dz - _height_jit(g, x0, y0, inv, ox + s2 * dx, oy + s2 * dy)
+                    if f2 <= 0.0:
+                        hit = s + step * f / (f - f2)
+                        break
+                    s = s2
+                    f = f2
+            out[v, u] = hit if hit > 0.0 else 0.0
+            prev = hit
+
+
+_raycast = jit_parallel(_raycast_loop)
+
+
+def _disparity_loop(zc: npt.NDArray[np.float32], k_px_m: float, min_disp: float,
+                    noise: npt.NDArray[np.float32], offset: int, sigma_px: float,
+                    out: npt.NDArray[np.uint16]) -> None:
+    """Depth to noisy, quantised disparity with the left-right occlusion check."""
+    H = zc.shape[0]
+    W = zc.shape[1]
+    n = noise.shape[0]
+    for v in prange(H):
+        reach = 1e18  # leftmost right-image column seen so far, scanning right to left
+        for u in range(W - 1, -1, -1):
+            z = zc[v, u]
+            if z <= 0.0:
+                out[v, u] = 0
+                continue
+            d = k_px_m / z
+            xr = u - d
+            if xr >= reach - 0.5:  # hidden from the right camera by something nearer
+                out[v, u] = 0
+                continue
+            reach = min(reach, xr)
+            if xr < 0.0:  # outside the right camera's view
+                out[v, u] = 0
+                continue
+            dn = d + sigma_px * noise[(v * W + u + offset) % n]
+            if dn < min_disp:
+                out[v, u] = 0
+            else:
+                out[v, u] = min(65535, int(dn * SUBPX + 0.5))
+
+
+_disparity = jit_parallel(_disparity_loop)
+
+
+@dataclass(frozen=True)
+class Pose:
+    """Vehicle pose in the world: position of the reference point (on the
+    ground), yaw (heading, left positive from the world X axis), roll (right
+    side down positive), pitch (nose down positive); radians."""
+
+    x: float
+    y: float
+    z: float
+    yaw: float
+    roll: float = 0.0
+    pitch: float = 0.0
+
+    def rotation(self) -> npt.NDArray[np.float64]:
+        """Vehicle-to-world rotation (ISO 8855 vehicle axes)."""
+        return geometry.rot_z(self.yaw) @ geometry.rot_y(self.pitch) @ geometry.rot_x(self.roll)
+
+
+class StereoRenderer:
+    """Renders left-camera depth and OAK-D disparity for a camera on a vehicle."""
+
+    def __init__(self, cal: CameraCalibration, mount: Mount, max_range_m: float = 20.0,
+                 noise_px: float = 0.05, min_disparity_px: float = 0.5, seed: int = 0,
+                 render_scale: int = 1) -> None:
+        if render_scale not in (1, 2) or (cal.width_px % render_scale
+                                          or cal.height_px % render_scale):
+            raise ValueError("render_scale must be 1 or 2 and divide the frame size")
+        self.cal = cal
+        self.mount = mount
+        self.scale = render_scale
+        self.R_mount, self.t_mount = geometry.mount_transform(mount)
+        ray_cal = cal.scaled(cal.width_px // render_scale, cal.height_px // render_scale)
+        self.rays = np.ascontiguousarray(geometry.camera_rays(ray_cal).astype(np.float32))
+        self.max_range_m = max_range_m
+        self.noise_px = noise_px
+        self.min_disparity_px = min_disparity_px
+        self.k_px_m = cal.fx_px * cal.baseline_m
+        rng = np.random.default_rng(seed)
+        size = cal.width_px * cal.height_px * NOISE_BANK_FRAMES + 7919
+        self.noise = rng.standard_normal(size).astype(np.float32)
+        self._rng = rng
+
+    def camera_pose(self, pose: Pose) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """(camera-to-world rotation, lens position in the world)."""
+        Rv = pose.rotation()
+        o = np.array([pose.x, pose.y, pose.z]) + Rv @ self.t_mount
+        return Rv @ self.R_mount, o
+
+    def depth(self, fld: Field, pose: Pose) -> npt.NDArray[np.float32]:
+        """Camera depth z_c per pixel (m), 0 where the ray hits nothing."""
+        R, o = self.camera_pose(pose)
+        h, w = self.rays.shape[:2]
+        out = np.zeros((h, w), np.float32)
+        # the ray parameter is z_c (rays have z_c = 1); max range along the optical axis
+        _raycast(fld.height, fld.x0, fld.y0, fld.cell, fld.z_min, fld.z_max,
+                 float(o[0]), float(o[1]), float(o[2]), np.ascontiguousarray(R), self.rays,
+                 self.max_range_m, out)
+        if self.scale == 1:
+            return out
+        return np.ascontiguousarray(np.repeat(np.repeat(out, 2, axis=0), 2, axis=1))
+
+    def disparity(self, zc: npt.NDArray[np.float32], frame_index: int) -> npt.NDArray[np.uint16]:
+        """OAK-D raw subpixel disparity (uint16, 8 * d px; 0 = invalid)."""
+        out = np.zeros(zc.shape, np.uint16)
+        offset = int(frame_index * 104729) % self.noise.shape[0]
+        _disparity(zc, self.k_px_m, self.min_disparity_px, self.noise, offset, self.noise_px,
+                   out)
+        return out
+
+    def render(self, fld: Field, pose: Pose, frame_index: int) -> npt.NDArray[np.uint16]:
+        return self.disparity(self.depth(fld, pose), frame_index)

@@ -1,0 +1,161 @@
+"""Crop-row detection (spec section 2) on frames rendered from known scenes."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from drivers.samples import DepthFrame, DepthUnit
+from pipeline.perception.kernels import HAVE_NUMBA, Kernels, backend
+from pipeline.perception.observation import PerceptionInputError
+from pipeline.perception.rows import RowDetector, crop_model, search_order
+
+from .scenes import TRACTOR, calibration, field, line_in_vehicle, machine, render
+
+BACKENDS = ["numpy"] + (["numba"] if HAVE_NUMBA else [])
+NAV_TOL_M = 0.02
+HEADING_TOL_RAD = math.radians(0.5)
+
+
+def detector(kernels: str | Kernels = "auto") -> RowDetector:
+    m = machine(str(TRACTOR))
+    assert m.perception.rows is not None
+    return RowDetector(calibration(m), m.camera.mount, m.perception.rows,
+                       m.camera.min_disparity_px, kernels)
+
+
+def check_against_truth(obs, y: float, yaw_deg: float) -> None:  # type: ignore[no-untyped-def]
+    assert obs.found
+    xn, yn = obs.nav_point_m
+    yaw = math.radians(yaw_deg)
+    assert yn == pytest.approx(line_in_vehicle(y, yaw, xn), abs=NAV_TOL_M)
+    assert obs.heading_rad is not None
+    assert obs.heading_rad == pytest.approx(-yaw, abs=HEADING_TOL_RAD)
+    assert obs.bearing_rad == pytest.approx(math.atan(yn / xn))
+
+
+def test_model_and_search_order_are_the_papers() -> None:
+    m = machine(str(TRACTOR)).perception.rows
+    assert m is not None
+    g = crop_model(m)
+    assert g.size == 113  # 3 periods of 0.75 m at 0.02 m: i = 0 .. 112
+    assert g[0] == 1.0 and g[56] < -0.99  # crest at 0, trough in the middle
+    assert search_order(150)[:5] == [75, 74, 76, 73, 77]
+    assert detector().n_delays == 38
+
+
+@pytest.mark.parametrize("kernels", BACKENDS)
+@pytest.mark.parametrize(("y", "yaw_deg"), [(0.0, 0.0), (0.12, 0.0), (-0.2, 2.0),
+                                            (0.07, -3.0), (-0.3, 6.0)])
+def test_rows_at_known_offset_and_angle(kernels: str, y: float, yaw_deg: float) -> None:
+    obs = detector(kernels).detect(render(machine(str(TRACTOR)), field(), y, yaw_deg))
+    check_against_truth(obs, y, yaw_deg)
+    assert obs.quality > 0.8
+
+
+def test_backends_agree() -> None:
+    if not HAVE_NUMBA:
+        pytest.skip("numba is not available here (ROWPILOT_JIT=0 or not installed)")
+    frame = render(machine(str(TRACTOR)), field(), 0.05, 1.0)
+    a, b = detector("numba"), detector("numpy")
+    ra, *_ = a.maps(frame)
+    rb, *_ = b.maps(frame)
+    both = ~np.isnan(ra) & ~np.isnan(rb)
+    assert (np.isnan(ra) == np.isnan(rb)).mean() > 0.999
+    assert np.abs(ra[both] - rb[both]).max() < 1e-4
+    oa, ob = a.detect(frame), b.detect(frame)
+    assert oa.nav_point_m == pytest.approx(ob.nav_point_m, abs=1e-4)
+
+
+def test_weeds_between_the_rows_do_not_move_the_answer() -> None:
+    m = machine(str(TRACTOR))
+    clean = detector().detect(render(m, field(), 0.1, 1.5))
+    weedy_field = field(weeds_per_m2=3.0, weed_height_m=0.3)
+    weedy = detector().detect(render(m, weedy_field, 0.1, 1.5))
+    check_against_truth(weedy, 0.1, 1.5)
+    assert abs(weedy.nav_point_m[1] - clean.nav_point_m[1]) < 0.01  # type: ignore[index]
+
+
+def test_a_gap_in_the_rows_moves_the_search_outward() -> None:
+    m = machine(str(TRACTOR))
+    # the map covers 13 to 16 m ahead of a vehicle at x = 10 m; no plants 14-15.2 m
+    gap = field(gaps=((13.9, 15.2),))
+    obs = detector().detect(render(m, gap, -0.08, 0.0))
+    check_against_truth(obs, -0.08, 0.0)
+    assert obs.counts["sections_tried"] > 1
+    assert abs(obs.nav_point_m[0] - 4.5) > 0.3  # type: ignore[index]
+
+
+def test_a_frame_without_rows_finds_nothing() -> None:
+    m = machine(str(TRACTOR))
+    bare = field(rows_each_side=0, bump_height_m=0.03)
+    obs = detector().detect(render(m, bare))
+    assert obs.found is False and obs.nav_point_m is None
+    assert obs.quality < 0.8
+
+
+def test_percentile_height_statistic() -> None:
+    from dataclasses import replace
+
+    m = machine(str(TRACTOR))
+    rows = replace(m.perception.rows, height_stat="p90")  # type: ignore[type-var]
+    det = RowDetector(calibration(m), m.camera.mount, rows, 0.5)
+    check_against_truth(det.detect(render(m, field(), 0.1, 1.0)), 0.1, 1.0)
+
+
+def test_rectangular_model() -> None:
+    from dataclasses import replace
+
+    m = machine(str(TRACTOR))
+    rows = replace(m.perception.rows, model="rectangular")  # type: ignore[type-var]
+    det = RowDetector(calibration(m), m.camera.mount, rows, 0.5)
+    obs = det.detect(render(m, field(), -0.1, -1.0))
+    assert obs.found
+    assert obs.nav_point_m[1] == pytest.approx(  # type: ignore[index]
+        line_in_vehicle(-0.1, math.radians(-1.0), obs.nav_point_m[0]), abs=NAV_TOL_M)  # type: ignore[index]
+
+
+def test_float_disparity_and_depth_frames_give_the_same_answer() -> None:
+    m = machine(str(TRACTOR))
+    cal = calibration(m)
+    raw = render(m, field(), 0.1, 1.0)
+    ref = detector().detect(raw)
+    d = raw.data.astype(np.float32) / 8
+    f_disp = DepthFrame(d, DepthUnit.DISPARITY_PX, 0, 0)
+    with np.errstate(divide="ignore"):
+        z = np.where(d > 0, cal.fx_px * cal.baseline_m / d, 0).astype(np.float32)
+    f_depth = DepthFrame(z, DepthUnit.DEPTH_M, 0, 0)
+    f_mm = DepthFrame(np.round(z * 1000).astype(np.uint16), DepthUnit.DEPTH_MM, 0, 0)
+    for fr in (f_disp, f_depth, f_mm):
+        o = detector().detect(fr)
+        assert o.nav_point_m == pytest.approx(ref.nav_point_m, abs=0.005)
+
+
+@pytest.mark.parametrize(("data", "unit", "message"), [
+    (np.zeros((400, 640, 2), np.uint16), DepthUnit.DISPARITY_SUBPX8, "2-D"),
+    (np.zeros((200, 320), np.uint16), DepthUnit.DISPARITY_SUBPX8, "calibration is for 640x400"),
+    (np.zeros((400, 640), np.float32), DepthUnit.DISPARITY_SUBPX8, "dtype float32"),
+    (np.zeros((400, 640), np.uint16), DepthUnit.DISPARITY_SUBPX8, "all pixels are invalid"),
+    (np.full((400, 640), np.nan, np.float32), DepthUnit.DISPARITY_PX, "NaN or inf"),
+    (np.full((400, 640), -1.0, np.float32), DepthUnit.DISPARITY_PX, "all pixels are invalid"),
+])
+def test_bad_frames_are_clear_errors(data: np.ndarray, unit: DepthUnit, message: str) -> None:
+    with pytest.raises(PerceptionInputError, match=message):
+        detector().detect(DepthFrame(data, unit, 0, 0))
+
+
+def test_a_map_too_narrow_for_the_model_is_refused() -> None:
+    from dataclasses import replace
+
+    m = machine(str(TRACTOR))
+    rows = replace(m.perception.rows, map_cells_lateral=100)  # type: ignore[type-var]
+    with pytest.raises(PerceptionInputError, match="narrower than the model"):
+        RowDetector(calibration(m), m.camera.mount, rows, 0.5)
+
+
+def test_jit_backend_choice() -> None:
+    assert backend("numpy").name == "numpy"
+    with pytest.raises(ValueError):
+        backend("cuda")

@@ -1,0 +1,106 @@
+"""``rowpilot perceive``: one disparity frame through the row or edge detector."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+NAME = "perceive"
+HELP = "run crop-row or crop-edge perception on one disparity frame (.npy)"
+
+
+def add_parser(sub: Any) -> None:
+    p = sub.add_parser(NAME, help=HELP)
+    p.add_argument("--config", required=True, help="machine YAML (mount, perception)")
+    p.add_argument("--disparity", required=True, metavar="FRAME.npy",
+                   help="2-D uint16 raw OAK-D disparity (x8) or float32 pixels")
+    p.add_argument("--calib", metavar="OAKD.json", help="OAK-D calibration JSON "
+                   "(default: the machine file's calibration)")
+    p.add_argument("--mode", choices=("rows", "edge"), help="default: the machine file's")
+    p.add_argument("--repeat", type=int, default=1, help="timed runs after one warm-up")
+    p.add_argument("--png", metavar="OUT.png", help="draw what perception saw")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--kernels", choices=("auto", "numba", "numpy"), default="auto")
+
+
+def run(args: argparse.Namespace) -> int:
+    from drivers import calibration
+    from drivers.errors import DriverProtocolError
+    from drivers.samples import DepthFrame, DepthUnit
+    from pipeline.config.loader import ConfigError
+    from pipeline.config.machine import load_machine
+    from pipeline.perception.detector import build_detector
+    from pipeline.perception.observation import PerceptionInputError
+
+    if args.repeat < 1:
+        print("rowpilot perceive: --repeat must be at least 1", file=sys.stderr)
+        return 2
+    try:
+        machine = load_machine(Path(args.config))
+    except ConfigError as exc:
+        for pr in exc.problems:
+            print(pr, file=sys.stderr)
+        return 1
+    try:
+        data = np.load(args.disparity, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        print(f"rowpilot perceive: cannot read {args.disparity}: {exc}", file=sys.stderr)
+        return 1
+    if not isinstance(data, np.ndarray) or data.ndim != 2:
+        print(f"rowpilot perceive: {args.disparity} is not a 2-D array", file=sys.stderr)
+        return 1
+    if data.dtype == np.uint16:
+        unit = DepthUnit.DISPARITY_SUBPX8
+    elif data.dtype in (np.float32, np.float64):
+        unit = DepthUnit.DISPARITY_PX
+    else:
+        print(f"rowpilot perceive: dtype {data.dtype} is neither uint16 (raw x8) nor float "
+              "pixels", file=sys.stderr)
+        return 1
+    h, w = data.shape
+    try:
+        if args.calib:
+            cal = calibration.from_oakd_json(Path(args.calib), w, h,
+                                             machine.camera.calibration.baseline == "measured")
+        else:
+            cal = calibration.resolve(machine.camera.calibration, w, h)
+        det = build_detector(machine, cal, args.mode, args.kernels)
+    except (DriverProtocolError, PerceptionInputError) as exc:
+        print(f"rowpilot perceive: {exc}", file=sys.stderr)
+        return 1
+    frame = DepthFrame(data=data, unit=unit, t_rx_ns=0, seq=0)
+    try:
+        obs = det.detect(frame)  # warm-up
+        times = []
+        for _ in range(args.repeat):
+            t0 = time.perf_counter()
+            obs = det.detect(frame)
+            times.append(time.perf_counter() - t0)
+    except PerceptionInputError as exc:
+        print(f"rowpilot perceive: bad frame: {exc}", file=sys.stderr)
+        return 1
+    ms = float(np.median(times) * 1e3)
+    if args.png:
+        from pipeline.perception.plot import draw
+
+        draw(Path(args.png), frame, obs, det)
+    out = {
+        "mode": obs.mode, "found": obs.found,
+        "nav_point_m": list(obs.nav_point_m) if obs.nav_point_m else None,
+        "bearing_rad": obs.bearing_rad, "heading_rad": obs.heading_rad,
+        "quality": obs.quality, "ms_per_frame": ms,
+    }
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"calibration: {cal.source} fx={cal.fx_px:.2f} px b={cal.baseline_m * 100:.2f} cm")
+        for k, v in out.items():
+            print(f"{k:>13}: {v}")
+        print(f"{'counts':>13}: {obs.counts}")
+    return 0

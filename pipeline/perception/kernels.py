@@ -1,0 +1,458 @@
+"""The inner loops of perception, twice: numba-compiled loops, and numpy.
+
+The numba backend is the fast path; the numpy backend needs nothing compiled
+and is used when numba is missing or ``ROWPILOT_JIT=0``. Both pass the same
+tests; they agree to float32 rounding, not bit for bit (numba is allowed to
+contract multiply-adds and to reorder the correlation sums). A given build
+and backend is deterministic, so replays are bit-exact. numba's machine code
+is cached on disk and loaded or compiled by :func:`warm_up` before the
+service's first tick.
+
+Frame kinds: ``KIND_TABLE`` for uint16 frames looked up in a table of camera
+depth z_c per raw value (OAK-D subpixel disparity, or depth in mm);
+``KIND_DISPARITY`` for float disparity in pixels; ``KIND_DEPTH`` for float
+depth in metres. Ops: ``OP_MAX`` keeps the highest z per cell (elevation
+map), ``OP_COUNT`` counts points (density grid), ``OP_COUNT_RANGE2`` counts
+points weighted by their squared ground range (range-compensated density).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from drivers.jit import ENABLED as HAVE_NUMBA
+from drivers.jit import jit, jit_parallel, numba, prange
+
+KIND_TABLE, KIND_DISPARITY, KIND_DEPTH = 0, 1, 2
+OP_MAX, OP_COUNT, OP_COUNT_RANGE2 = 0, 1, 2
+
+#: the empty value of an elevation map while it is built (finite, so fastmath is safe)
+EMPTY = np.float32(-1e30)
+
+
+# --------------------------------------------------------------------------- pixel binning
+
+
+def _make_bin_loop(kind: int, op: int) -> Callable[..., tuple[int, int]]:
+    """The binning loop for one frame kind and op (both compile-time constants)."""
+
+    def bin_loop(frame: Any, table: Any, k_px_m: float, win: Any, base: Any, du: Any,
+                 tx: float, ty: float, tz: float, x0: float, y0: float, inv_x: float,
+                 inv_y: float, zmin: float, zmax: float, v0: int, v1: int, vstep: int,
+                 ulo: Any, uhi: Any, out: Any) -> tuple[int, int]:
+        nf = out.shape[0]
+        nl = out.shape[1]
+        flat = out.reshape(-1)
+        dx = du[0]
+        dy = du[1]
+        dz = du[2]
+        valid = 0
+        binned = 0
+        for v in range(v0, v1, vstep):
+            bx = base[v, 0]
+            by = base[v, 1]
+            bz = base[v, 2]
+            for u in range(ulo[v], uhi[v]):
+                raw = frame[v, u]
+                if raw < win[v, u, 0] or raw > win[v, u, 1]:
+                    continue
+                if kind == KIND_TABLE:
+                    zc = table[raw]
+                elif kind == KIND_DISPARITY:
+                    zc = k_px_m / raw
+                else:
+                    zc = raw
+                valid += 1
+                fu = np.float32(u)
+                z = tz + zc * (bz + fu * dz)
+                x = tx + zc * (bx + fu * dx)
+                y = ty + zc * (by + fu * dy)
+                fi = (x - x0) * inv_x
+                fj = (y - y0) * inv_y
+                if z >= zmin and z <= zmax and fi >= 0 and fi < nf and fj >= 0 and fj < nl:
+                    k = int(fi) * nl + int(fj)
+                    binned += 1
+                    if op == OP_MAX:
+                        flat[k] = max(flat[k], z)
+                    elif op == OP_COUNT:
+                        flat[k] += 1.0
+                    else:
+                        flat[k] += (x - tx) * (x - tx) + (y - ty) * (y - ty)
+        return valid, binned
+
+    return bin_loop
+
+
+def _make_bin_parallel(inner: Callable[..., tuple[int, int]], op: int
+                       ) -> Callable[..., tuple[int, int]]:
+    """Image rows dealt round-robin to ``outs.shape[0]`` threads, each into its own
+    map, then merged (max or sum) into ``out``."""
+
+    def bin_parallel(frame: Any, table: Any, k_px_m: float, win: Any, base: Any, du: Any,
+                     tx: float, ty: float, tz: float, x0: float, y0: float, inv_x: float,
+                     inv_y: float, zmin: float, zmax: float, v0: int, v1: int, ulo: Any,
+                     uhi: Any, outs: Any, out: Any) -> tuple[int, int]:
+        nt = outs.shape[0]
+        valid = np.zeros(nt, np.int64)
+        binned = np.zeros(nt, np.int64)
+        for c in prange(nt):
+            a, b = inner(frame, table, k_px_m, win, base, du, tx, ty, tz, x0, y0, inv_x,
+                         inv_y, zmin, zmax, v0 + c, v1, nt, ulo, uhi, outs[c])
+            valid[c] = a
+            binned[c] = b
+        flat = out.reshape(-1)
+        for c in range(nt):
+            part = outs[c].reshape(-1)
+            for k in range(flat.shape[0]):
+                if op == OP_MAX:
+                    flat[k] = max(flat[k], part[k])
+                else:
+                    flat[k] += part[k]
+        return valid.sum(), binned.sum()
+
+    return bin_parallel
+
+
+_BIN_JIT: dict[tuple[int, int, bool], Callable[..., tuple[int, int]]] = {}
+
+
+def _bin_jit(kind: int, op: int, parallel: bool = False) -> Callable[..., tuple[int, int]]:
+    fn = _BIN_JIT.get((kind, op, parallel))
+    if fn is None:
+        inner = jit(_make_bin_loop(kind, op), fastmath=True)
+        fn = jit_parallel(_make_bin_parallel(inner, op)) if parallel else inner
+        _BIN_JIT[(kind, op, parallel)] = fn
+    return fn
+
+
+def _bin_numpy(frame: Any, kind: int, table: Any, k_px_m: float, win: Any, base: Any,
+               du: Any, t: Any, x0: float, y0: float, inv_x: float, inv_y: float,
+               zmin: float, zmax: float, idx: Any, op: int, out: Any) -> tuple[int, int]:
+    f32 = np.float32
+    w = frame.shape[1]
+    raw = frame.reshape(-1)[idx]
+    wv = win.reshape(-1, 2)[idx]
+    inside = (raw >= wv[:, 0]) & (raw <= wv[:, 1])
+    raw = raw[inside]
+    pix = idx[inside]
+    if kind == KIND_TABLE:
+        zc = table[raw]
+    elif kind == KIND_DISPARITY:
+        zc = (f32(k_px_m) / raw).astype(f32)
+    else:
+        zc = raw.astype(f32)
+    b = base[pix // w]
+    fu = (pix % w).astype(f32)
+    z = t[2] + zc * (b[:, 2] + fu * du[2])
+    x = t[0] + zc * (b[:, 0] + fu * du[0])
+    y = t[1] + zc * (b[:, 1] + fu * du[1])
+    fi = (x - f32(x0)) * f32(inv_x)
+    fj = (y - f32(y0)) * f32(inv_y)
+    nf, nl = out.shape
+    keep = (z >= zmin) & (z <= zmax) & (fi >= 0) & (fi < nf) & (fj >= 0) & (fj < nl)
+    k = fi[keep].astype(np.int64) * nl + fj[keep].astype(np.int64)
+    flat = out.reshape(-1)
+    if op == OP_MAX:
+        np.maximum.at(flat, k, z[keep])
+    elif op == OP_COUNT:
+        np.add.at(flat, k, f32(1.0))
+    else:
+        ddx, ddy = x[keep] - t[0], y[keep] - t[1]
+        np.add.at(flat, k, ddx * ddx + ddy * ddy)
+    return int(zc.size), int(keep.sum())
+
+
+# --------------------------------------------------------------------------- 1x3 median
+
+
+def _median3_loop(m: Any, raw: Any, out: Any) -> None:
+    """Median along axis 0 over the non-blank of (i-1, i, i+1); border cells use
+    the neighbours they have; all blank stays blank (NaN). ``m`` is the map as
+    built (float32, :data:`EMPTY` = blank); ``raw`` receives it as float64 with
+    NaN for blanks, ``out`` the smoothed map."""
+    nf = m.shape[0]
+    nl = m.shape[1]
+    for i in range(nf):
+        for j in range(nl):
+            raw[i, j] = m[i, j] if m[i, j] != EMPTY else np.nan
+    for i in range(nf):
+        for j in range(nl):
+            a = raw[i, j]
+            b = raw[i - 1, j] if i > 0 else np.nan
+            c = raw[i + 1, j] if i + 1 < nf else np.nan
+            n = 0
+            s0 = 0.0
+            s1 = 0.0
+            s2 = 0.0
+            for w in (b, a, c):
+                if w == w:
+                    if n == 0:
+                        s0 = w
+                    elif n == 1:
+                        s1 = w
+                    else:
+                        s2 = w
+                    n += 1
+            if n == 0:
+                out[i, j] = np.nan
+            elif n == 1:
+                out[i, j] = s0
+            elif n == 2:
+                out[i, j] = 0.5 * (s0 + s1)
+            else:
+                out[i, j] = max(min(s0, s1), min(max(s0, s1), s2))
+
+
+_median3_jit = jit(_median3_loop)
+
+
+def _median3_numpy(m: Any, raw: Any, out: Any) -> None:
+    raw[:] = np.where(m == EMPTY, np.nan, m.astype(np.float64))
+    pad = np.full((m.shape[0] + 2, m.shape[1]), np.nan)
+    pad[1:-1] = raw
+    stack = np.stack([pad[:-2], pad[1:-1], pad[2:]])
+    s = np.sort(stack, axis=0)  # NaN sorts last
+    n = np.count_nonzero(~np.isnan(stack), axis=0)
+    res = np.where(n == 3, s[1], np.where(n == 2, 0.5 * (s[0] + s[1]), s[0]))
+    out[:] = np.where(n == 0, np.nan, res)
+
+
+# --------------------------------------------------------------------------- correlation
+
+NO_VARIANCE = 1e-12
+
+
+def _ncc_loop(hv: Any, mv: Any, g: Any, n_delays: int, min_valid: int, out: Any) -> None:
+    """Pearson correlation of the model ``g`` with the window at each delay tau.
+
+    ``hv`` is the cross-section with blanks set to 0 and ``mv`` its mask (1 =
+    not blank): the sums run over the non-blank cells only, without a branch,
+    so the compiler vectorises them. A window with fewer than ``min_valid``
+    non-blank cells, or with no variance, gives NaN."""
+    m = g.shape[0]
+    for tau in range(n_delays):
+        n = 0.0
+        sh = 0.0
+        sg = 0.0
+        shh = 0.0
+        sgg = 0.0
+        shg = 0.0
+        for i in range(m):
+            a = hv[tau + i]
+            w = mv[tau + i]
+            gi = g[i]
+            n += w
+            sh += a
+            sg += w * gi
+            shh += a * a
+            sgg += w * gi * gi
+            shg += a * gi
+        if n < min_valid:
+            out[tau] = np.nan
+            continue
+        vh = shh - sh * sh / n
+        vg = sgg - sg * sg / n
+        if vh <= NO_VARIANCE or vg <= NO_VARIANCE:
+            out[tau] = np.nan
+            continue
+        out[tau] = (shg - sh * sg / n) / math.sqrt(vh * vg)
+
+
+def _ncc_numpy(h: Any, g: Any, n_delays: int, min_valid: int, out: Any) -> None:
+    m = g.shape[0]
+    win = np.lib.stride_tricks.sliding_window_view(h, m)[:n_delays]
+    ok = ~np.isnan(win)
+    hv = np.where(ok, win, 0.0)
+    gv = np.where(ok, g[None, :], 0.0)
+    n = ok.sum(axis=1)
+    sh, sg = hv.sum(axis=1), gv.sum(axis=1)
+    shh, sgg, shg = (hv * hv).sum(axis=1), (gv * gv).sum(axis=1), (hv * gv).sum(axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        nn = np.maximum(n, 1)
+        vh = shh - sh * sh / nn
+        vg = sgg - sg * sg / nn
+        c = (shg - sh * sg / nn) / np.sqrt(vh * vg)
+    bad = (n < min_valid) | (vh <= NO_VARIANCE) | (vg <= NO_VARIANCE)
+    out[:] = np.where(bad, np.nan, c)
+
+
+def _best_tau_loop(c: Any) -> tuple[float, float]:
+    """Max of the correlation curve and its sub-cell position (parabola through
+    the neighbours; NaN, NaN when every delay is unusable)."""
+    n = c.shape[0]
+    t = -1
+    best = -2.0
+    for i in range(n):
+        if c[i] == c[i] and c[i] > best:
+            best = c[i]
+            t = i
+    if t < 0:
+        return np.nan, np.nan
+    frac = 0.0
+    if 0 < t < n - 1:
+        a = c[t - 1]
+        b = c[t + 1]
+        den = a - 2.0 * best + b
+        if a == a and b == b and den < 0.0:
+            frac = min(0.5, max(-0.5, 0.5 * (a - b) / den))
+    return best, t + frac
+
+
+_ncc_jit = jit(_ncc_loop, fastmath=True)
+_best_tau_jit = jit(_best_tau_loop)
+
+
+def _search_loop(smooth: Any, g: Any, n_delays: int, min_valid: int, rows: Any,
+                 threshold: float, stop_at_first: bool, best_c: Any, tau: Any,
+                 curve: Any) -> int:
+    nl = smooth.shape[1]
+    c = np.empty(n_delays)
+    hv = np.empty(nl)
+    mv = np.empty(nl)
+    for k in range(rows.shape[0]):
+        row = smooth[rows[k]]
+        for j in range(nl):
+            ok = row[j] == row[j]
+            hv[j] = row[j] if ok else 0.0
+            mv[j] = 1.0 if ok else 0.0
+        _ncc_jit(hv, mv, g, n_delays, min_valid, c)
+        b, t = _best_tau_jit(c)
+        best_c[k] = b
+        tau[k] = t
+        if stop_at_first and b > threshold:
+            curve[:] = c
+            return k + 1
+    n: int = rows.shape[0]
+    return n
+
+
+_search_jit = jit(_search_loop)
+
+
+# --------------------------------------------------------------------------- backends
+
+
+class Kernels:
+    """One backend's kernels behind one interface (this one: numpy)."""
+
+    name = "numpy"
+
+    def bin_points(self, frame: npt.NDArray[Any], unit: Any, proj: Any, cell_x: float,
+                   cell_y: float, op: int, out: npt.NDArray[np.float32]) -> tuple[int, int]:
+        """Bin a frame's pixels that can reach the projection's box into ``out``
+        (float32, (forward, lateral) cells, holding :data:`EMPTY` for max or 0
+        for counts where nothing is yet). Returns (pixels in their window,
+        points binned)."""
+        kind, table, win = proj.windows(unit)
+        b = proj.box
+        return _bin_numpy(frame, kind, table, proj.k_px_m, win, proj.base, proj.du, proj.t32,
+                          b.x_min, b.y_min, 1.0 / cell_x, 1.0 / cell_y, b.z_min, b.z_max,
+                          proj.candidates, op, out)
+
+    def median3(self, m: npt.NDArray[np.float32], raw: npt.NDArray[np.float64],
+                out: npt.NDArray[np.float64]) -> None:
+        """1 x 3 median along the travel axis over non-blank neighbours; ``m`` as
+        built (:data:`EMPTY` = blank), ``raw`` gets it with NaN blanks."""
+        _median3_numpy(m, raw, out)
+
+    def search(self, smooth: npt.NDArray[np.float64], g: npt.NDArray[np.float64],
+               n_delays: int, min_valid: int, rows: npt.NDArray[np.int64], threshold: float,
+               stop_at_first: bool, best_c: npt.NDArray[np.float64],
+               tau: npt.NDArray[np.float64], curve: npt.NDArray[np.float64]) -> int:
+        """Fit the model to the cross-sections ``rows`` in order.
+
+        Fills ``best_c[k]`` (NaN: unusable) and ``tau[k]`` (sub-cell delay) for
+        every row tried; with ``stop_at_first``, stops at the first whose best
+        c exceeds ``threshold`` and leaves its correlation curve in ``curve``.
+        Returns the number of rows tried.
+        """
+        c = np.empty(n_delays)
+        for k in range(rows.size):
+            _ncc_numpy(smooth[rows[k]], g, n_delays, min_valid, c)
+            best_c[k], tau[k] = _best_tau_loop(c)
+            if stop_at_first and best_c[k] > threshold:
+                curve[:] = c
+                return k + 1
+        return int(rows.size)
+
+
+class NumbaKernels(Kernels):
+    """The compiled loops; ``threads > 1`` bins a frame on that many threads."""
+
+    name = "numba"
+
+    def __init__(self, threads: int = 1) -> None:
+        self.threads = max(1, threads)
+        self._parts: dict[tuple[int, ...], npt.NDArray[np.float32]] = {}
+
+    def bin_points(self, frame: npt.NDArray[Any], unit: Any, proj: Any, cell_x: float,
+                   cell_y: float, op: int, out: npt.NDArray[np.float32]) -> tuple[int, int]:
+        kind, table, win = proj.windows(unit)
+        t, b = proj.t32, proj.box
+        f32 = np.float32
+        args = (frame, table, f32(proj.k_px_m), win, proj.base, proj.du, t[0], t[1], t[2],
+                f32(b.x_min), f32(b.y_min), f32(1.0 / cell_x), f32(1.0 / cell_y),
+                f32(b.z_min), f32(b.z_max), proj.v0, proj.v1)
+        if self.threads == 1:
+            return _bin_jit(kind, op)(*args, 1, proj.ulo, proj.uhi, out)
+        shape = (self.threads, *out.shape)
+        parts = self._parts.get(shape)
+        if parts is None:
+            parts = self._parts[shape] = np.empty(shape, np.float32)
+        parts[:] = EMPTY if op == OP_MAX else 0.0
+        return _bin_jit(kind, op, True)(*args, proj.ulo, proj.uhi, parts, out)
+
+    def median3(self, m: npt.NDArray[np.float32], raw: npt.NDArray[np.float64],
+                out: npt.NDArray[np.float64]) -> None:
+        _median3_jit(m, raw, out)
+
+    def search(self, smooth: npt.NDArray[np.float64], g: npt.NDArray[np.float64],
+               n_delays: int, min_valid: int, rows: npt.NDArray[np.int64], threshold: float,
+               stop_at_first: bool, best_c: npt.NDArray[np.float64],
+               tau: npt.NDArray[np.float64], curve: npt.NDArray[np.float64]) -> int:
+        n = _search_jit(smooth, g, n_delays, min_valid, rows, threshold, stop_at_first,
+                        best_c, tau, curve)
+        return int(n)
+
+
+def backend(name: str = "auto", threads: int = 1) -> Kernels:
+    """``numba``, ``numpy`` or ``auto``: numba when available and enabled, unless
+    ``ROWPILOT_KERNELS=numpy`` asks for the plain path."""
+    if name == "auto":
+        name = os.environ.get("ROWPILOT_KERNELS", "auto")
+    if name == "numba" or (name == "auto" and HAVE_NUMBA):
+        if numba is None or not HAVE_NUMBA:
+            raise RuntimeError("numba is not installed, or ROWPILOT_JIT=0 turned it off")
+        return NumbaKernels(threads)
+    if name in ("numpy", "auto"):
+        return Kernels()
+    raise ValueError(f"unknown kernel backend {name!r}")
+
+
+def warm_up(k: Kernels, projections: tuple[Any, ...] = (), ops: tuple[int, ...] = (OP_MAX,)
+            ) -> None:
+    """Compile (or load from the on-disk cache) what the service will call, so that
+    the first tick does not pay for it."""
+    if not isinstance(k, NumbaKernels):
+        return
+    from drivers.samples import DepthUnit
+
+    for proj in projections:
+        for unit in DepthUnit:
+            dtype = np.uint16 if unit in (DepthUnit.DISPARITY_SUBPX8, DepthUnit.DEPTH_MM) \
+                else np.float32
+            frame = np.zeros((proj.cal.height_px, proj.cal.width_px), dtype)
+            for op in ops:
+                k.bin_points(frame, unit, proj, 1.0, 1.0, op, np.zeros((2, 2), np.float32))
+    m = np.zeros((3, 3), np.float32)
+    k.median3(m, np.zeros((3, 3)), np.zeros((3, 3)))
+    k.search(np.zeros((2, 8)), np.zeros(4), 2, 1, np.zeros(1, np.int64), 0.5, True,
+             np.zeros(1), np.zeros(1), np.zeros(2))
+
+
