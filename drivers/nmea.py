@@ -90,10 +90,12 @@ def split(line: str | bytes) -> Sentence:
         raise NmeaError("checksum", f"checksum {ck} does not match {checksum(body):02X}")
     parts = body.split(",")
     address = parts[0]
+    if not address or not address.isalnum() or not address.isupper():
+        raise NmeaError("format", f"bad address field {address!r}")
     if address.startswith("P"):
         return Sentence("P", address[1:], tuple(parts[1:]))
-    if len(address) != 5 or not address.isalnum() or not address.isupper():
-        raise NmeaError("format", f"bad address field {address!r}")
+    if len(address) != 5:  # a vendor's own sentence (e.g. Unicore's GYOACC): valid, unused
+        return Sentence("", address, tuple(parts[1:]))
     return Sentence(address[:2], address[2:], tuple(parts[1:]))
 
 
@@ -215,7 +217,7 @@ def decode(s: Sentence) -> Decoded | None:
     :raises NmeaError: reasons ``truncated`` and ``field``.
     """
     k, f = s.kind, s.fields
-    if s.talker == "P" or k not in DECODED:
+    if s.talker in ("P", "") or k not in DECODED:
         return None
     if k == "GGA":
         _need(f, 14, k)
@@ -421,6 +423,7 @@ class NmeaReader:
     splitter: LineSplitter = field(default_factory=LineSplitter)
     assembler: FixAssembler = field(default_factory=FixAssembler)
     latest: GnssFix | None = None
+    accepted: list[bytes] | None = None  # with a list here, every accepted line is kept
 
     @property
     def counters(self) -> Counter[str]:
@@ -448,6 +451,8 @@ class NmeaReader:
             c["ignored"] += 1
             return None, None
         c["sentences"] += 1
+        if self.accepted is not None:
+            self.accepted.append(line)
         fix, completed = self.assembler.add(d, t_rx_ns)
         if fix is not None:
             self.latest = fix

@@ -283,7 +283,8 @@ class CanopenAiWasSettings(WasCommon):
     bus: CanBus
     node_id: int = param(ge=1, le=127)
     eds: Path = param(doc="the node's EDS file")
-    input_index: int = param(0x6401, ge=0x1000, le=0xFFFF, doc="analog input object")
+    input_index: int = param(0x7130, ge=0x1000, le=0xFFFF,
+                             doc="analog input: 0x7130 CiA 404 process value, 0x6401 CiA 401")
     input_subindex: int = param(1, ge=0, le=255)
     tpdo: int = param(1, ge=1, le=4, doc="the node's TPDO that carries the input")
 

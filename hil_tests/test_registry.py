@@ -39,13 +39,25 @@ def test_unknown_backend_lists_the_known_ones() -> None:
 
 
 def test_backend_whose_library_is_missing_fails_cleanly(monkeypatch: pytest.MonkeyPatch) -> None:
-    # a machine without depthai: the oakd backend cannot load, the mocks still can
+    # a machine without depthai: the oakd backend cannot open, the mocks still work
     monkeypatch.setitem(sys.modules, "depthai", None)
-    monkeypatch.delitem(sys.modules, "drivers.oakd", raising=False)
-    with pytest.raises(DriverConnectError, match="camera backend 'oakd' cannot be loaded") as info:
-        registry.backend_class("camera", "oakd")
+    from pipeline.config.machine import load_machine
+
+    from .conftest import CONFIG
+
+    m = load_machine(CONFIG / "machines" / "jd7700-soybean.yaml")
+    cam = registry.create("camera", m.camera, ManualClock())
+    with pytest.raises(DriverConnectError, match="depthai is not installed") as info:
+        cam.open()
     assert isinstance(info.value.__cause__, ImportError)
     assert registry.backend_class("camera", "mock") is MockCamera
+
+
+def test_backend_module_that_cannot_import(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "serial", None)
+    monkeypatch.delitem(sys.modules, "drivers.gnss_serial", raising=False)
+    with pytest.raises(DriverConnectError, match="gnss backend 'nmea_serial' cannot be loaded"):
+        registry.backend_class("gnss", "nmea_serial")
 
 
 def test_mock_backends_do_not_import_hardware_libraries() -> None:

@@ -95,11 +95,12 @@ def build_parser() -> argparse.ArgumentParser:
 def _command_modules() -> list[Any]:
     import importlib
 
-    return [importlib.import_module(f"pipeline.commands.{m}") for m in COMMAND_MODULES]
+    return [importlib.import_module(f"pipeline.commands.{m.replace('-', '_')}")
+            for m in COMMAND_MODULES]
 
 
 #: subcommands that live in pipeline/commands/ (imported when the parser is built)
-COMMAND_MODULES = ("perceive",)
+COMMAND_MODULES = ("perceive", "gnss", "vcu-sim", "calibrate-was")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -59,7 +59,7 @@ vcu:
   host_timeout_ms: 300
   status_period_ms: 20
   limits: {max_angle_deg: 35.0, max_angle_rate_deg_s: 30.0}
-  gains: {kp_pct_per_deg: 8.0, ki_pct_per_deg_s: 2.0, min_pwm_pct: 12.0, max_pwm_pct: 80.0,
+  gains: {kp_pct_per_deg: 15.0, ki_pct_per_deg_s: 3.0, min_pwm_pct: 12.0, max_pwm_pct: 85.0,
           deadband_deg: 0.2}
 
 wheel_angle:

@@ -58,7 +58,7 @@ vcu:
   host_timeout_ms: 300
   status_period_ms: 20
   limits: {max_angle_deg: 40.0, max_angle_rate_deg_s: 25.0}
-  gains: {kp_pct_per_deg: 6.0, ki_pct_per_deg_s: 1.5, min_pwm_pct: 15.0, max_pwm_pct: 80.0,
+  gains: {kp_pct_per_deg: 12.0, ki_pct_per_deg_s: 2.5, min_pwm_pct: 14.0, max_pwm_pct: 85.0,
           deadband_deg: 0.3}
 
 wheel_angle:

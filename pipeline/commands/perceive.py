@@ -33,19 +33,15 @@ def run(args: argparse.Namespace) -> int:
     from drivers import calibration
     from drivers.errors import DriverProtocolError
     from drivers.samples import DepthFrame, DepthUnit
-    from pipeline.config.loader import ConfigError
-    from pipeline.config.machine import load_machine
+    from pipeline.commands import load_machine_or_report
     from pipeline.perception.detector import build_detector
     from pipeline.perception.observation import PerceptionInputError
 
     if args.repeat < 1:
         print("rowpilot perceive: --repeat must be at least 1", file=sys.stderr)
         return 2
-    try:
-        machine = load_machine(Path(args.config))
-    except ConfigError as exc:
-        for pr in exc.problems:
-            print(pr, file=sys.stderr)
+    machine = load_machine_or_report(args.config)
+    if machine is None:
         return 1
     try:
         data = np.load(args.disparity, allow_pickle=False)

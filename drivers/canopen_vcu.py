@@ -1,0 +1,297 @@
+"""The steering VCU over CANopen: canopen ``RemoteNode`` on a python-can bus.
+
+Bring-up: wait for the VCU's heartbeat, check its identity against the EDS,
+push limits, gains, WAS calibration and supervision times by SDO and read
+each back, set the VCU's consumer heartbeat for this host, start the node.
+Each tick the loop calls :meth:`send` (the command RPDO) and
+:meth:`send_heartbeat` (this host's heartbeat); nothing is sent from a timer,
+so a hung host goes silent and the VCU neutralises the valve. The VCU's own
+heartbeat is monitored here (canopen has no consumer) and its EMCY frames
+are decoded into named faults. A VCU that reboots (boot-up heartbeat) is
+configured again before it is reported ready.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import canopen
+
+from drivers.base import SteeringVCU
+from drivers.clock import Clock
+from drivers.errors import DriverConnectError, DriverProtocolError, DriverTimeoutError
+from drivers.samples import SteeringCommand, VcuState, VcuStatus
+from drivers.settings import CanopenVcuSettings, WasCalibration
+from firmware_bridge import contract as C
+from firmware_bridge.transport import SyncNetwork, open_bus, threaded_network
+
+log = logging.getLogger("rowpilot.vcu")
+
+BOOT_WAIT_S = 2.0  # how long bring-up waits for the VCU's first heartbeat
+BOOT_POLL_S = 0.005
+EMCY_KEEP = 32  # EMCY frames remembered for the status and the log
+
+
+@dataclass(frozen=True)
+class Emcy:
+    t_rx_ns: int
+    code: int
+    register: int
+
+    @property
+    def name(self) -> str:
+        return C.fault_name(self.code)
+
+
+def parameter_writes(s: CanopenVcuSettings, was: WasCalibration | None
+                     ) -> list[tuple[int, int, int, str]]:
+    """(index, sub, raw value, name) of everything pushed at bring-up."""
+    L, G = s.limits, s.gains
+    out = [
+        (0x2200, 1, round(L.max_angle_deg * C.CENTI), "max wheel angle"),
+        (0x2200, 2, round(L.max_angle_rate_deg_s * C.CENTI), "max wheel angle rate"),
+        (0x2300, 1, round(G.kp_pct_per_deg * C.CENTI), "P gain"),
+        (0x2300, 2, round(G.ki_pct_per_deg_s * C.CENTI), "I gain"),
+        (0x2300, 3, round(G.min_pwm_pct * C.CENTI), "minimum PWM"),
+        (0x2300, 4, round(G.max_pwm_pct * C.CENTI), "maximum PWM"),
+        (0x2300, 5, round(G.deadband_deg * C.CENTI), "deadband"),
+        (0x2500, 1, int(s.host_timeout_ms), "command timeout"),
+        (0x1016, 1, (C.HOST_NODE_ID << 16) | int(s.host_timeout_ms), "host heartbeat consumer"),
+        (0x1800, 5, int(s.status_period_ms), "TPDO1 period"),
+        (0x1801, 5, int(s.status_period_ms), "TPDO2 period"),
+    ]
+    if was is not None:
+        out += [
+            (0x2400, 1, round(was.counts_per_deg * C.MILLI), "WAS counts per degree"),
+            (0x2400, 2, round(was.zero_counts * C.CENTI), "WAS zero offset"),
+            (0x2400, 3, round(was.ackermann_gain * C.ACKERMANN_SCALE), "Ackermann correction"),
+            (0x2400, 4, int(was.min_counts), "WAS minimum counts"),
+            (0x2400, 5, int(was.max_counts), "WAS maximum counts"),
+        ]
+    return out
+
+
+class CanopenVcu(SteeringVCU):
+    """The production VCU driver.
+
+    ``context.network_factory`` (optional) builds the canopen network for the
+    bus settings; the simulator passes one that delivers frames
+    synchronously. ``context.extras['was_calibration']`` is pushed to the VCU.
+    """
+
+    settings: CanopenVcuSettings
+
+    def __init__(self, settings: CanopenVcuSettings, clock: Clock | None = None,
+                 context: Any = None) -> None:
+        super().__init__(settings, clock, context)
+        self.network: canopen.Network | None = None
+        self.node: canopen.RemoteNode | None = None
+        self._lock = threading.Lock()
+        self._hb_ns: int | None = None
+        self._hb_state: int | None = None
+        self._tpdo1: tuple[int, int, int, int] | None = None  # status, angle, pwm, fault
+        self._tpdo2: tuple[int, int, int] | None = None  # counts, torque, cmd age
+        self._tpdo_ns: int | None = None
+        self._seq = 0
+        self.emcy: list[Emcy] = []
+        self.bootups = 0
+        self._needs_config = False
+        self.configured_values: dict[tuple[int, int], int] = {}
+
+    # ----------------------------------------------------------------- bring-up
+
+    def _make_network(self) -> canopen.Network:
+        factory = getattr(self.context, "network_factory", None)
+        b = self.settings.bus
+        if factory is not None:
+            net: canopen.Network = factory(b)
+            return net
+        try:
+            bus = open_bus(b.interface, b.channel, b.bitrate)
+        except Exception as exc:
+            raise DriverConnectError(f"vcu: cannot open CAN {b.interface}:{b.channel}: "
+                                     f"{exc}") from exc
+        return threaded_network(bus)
+
+    def _open(self) -> None:
+        s = self.settings
+        self.network = self._make_network()
+        od = C.load_od(s.node_id)
+        self.node = canopen.RemoteNode(s.node_id, od)
+        self.node.sdo.RESPONSE_TIMEOUT = s.sdo_timeout_s
+        self.network.add_node(self.node)
+        # we decode EMCY ourselves; canopen's consumer raises on a short frame
+        self.network.unsubscribe(C.EMCY_BASE + s.node_id, self.node.emcy.on_emcy)
+        self.network.subscribe(C.HEARTBEAT_BASE + s.node_id, self._on_heartbeat)
+        self.network.subscribe(C.EMCY_BASE + s.node_id, self._on_emcy)
+        self.node.tpdo.read(from_od=True)
+        self.node.rpdo.read(from_od=True)
+        self.node.tpdo[1].add_callback(self._on_tpdo1)
+        self.node.tpdo[2].add_callback(self._on_tpdo2)
+        self._wait_for_heartbeat()
+        self.configure()
+
+    def _wait_for_heartbeat(self) -> None:
+        deadline = time.monotonic() + BOOT_WAIT_S
+        while self._hb_ns is None:
+            if time.monotonic() > deadline:
+                b = self.settings.bus
+                raise DriverTimeoutError(
+                    f"vcu: no heartbeat from node {self.settings.node_id:#x} on "
+                    f"{b.interface}:{b.channel} within {BOOT_WAIT_S} s (is it powered, is the "
+                    "bus up at the right bitrate, is the node id right?)")
+            self.clock.sleep_until(self.clock.monotonic_ns() + int(BOOT_POLL_S * 1e9))
+            if isinstance(self.network, SyncNetwork):
+                self.network.hub.pump()
+
+    def configure(self) -> None:
+        """Identity check, parameters pushed and read back, node started.
+
+        :raises DriverProtocolError: another device, or a value that does not read back.
+        """
+        node = self.node
+        assert node is not None
+        try:
+            node.nmt.state = "PRE-OPERATIONAL"
+            ident = {sub: int(node.sdo[0x1018][sub].raw) for sub in (1, 2, 3)}
+            want = {1: C.VENDOR_ID, 2: C.PRODUCT_CODE}
+            for sub, v in want.items():
+                if ident[sub] != v:
+                    raise DriverProtocolError(
+                        f"vcu: identity 0x1018:{sub} is 0x{ident[sub]:08X}, the EDS says "
+                        f"0x{v:08X}: not a rowpilot VCU")
+            if ident[3] >> 16 != C.REVISION >> 16:
+                raise DriverProtocolError(f"vcu: revision 0x{ident[3]:08X} is not "
+                                          f"{C.REVISION >> 16}.x")
+            was = self._was_calibration()
+            for index, sub, value, name in parameter_writes(self.settings, was):
+                var = node.sdo[index][sub] if sub else node.sdo[index]
+                var.raw = value
+                back = int(var.raw)
+                if back != value:
+                    raise DriverProtocolError(f"vcu: {name} (0x{index:04X}:{sub}) reads back "
+                                              f"{back}, wrote {value}")
+                self.configured_values[(index, sub)] = value
+            node.nmt.state = "OPERATIONAL"
+        except canopen.SdoAbortedError as exc:
+            raise DriverProtocolError(f"vcu: the VCU refused a parameter: {exc}") from exc
+        except canopen.SdoCommunicationError as exc:
+            raise DriverTimeoutError(f"vcu: SDO: {exc}") from exc
+        self._needs_config = False
+        log.info("vcu %#x configured", self.settings.node_id)
+
+    def _was_calibration(self) -> WasCalibration | None:
+        extras = getattr(self.context, "extras", None) or {}
+        cal = extras.get("was_calibration")
+        return cal if isinstance(cal, WasCalibration) else None
+
+    def _close(self) -> None:
+        net = self.network
+        self.network = None
+        if net is not None:
+            try:
+                if isinstance(net, SyncNetwork):
+                    net.close()
+                else:
+                    net.disconnect()
+            except Exception:
+                log.exception("vcu: disconnect")
+
+    # ----------------------------------------------------------------- frames in
+
+    def _on_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        if not data:
+            return
+        with self._lock:
+            self._hb_ns = self.clock.monotonic_ns()
+            state = data[0] & 0x7F
+            if state == C.NMT_BOOTUP and self._hb_state is not None:
+                self.bootups += 1
+                self._needs_config = True
+                self._tpdo1 = None
+            self._hb_state = state
+
+    def _on_emcy(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        if len(data) < 3:
+            self.counters["rejected:emcy_short"] += 1
+            return
+        code = int.from_bytes(bytes(data[0:2]), "little")
+        with self._lock:
+            self.emcy.append(Emcy(self.clock.monotonic_ns(), code, data[2]))
+            del self.emcy[:-EMCY_KEEP]
+        log.warning("vcu EMCY 0x%04X %s", code, C.fault_name(code))
+
+    def _on_tpdo1(self, pdo: Any) -> None:
+        with self._lock:
+            self._tpdo1 = (int(pdo["Status word"].raw), int(pdo["Actual wheel angle"].raw),
+                           int(pdo["PWM duty"].raw), int(pdo["Fault code"].raw))
+            self._tpdo_ns = self.clock.monotonic_ns()
+            self._seq += 1
+
+    def _on_tpdo2(self, pdo: Any) -> None:
+        with self._lock:
+            self._tpdo2 = (int(pdo["WAS raw counts"].raw), int(pdo["Steering wheel torque"].raw),
+                           int(pdo["Host command age"].raw))
+
+    # ----------------------------------------------------------------- the loop
+
+    def _send(self, cmd: SteeringCommand) -> None:
+        node = self.node
+        assert node is not None
+        rpdo = node.rpdo[1]
+        rpdo["Target wheel angle"].raw = round(cmd.target_angle_deg * C.CENTI)
+        rpdo["Control word"].raw = C.control_word(cmd.engage, cmd.seq)
+        rpdo.transmit()
+
+    def _send_heartbeat(self) -> None:
+        assert self.network is not None
+        self.network.send_message(C.HEARTBEAT_BASE + C.HOST_NODE_ID,
+                                  bytes([C.NMT_OPERATIONAL]))
+
+    def _status(self) -> VcuStatus | None:
+        if self._needs_config:
+            try:
+                self.configure()
+            except (DriverProtocolError, DriverTimeoutError) as exc:
+                log.warning("vcu: reconfiguration after a reboot failed: %s", exc)
+        now = self.clock.monotonic_ns()
+        with self._lock:
+            hb, t1, t2, t_rx = self._hb_ns, self._tpdo1, self._tpdo2, self._tpdo_ns
+            last_emcy = self.emcy[-1].code if self.emcy else 0
+            hb_state = self._hb_state
+        if hb is None:
+            return None
+        age = (now - hb) / 1e9
+        if t1 is None or t_rx is None:
+            return VcuStatus(t_rx_ns=hb, seq=self._seq, state=VcuState.BOOT,
+                             actual_angle_deg=0.0, was_raw_counts=0, pwm_duty_pct=0.0,
+                             fault_code=0, heartbeat_age_s=age, valve_ready=False,
+                             emcy_code=last_emcy)
+        word, angle, pwm, fault = t1
+        state, bits, _ = C.decode_status(word)
+        vstate = VcuState(int(state))
+        if age > self.settings.heartbeat_timeout_s or hb_state == C.NMT_BOOTUP:
+            vstate = VcuState.OFFLINE if age > self.settings.heartbeat_timeout_s \
+                else VcuState.BOOT
+        counts = t2[0] if t2 is not None else 0
+        return VcuStatus(
+            t_rx_ns=t_rx, seq=self._seq, state=vstate, actual_angle_deg=angle / C.CENTI,
+            was_raw_counts=counts, pwm_duty_pct=pwm / C.CENTI, fault_code=fault,
+            heartbeat_age_s=age, valve_ready=bool(bits & C.StatusBit.VALVE_READY),
+            override=bool(bits & C.StatusBit.OVERRIDE),
+            engage_switch=bool(bits & C.StatusBit.ENGAGE_SWITCH), emcy_code=last_emcy)
+
+    def was_valid(self) -> bool:
+        """The VCU's own verdict on its wheel-angle sensor (status bit 6)."""
+        with self._lock:
+            t1 = self._tpdo1
+        return t1 is not None and bool(C.decode_status(t1[0])[1] & C.StatusBit.WAS_VALID)
+
+    def torque_nm(self) -> float:
+        with self._lock:
+            t2 = self._tpdo2
+        return t2[1] / C.CENTI if t2 is not None else 0.0

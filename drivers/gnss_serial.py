@@ -1,0 +1,138 @@
+"""RTK-GPS over a serial port (pyserial), NMEA 0183.
+
+A reader thread takes whatever bytes the port has (chunked reads, never
+line-by-line), stamps them on arrival with the injected clock and feeds them
+to :class:`drivers.nmea.NmeaReader`, which skips binary noise, requires
+checksums and merges each epoch's sentences into one fix. A port that
+vanishes (USB receiver unplugged) is reopened with exponential back-off; the
+loop sees the fix go stale meanwhile and reacts, the driver never raises at
+it for that.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import threading
+import time
+from typing import Any
+
+import serial
+
+from drivers.base import GnssReceiver
+from drivers.clock import Clock
+from drivers.errors import DriverConnectError
+from drivers.nmea import NmeaReader
+from drivers.samples import GnssFix
+from drivers.settings import NmeaSerialGnssSettings
+
+log = logging.getLogger("rowpilot.gnss")
+
+READ_CHUNK_BYTES = 4096
+READ_TIMEOUT_S = 0.02  # how long one read waits for the first byte
+COMPLETED_KEEP = 64  # completed epochs kept for replay tools and tests
+
+
+class NmeaSerialGnss(GnssReceiver):
+    """The production GNSS driver.
+
+    :ivar bytes_consumed: bytes read and parsed so far (the simulator waits on
+        it to know the driver has seen what it wrote).
+    """
+
+    settings: NmeaSerialGnssSettings
+
+    def __init__(self, settings: NmeaSerialGnssSettings, clock: Clock | None = None,
+                 context: Any = None) -> None:
+        super().__init__(settings, clock, context)
+        self.reader = NmeaReader()
+        self.counters = self.reader.counters  # one set of counters: the reader's
+        self._lock = threading.Lock()
+        self._cond = threading.Condition(self._lock)
+        self._port: serial.Serial | None = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self.bytes_consumed = 0
+        self.reopens = 0
+        self.completed: list[GnssFix] = []
+
+    def _open_port(self) -> serial.Serial:
+        s = self.settings
+        try:
+            return serial.Serial(s.port, s.baud, timeout=READ_TIMEOUT_S)
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise DriverConnectError(f"gnss: cannot open {s.port} at {s.baud} baud: {exc}"
+                                     ) from exc
+
+    def _open(self) -> None:
+        self._port = self._open_port()
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="gnss-reader", daemon=True)
+        self._thread.start()
+
+    def _close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=1.0)
+        if self._port is not None:
+            with contextlib.suppress(serial.SerialException, OSError):
+                self._port.close()
+
+    def _run(self) -> None:
+        backoff = self.settings.reopen_min_s
+        while not self._stop.is_set():
+            port = self._port
+            if port is None:
+                if self._stop.wait(backoff):
+                    return
+                try:
+                    self._port = self._open_port()
+                    self.reopens += 1
+                    self.counters["reopened"] += 1
+                    log.warning("gnss: %s reopened", self.settings.port)
+                    backoff = self.settings.reopen_min_s
+                except DriverConnectError as exc:
+                    log.debug("%s", exc)
+                    backoff = min(self.settings.reopen_max_s, backoff * 2)
+                continue
+            try:
+                n = port.in_waiting
+                data = port.read(max(1, min(n, READ_CHUNK_BYTES)) if n else 1)
+                if data and n > 1:
+                    more = port.in_waiting
+                    if more:
+                        data += port.read(min(more, READ_CHUNK_BYTES))
+            except (serial.SerialException, OSError, TypeError) as exc:
+                log.warning("gnss: %s lost: %s", self.settings.port, exc)
+                self.counters["port_lost"] += 1
+                with contextlib.suppress(serial.SerialException, OSError):
+                    port.close()
+                self._port = None
+                continue
+            if data:
+                self.feed(data, self.clock.monotonic_ns())
+
+    def feed(self, data: bytes, t_rx_ns: int) -> None:
+        """Parse bytes received at ``t_rx_ns`` (the reader thread, or a test)."""
+        with self._cond:
+            done = self.reader.feed(data, t_rx_ns)
+            if done:
+                self.completed.extend(done)
+                del self.completed[:-COMPLETED_KEEP]
+            self.bytes_consumed += len(data)
+            self._cond.notify_all()
+
+    def wait_consumed(self, n_bytes: int, timeout_s: float = 1.0) -> bool:
+        """Block until ``n_bytes`` in total have been parsed (real time)."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while self.bytes_consumed < n_bytes:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(left)
+        return True
+
+    def _latest(self) -> GnssFix | None:
+        with self._lock:
+            return self.reader.latest

@@ -1,0 +1,96 @@
+"""One simulated clock for the world, the sensors, the VCU and the service.
+
+Periodic tasks (physics and the VCU's inner loop at 100 Hz, the GNSS at
+10 Hz, ...) are registered with their period and phase. ``sleep_until(t)``
+runs every task due up to ``t`` in time order (ties in registration order),
+then sets now to ``t``: the service's rate keeper sleeping to its next
+deadline is what moves the world. A run is therefore a deterministic
+function of the seed, and as fast as the machine can compute it; with
+``realtime=True`` the clock also waits for the wall clock, as a daemon on the
+simulated field would.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+NS_PER_S = 1_000_000_000
+
+
+@dataclass(order=True)
+class _Task:
+    due_ns: int
+    order: int
+    period_ns: int = field(compare=False)
+    fn: Callable[[int], None] = field(compare=False)
+    name: str = field(compare=False)
+    active: bool = field(default=True, compare=False)
+
+
+class SimClock:
+    """A discrete-event clock implementing :class:`drivers.clock.Clock`."""
+
+    def __init__(self, start_ns: int = 10 * NS_PER_S, realtime: bool = False) -> None:
+        self.now_ns = start_ns
+        self.realtime = realtime
+        self._heap: list[_Task] = []
+        self._order = itertools.count()
+        self._woken = threading.Event()
+        self._wall0 = time.monotonic_ns()
+        self._sim0 = start_ns
+        self.running_task: str | None = None
+
+    def monotonic_ns(self) -> int:
+        return self.now_ns
+
+    def every(self, period_s: float, fn: Callable[[int], None], name: str = "",
+              phase_s: float = 0.0) -> _Task:
+        """Run ``fn(now_ns)`` every ``period_s``, first at now + ``phase_s``."""
+        t = _Task(self.now_ns + int(round(phase_s * NS_PER_S)), next(self._order),
+                  int(round(period_s * NS_PER_S)), fn, name or getattr(fn, "__name__", "task"))
+        heapq.heappush(self._heap, t)
+        return t
+
+    def at(self, t_ns: int, fn: Callable[[int], None], name: str = "") -> _Task:
+        """Run ``fn(now_ns)`` once at ``t_ns``."""
+        t = _Task(t_ns, next(self._order), 0, fn, name or "once")
+        heapq.heappush(self._heap, t)
+        return t
+
+    def advance_to(self, deadline_ns: int) -> None:
+        """Run every task due up to ``deadline_ns``; now becomes ``deadline_ns``."""
+        while self._heap and self._heap[0].due_ns <= deadline_ns:
+            task = heapq.heappop(self._heap)
+            if not task.active:
+                continue
+            self.now_ns = max(self.now_ns, task.due_ns)
+            self.running_task = task.name
+            task.fn(self.now_ns)
+            self.running_task = None
+            if task.period_ns > 0 and task.active:
+                task.due_ns += task.period_ns
+                task.order = next(self._order)
+                heapq.heappush(self._heap, task)
+        self.now_ns = max(self.now_ns, deadline_ns)
+        if self.realtime:
+            wall_target = self._wall0 + (self.now_ns - self._sim0)
+            wait = (wall_target - time.monotonic_ns()) / NS_PER_S
+            if wait > 0:
+                self._woken.wait(wait)
+
+    def advance(self, dt_s: float) -> None:
+        self.advance_to(self.now_ns + int(round(dt_s * NS_PER_S)))
+
+    def sleep_until(self, deadline_ns: int) -> None:
+        if self._woken.is_set():
+            self._woken.clear()
+            return
+        self.advance_to(deadline_ns)
+
+    def wake(self) -> None:
+        self._woken.set()

@@ -1,0 +1,96 @@
+"""The simulated steering: proportional valve, cylinder, end stops, and the
+wheel-angle potentiometer, with the faults a scenario can inject.
+
+Valve: no flow inside the deadband, flow linear in duty beyond it up to
+saturation, applied after a dead time. Cylinder: flow to wheel-angle rate,
+stopped by the end stops. Sensor: potentiometer counts with an offset, a
+gain error, a mild cubic non-linearity and noise, 12-bit.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+ADC_MAX_COUNTS = 4095
+
+
+@dataclass(frozen=True)
+class PlantParams:
+    max_angle_deg: float = 35.0  # end stops (mechanical, slightly beyond the VCU limit)
+    max_rate_deg_s: float = 32.0  # at full valve opening
+    deadband_pct: float = 9.0
+    saturation_pct: float = 90.0
+    dead_time_s: float = 0.03
+    counts_per_deg: float = 20.0  # the true sensor; the VCU's calibration may differ
+    zero_counts: float = 2050.0
+    cubic_counts: float = 0.0002  # counts per deg^3
+    noise_counts: float = 0.6
+
+
+class SteeringPlant:
+    """Implements the firmware's SteeringIO; :meth:`advance` integrates it."""
+
+    def __init__(self, p: PlantParams = PlantParams(), seed: int = 0) -> None:
+        self.p = p
+        self.rng = np.random.default_rng(seed)
+        self.angle_deg = 0.0
+        self.t_s = 0.0
+        self.pwm_cmd = 0.0
+        self._delay: collections.deque[tuple[float, float]] = collections.deque()
+        self.pwm_applied = 0.0
+        # faults and operator inputs, set by scenarios and tests
+        self.was_frozen_counts: int | None = None
+        self.was_open = False
+        self.torque_nm = 0.0
+        self.operator_rate_deg_s = 0.0
+        self.switch_pressed = False
+        self.valve_dead = False
+
+    # SteeringIO
+    def was_counts(self) -> int:
+        if self.was_open:
+            return 0
+        if self.was_frozen_counts is not None:
+            return self.was_frozen_counts
+        p = self.p
+        a = self.angle_deg
+        c = p.zero_counts + p.counts_per_deg * a + p.cubic_counts * a ** 3
+        c += p.noise_counts * float(self.rng.standard_normal())
+        return int(min(ADC_MAX_COUNTS, max(0, round(c))))
+
+    def steering_torque_nm(self) -> float:
+        return self.torque_nm
+
+    def set_pwm(self, duty_pct: float) -> None:
+        if not math.isfinite(duty_pct):
+            duty_pct = 0.0
+        self.pwm_cmd = max(-100.0, min(100.0, duty_pct))
+        self._delay.append((self.t_s + self.p.dead_time_s, self.pwm_cmd))
+
+    def engage_switch(self) -> bool:
+        return self.switch_pressed
+
+    # physics
+    def flow_rate_deg_s(self, duty: float) -> float:
+        p = self.p
+        a = abs(duty)
+        if a <= p.deadband_pct or self.valve_dead:
+            return 0.0
+        frac = min(1.0, (a - p.deadband_pct) / (p.saturation_pct - p.deadband_pct))
+        return math.copysign(frac * p.max_rate_deg_s, duty)
+
+    def advance(self, dt_s: float) -> None:
+        self.t_s += dt_s
+        while self._delay and self._delay[0][0] <= self.t_s:
+            self.pwm_applied = self._delay.popleft()[1]
+        rate = self.flow_rate_deg_s(self.pwm_applied) + self.operator_rate_deg_s
+        lim = self.p.max_angle_deg
+        self.angle_deg = max(-lim, min(lim, self.angle_deg + rate * dt_s))
+
+    def freeze_sensor(self) -> None:
+        """``was_stuck``: the potentiometer's wiper sticks at its present value."""
+        self.was_frozen_counts = self.was_counts()

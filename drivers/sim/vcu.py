@@ -1,0 +1,54 @@
+"""The simulated VCU on the simulated steering: the contract's firmware, in
+process, on a synchronous CAN hub, stepped by the simulated clock."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from drivers.settings import CanBus, CanopenVcuSettings
+from drivers.sim.clock import SimClock
+from drivers.sim.plant import PlantParams, SteeringPlant
+from firmware_bridge.firmware import INNER_LOOP_HZ, VcuFirmware
+from firmware_bridge.transport import SyncHub, SyncNetwork
+
+
+class SimulatedVcu:
+    """Firmware + plant; ``network_factory`` gives host drivers their network."""
+
+    def __init__(self, clock: SimClock, settings: CanopenVcuSettings, plant: SteeringPlant,
+                 hub: SyncHub | None = None) -> None:
+        self.clock = clock
+        self.hub = hub or SyncHub()
+        self.plant = plant
+        self.firmware = VcuFirmware(self.hub.network(), plant, clock, settings.node_id)
+        self.dt_s = 1.0 / INNER_LOOP_HZ
+        self.task = clock.every(self.dt_s, self._step, "vcu", phase_s=self.dt_s / 2)
+
+    def _step(self, now_ns: int) -> None:
+        self.plant.advance(self.dt_s)
+        self.firmware.step()
+
+    def network_factory(self, bus: CanBus) -> SyncNetwork:
+        return self.hub.network()
+
+    def crash(self) -> None:
+        """The VCU dies: no frames at all (valve neutral)."""
+        self.firmware.power_off()
+        for net in self.hub.networks:
+            if net is self.firmware.network:
+                net.alive = False
+
+    def reboot(self) -> None:
+        self.firmware.boot()
+
+    def close(self) -> None:
+        self.task.active = False
+        self.hub.close()
+
+
+def plant_for(max_angle_deg: float, max_rate_deg_s: float, seed: int, **over: Any
+              ) -> SteeringPlant:
+    """A plant whose end stops and speed match the machine file."""
+    p = PlantParams(max_angle_deg=max_angle_deg + 2.0, max_rate_deg_s=max_rate_deg_s * 1.07,
+                    **over)
+    return SteeringPlant(p, seed)

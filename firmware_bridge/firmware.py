@@ -1,0 +1,486 @@
+"""A simulated steering VCU firmware that implements the contract.
+
+It runs on canopen's ``LocalNode`` and adds what that class lacks: the RPDO's
+data is decoded and copied into the object dictionary by this firmware (the
+library does not), and the host heartbeat is consumed here (the library has
+no consumer). Heartbeats and status PDOs are sent from the firmware's own
+loop, never from a timer thread, so a hung loop goes silent as real firmware
+would.
+
+The inner loop, run at ``INNER_LOOP_HZ`` by :meth:`VcuFirmware.step`, closes
+the wheel-angle loop: a rate-limited target, P + I on the angle error, a
+minimum duty that breaks the valve's deadband, a duty ceiling; and supervises
+the host (heartbeat consumer, command timeout, frozen sequence counter), the
+wheel-angle sensor (range, stuck while driven, impossible rate) and the
+operator (steering-wheel torque, or the wheel leaving the target).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import canopen
+from canopen import SdoAbortedError
+
+from drivers.clock import Clock
+from firmware_bridge import contract as C
+
+log = logging.getLogger("rowpilot.vcu_firmware")
+
+INNER_LOOP_HZ = 100
+SDO_VALUE_TOO_HIGH = 0x06090031
+SDO_VALUE_TOO_LOW = 0x06090032
+SDO_STATE_REFUSED = 0x08000022  # data cannot be stored in the present device state
+STUCK_MIN_COUNTS = 2  # a driven wheel must move the sensor at least this much
+STUCK_DRIVE_FACTOR = 2.0  # "driving hard": this many times the minimum duty
+OVERRIDE_HOLD_S = 1.0  # the override bit stays set this long after the operator lets go
+RATE_NOISE_DEG_S = 20.0  # sensor noise between two samples, allowed above the steering's rate
+OVERRIDE_MIN_RATE_DEG_S = 2.0  # a wheel turning against the valve faster than this: the operator
+RATE_FILTER = 0.3  # first-order filter on the wheel's angular rate
+
+
+class SteeringIO(Protocol):
+    """What the firmware reads and drives (the simulated steering, or hardware)."""
+
+    def was_counts(self) -> int: ...
+
+    def steering_torque_nm(self) -> float: ...
+
+    def set_pwm(self, duty_pct: float) -> None: ...
+
+    def engage_switch(self) -> bool: ...
+
+
+@dataclass
+class Params:
+    """Contract parameters in engineering units."""
+
+    max_angle_deg: float = 35.0
+    max_rate_deg_s: float = 30.0
+    kp: float = 8.0
+    ki: float = 2.0
+    min_pwm: float = 12.0
+    max_pwm: float = 80.0
+    deadband_deg: float = 0.2
+    counts_per_deg: float = 20.0
+    zero_counts: float = 2048.0
+    ackermann: float = 0.0
+    min_counts: int = 1150
+    max_counts: int = 2950
+    cmd_timeout_s: float = 0.3
+    override_torque_nm: float = 3.0
+    override_tol_deg: float = 3.0
+    override_time_s: float = 0.03
+    stuck_time_s: float = 0.4
+    rate_margin: float = 1.5
+    host_timeout_s: float = 0.3
+    heartbeat_period_s: float = 0.02
+    status_period_s: float = 0.02
+
+
+def _defaults_from_od(od: canopen.ObjectDictionary) -> Params:
+    def d(index: int, sub: int) -> int:
+        o: Any = od[index]
+        v = (o[sub] if sub else o).default
+        return int(v)
+
+    return Params(
+        max_angle_deg=d(0x2200, 1) / C.CENTI, max_rate_deg_s=d(0x2200, 2) / C.CENTI,
+        kp=d(0x2300, 1) / C.CENTI, ki=d(0x2300, 2) / C.CENTI, min_pwm=d(0x2300, 3) / C.CENTI,
+        max_pwm=d(0x2300, 4) / C.CENTI, deadband_deg=d(0x2300, 5) / C.CENTI,
+        counts_per_deg=d(0x2400, 1) / C.MILLI, zero_counts=d(0x2400, 2) / C.CENTI,
+        ackermann=d(0x2400, 3) / C.ACKERMANN_SCALE, min_counts=d(0x2400, 4),
+        max_counts=d(0x2400, 5), cmd_timeout_s=d(0x2500, 1) / C.MILLI,
+        override_torque_nm=d(0x2500, 2) / C.CENTI, override_tol_deg=d(0x2500, 3) / C.CENTI,
+        override_time_s=d(0x2500, 4) / C.MILLI, stuck_time_s=d(0x2500, 5) / C.MILLI,
+        rate_margin=d(0x2500, 6) / 100.0,
+        host_timeout_s=(d(0x1016, 1) & 0xFFFF) / C.MILLI,
+        heartbeat_period_s=d(0x1017, 0) / C.MILLI, status_period_s=d(0x1800, 5) / C.MILLI,
+    )
+
+
+def counts_to_angle(counts: float, p: Params) -> float:
+    """Potentiometer counts to wheel angle (deg, left positive), with the
+    quadratic Ackermann correction ``angle = lin + k * lin * |lin|``."""
+    lin = (counts - p.zero_counts) / p.counts_per_deg
+    return lin + p.ackermann * lin * abs(lin)
+
+
+class VcuFirmware:
+    """The VCU on a canopen network; call :meth:`step` at ``INNER_LOOP_HZ``."""
+
+    def __init__(self, network: canopen.Network, io: SteeringIO, clock: Clock,
+                 node_id: int = C.DEFAULT_NODE_ID) -> None:
+        self.network = network
+        self.io = io
+        self.clock = clock
+        self.node_id = node_id
+        self.lock = threading.RLock()
+        self.node = canopen.LocalNode(node_id, C.load_od(node_id))
+        self.defaults = _defaults_from_od(self.node.object_dictionary)
+        # the library would start a timer thread for the heartbeat: we send it ourselves
+        self.node.nmt.start_heartbeat = self._set_heartbeat_period  # type: ignore[method-assign,assignment]
+        self.node.nmt.stop_heartbeat = lambda: None  # type: ignore[method-assign]
+        network.add_node(self.node)
+        self.node.add_write_callback(self._on_write)
+        self.node.add_read_callback(self._on_read)
+        self.node.rpdo.read(from_od=True)
+        self.node.rpdo[1].add_callback(self._on_command)
+        self.node.tpdo.read(from_od=True)
+        network.subscribe(C.HEARTBEAT_BASE + C.HOST_NODE_ID, self._on_host_heartbeat)
+        self.emcy_sent: list[int] = []
+        self.on_emcy: Callable[[int], None] | None = None
+        self.powered = True
+        self.boot()
+
+    # ----------------------------------------------------------------- life cycle
+
+    def boot(self) -> None:
+        """Power-on or reset: defaults, BOOT, boot-up message, pre-operational."""
+        with self.lock:
+            self.p = Params(**vars(self.defaults))
+            self.node.data_store.clear()
+            self.configured: set[int] = set()
+            self.state = C.State.BOOT
+            self.fault = C.Fault.NONE
+            self.last_fault = C.Fault.NONE
+            self.target_deg = 0.0
+            self.target_rl_deg = 0.0
+            self.engage_req = False
+            self.prev_engage_req = False
+            self.rising_edge = False
+            self.last_seq: int | None = None
+            self.last_valid_cmd_ns: int | None = None
+            self.last_host_hb_ns: int | None = None
+            self.angle_deg = 0.0
+            self.angle_rate = 0.0
+            self.counts = 0
+            self.prev_counts: int | None = None
+            self.prev_angle: float | None = None
+            self.was_valid = False
+            self.integrator = 0.0
+            self.pwm = 0.0
+            self.override = False
+            self.override_since_ns: int | None = None
+            self.override_until_ns = 0
+            self.angle_dev_since_ns: int | None = None
+            self.stuck_drive_s = 0.0
+            self.stuck_ref_counts = 0
+            self.out_of_limits = False
+            self.torque_nm = 0.0
+            now = self.clock.monotonic_ns()
+            self.last_step_ns = now
+            self.next_hb_ns = now
+            self.next_tpdo_ns = now
+            self.io.set_pwm(0.0)
+            self.network.send_message(C.HEARTBEAT_BASE + self.node_id, bytes([C.NMT_BOOTUP]))
+            self.node.nmt.state = "PRE-OPERATIONAL"
+
+    def power_off(self) -> None:
+        """Stop everything: no frames, valve neutral (a crash or unplugging)."""
+        with self.lock:
+            self.powered = False
+            self.io.set_pwm(0.0)
+
+    def _set_heartbeat_period(self, period_ms: int) -> None:
+        self.p.heartbeat_period_s = period_ms / C.MILLI
+
+    # ----------------------------------------------------------------- SDO
+
+    def _on_write(self, index: int, subindex: int, od: Any, data: bytes) -> None:
+        value = od.decode_raw(data)
+        with self.lock:
+            if od.min is not None and isinstance(value, int) and value < od.min:
+                raise SdoAbortedError(SDO_VALUE_TOO_LOW)
+            if od.max is not None and isinstance(value, int) and value > od.max:
+                raise SdoAbortedError(SDO_VALUE_TOO_HIGH)
+            if index in (0x2200, 0x2300, 0x2400, 0x2500) and self.state is C.State.ENGAGED:
+                raise SdoAbortedError(SDO_STATE_REFUSED)
+            p = self.p
+            scale = {
+                (0x2200, 1): ("max_angle_deg", C.CENTI), (0x2200, 2): ("max_rate_deg_s", C.CENTI),
+                (0x2300, 1): ("kp", C.CENTI), (0x2300, 2): ("ki", C.CENTI),
+                (0x2300, 3): ("min_pwm", C.CENTI), (0x2300, 4): ("max_pwm", C.CENTI),
+                (0x2300, 5): ("deadband_deg", C.CENTI),
+                (0x2400, 1): ("counts_per_deg", C.MILLI), (0x2400, 2): ("zero_counts", C.CENTI),
+                (0x2400, 3): ("ackermann", C.ACKERMANN_SCALE),
+                (0x2500, 1): ("cmd_timeout_s", C.MILLI),
+                (0x2500, 2): ("override_torque_nm", C.CENTI),
+                (0x2500, 3): ("override_tol_deg", C.CENTI),
+                (0x2500, 4): ("override_time_s", C.MILLI), (0x2500, 5): ("stuck_time_s", C.MILLI),
+                (0x2500, 6): ("rate_margin", 100.0), (0x1800, 5): ("status_period_s", C.MILLI),
+            }
+            if (index, subindex) == (0x2400, 1) and value == 0:
+                raise SdoAbortedError(SDO_VALUE_TOO_LOW)
+            if (index, subindex) in scale:
+                name, div = scale[(index, subindex)]
+                setattr(p, name, value / div)
+            elif (index, subindex) == (0x2400, 4):
+                p.min_counts = int(value)
+            elif (index, subindex) == (0x2400, 5):
+                p.max_counts = int(value)
+            elif (index, subindex) == (0x1016, 1):
+                p.host_timeout_s = (int(value) & 0xFFFF) / C.MILLI
+            if index in (0x2200, 0x2300, 0x2400):
+                self.configured.add(index)
+
+    def _on_read(self, index: int, subindex: int, od: Any) -> int | None:
+        live = {0x2100: self._status_word, 0x2101: lambda: round(self.angle_deg * C.CENTI),
+                0x2102: lambda: self.counts, 0x2103: lambda: round(self.pwm * C.CENTI),
+                0x2104: lambda: int(self.last_fault), 0x1001: self._error_register,
+                0x2105: lambda: round(self.torque_nm * C.CENTI), 0x2106: self._cmd_age_ms}
+        fn = live.get(index)
+        return fn() if fn is not None else None
+
+    # ----------------------------------------------------------------- frames in
+
+    def _on_command(self, pdo: Any) -> None:
+        """RPDO1: copy into the dictionary (LocalNode does not) and check it."""
+        if not self.powered:
+            return
+        with self.lock:
+            raw_target = int(pdo["Target wheel angle"].raw)
+            word = int(pdo["Control word"].raw)
+            self.node.data_store.setdefault(0x2000, {})[0] = pdo["Target wheel angle"].data
+            self.node.data_store.setdefault(0x2001, {})[0] = pdo["Control word"].data
+            if self.node.nmt.state != "OPERATIONAL":
+                return
+            engage, seq = C.decode_control(word)
+            if seq == self.last_seq:
+                return  # a frozen or repeated counter is no frame
+            self.last_seq = seq
+            target = raw_target / C.CENTI
+            if abs(target) > self.p.max_angle_deg + 1e-9:
+                if not self.out_of_limits:
+                    self._emcy(C.Fault.COMMAND_OUT_OF_LIMITS)
+                self.out_of_limits = True
+                return
+            self.out_of_limits = False
+            self.last_valid_cmd_ns = self.clock.monotonic_ns()
+            self.target_deg = target
+            if engage and not self.prev_engage_req:
+                self.rising_edge = True
+            self.prev_engage_req = engage
+            self.engage_req = engage
+
+    def _on_host_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        if self.powered:
+            with self.lock:
+                self.last_host_hb_ns = self.clock.monotonic_ns()
+
+    # ----------------------------------------------------------------- status out
+
+    def _status_bits(self) -> C.StatusBit:
+        b = C.StatusBit.VALVE_READY
+        if self.override:
+            b |= C.StatusBit.OVERRIDE
+        if self.io.engage_switch():
+            b |= C.StatusBit.ENGAGE_SWITCH
+        if self._host_alive(self.clock.monotonic_ns()):
+            b |= C.StatusBit.HOST_ALIVE
+        if self.was_valid:
+            b |= C.StatusBit.WAS_VALID
+        if self.is_configured:
+            b |= C.StatusBit.CONFIGURED
+        return b
+
+    def _status_word(self) -> int:
+        return C.status_word(self.state, self._status_bits(), self.last_seq or 0)
+
+    def _error_register(self) -> int:
+        if self.state is not C.State.FAULT:
+            return 0
+        comm = self.fault in (C.Fault.HOST_HEARTBEAT_LOST, C.Fault.COMMAND_TIMEOUT)
+        return 0x01 | (0x10 if comm else 0x80)
+
+    def _cmd_age_ms(self) -> int:
+        if self.last_valid_cmd_ns is None:
+            return 0xFFFF
+        return min(0xFFFF, (self.clock.monotonic_ns() - self.last_valid_cmd_ns) // 1_000_000)
+
+    @property
+    def is_configured(self) -> bool:
+        return self.configured >= {0x2200, 0x2300, 0x2400}
+
+    def _emcy(self, code: C.Fault) -> None:
+        self.emcy_sent.append(int(code))
+        register = self._error_register() if code is not C.Fault.NONE else 0
+        self.node.emcy.send(int(code), register, b"")
+        if self.on_emcy is not None:
+            self.on_emcy(int(code))
+
+    # ----------------------------------------------------------------- the loop
+
+    def _host_alive(self, now: int) -> bool:
+        p = self.p
+        hb_ok = (self.last_host_hb_ns is not None
+                 and now - self.last_host_hb_ns <= p.host_timeout_s * 1e9)
+        cmd_ok = (self.last_valid_cmd_ns is not None
+                  and now - self.last_valid_cmd_ns <= p.cmd_timeout_s * 1e9)
+        return hb_ok and cmd_ok
+
+    def _enter_fault(self, code: C.Fault) -> None:
+        self.state = C.State.FAULT
+        self.fault = code
+        self.last_fault = code
+        self.pwm = 0.0
+        self.integrator = 0.0
+        self._emcy(code)
+
+    def step(self) -> None:
+        """One inner-loop step at the clock's now."""
+        if not self.powered:
+            return
+        with self.lock:
+            now = self.clock.monotonic_ns()
+            dt = max(1e-4, (now - self.last_step_ns) / 1e9)
+            self.last_step_ns = now
+            if self.node.nmt.state == "INITIALISING":  # NMT reset node / communication
+                self.boot()
+                return
+            self._sense(now, dt)
+            self._supervise(now)
+            self._control(dt)
+            self.io.set_pwm(self.pwm if self.state is C.State.ENGAGED else 0.0)
+            self._transmit(now)
+
+    def _sense(self, now: int, dt: float) -> None:
+        p = self.p
+        c = int(self.io.was_counts())
+        self.counts = c
+        self.torque_nm = float(self.io.steering_torque_nm())
+        in_range = p.min_counts <= c <= p.max_counts
+        angle = counts_to_angle(c, p)
+        rate_ok = True
+        if self.prev_angle is not None and in_range:
+            # at least one nominal period: a late step followed by an early one must not
+            # turn sensor noise into an impossible rate
+            rate = abs(angle - self.prev_angle) / max(dt, 1.0 / INNER_LOOP_HZ)
+            rate_ok = rate <= p.max_rate_deg_s * p.rate_margin + RATE_NOISE_DEG_S
+        self.was_valid = in_range and rate_ok and self.is_configured
+        if self.state is C.State.ENGAGED:
+            if not in_range:
+                self._enter_fault(C.Fault.WAS_OUT_OF_RANGE)
+            elif not rate_ok:
+                self._enter_fault(C.Fault.WAS_IMPLAUSIBLE_RATE)
+            else:
+                # stuck: the valve drives hard, the sensor does not move
+                if abs(self.pwm) >= STUCK_DRIVE_FACTOR * p.min_pwm:
+                    if self.stuck_drive_s == 0.0:
+                        self.stuck_ref_counts = c
+                    self.stuck_drive_s += dt
+                    if abs(c - self.stuck_ref_counts) >= STUCK_MIN_COUNTS:
+                        self.stuck_drive_s = 0.0
+                    elif self.stuck_drive_s >= p.stuck_time_s:
+                        self._enter_fault(C.Fault.WAS_STUCK)
+                else:
+                    self.stuck_drive_s = 0.0
+        if in_range:
+            if self.prev_angle is not None:
+                inst = (angle - self.prev_angle) / max(dt, 1.0 / INNER_LOOP_HZ)
+                self.angle_rate += RATE_FILTER * (inst - self.angle_rate)
+            self.angle_deg = angle
+        self.prev_angle = angle if in_range else None
+        self.prev_counts = c
+
+    def _supervise(self, now: int) -> None:
+        p = self.p
+        operational = self.node.nmt.state == "OPERATIONAL"
+        if self.state is C.State.BOOT and operational and self.is_configured and self.was_valid:
+            self.state = C.State.READY
+        if not operational and self.state is not C.State.BOOT:
+            self.state = C.State.BOOT
+        hb_lost = (self.last_host_hb_ns is None
+                   or now - self.last_host_hb_ns > p.host_timeout_s * 1e9)
+        cmd_lost = (self.last_valid_cmd_ns is None
+                    or now - self.last_valid_cmd_ns > p.cmd_timeout_s * 1e9)
+        edge, self.rising_edge = self.rising_edge, False
+        # operator: torque on the wheel, or the wheel away from the target and moving
+        # against the valve (a wheel that only lags behind the valve is not an override)
+        torque = abs(self.torque_nm) >= p.override_torque_nm
+        against = (abs(self.pwm) >= p.min_pwm and self.pwm * self.angle_rate < 0
+                   and abs(self.angle_rate) > OVERRIDE_MIN_RATE_DEG_S)
+        dev = abs(self.angle_deg - self.target_rl_deg) > p.override_tol_deg and against
+        if self.state is C.State.ENGAGED and (torque or dev):
+            if self.override_since_ns is None:
+                self.override_since_ns = now
+            if now - self.override_since_ns >= p.override_time_s * 1e9:
+                self.state = C.State.READY
+                self.override = True
+                self.override_until_ns = now + int(OVERRIDE_HOLD_S * 1e9)
+                self.last_fault = C.Fault.OPERATOR_OVERRIDE
+                self._emcy(C.Fault.OPERATOR_OVERRIDE)
+        else:
+            self.override_since_ns = None
+        if self.override and now > self.override_until_ns and not torque:
+            self.override = False
+        if self.state is C.State.ENGAGED:
+            if hb_lost:
+                self._enter_fault(C.Fault.HOST_HEARTBEAT_LOST)
+            elif cmd_lost:
+                self._enter_fault(C.Fault.COMMAND_TIMEOUT)
+            elif not self.engage_req:
+                self.state = C.State.READY
+        elif self.state in (C.State.READY, C.State.FAULT) and edge:
+            ok = (self.was_valid and not hb_lost and not cmd_lost and not self.override
+                  and not torque and self.is_configured)
+            if ok:
+                if self.state is C.State.FAULT:
+                    self.fault = C.Fault.NONE
+                    self._emcy(C.Fault.NONE)  # error reset
+                self.state = C.State.ENGAGED
+                self.target_rl_deg = self.angle_deg
+                self.integrator = 0.0
+                self.stuck_drive_s = 0.0
+            elif not self.is_configured:
+                self._emcy(C.Fault.NOT_CONFIGURED)
+        elif self.state is C.State.BOOT and edge and not self.is_configured:
+            self._emcy(C.Fault.NOT_CONFIGURED)
+
+    def _control(self, dt: float) -> None:
+        p = self.p
+        if self.state is not C.State.ENGAGED:
+            self.pwm = 0.0
+            self.integrator = 0.0
+            self.target_rl_deg = self.angle_deg
+            return
+        step = p.max_rate_deg_s * dt
+        err_t = self.target_deg - self.target_rl_deg
+        self.target_rl_deg += max(-step, min(step, err_t))
+        err = self.target_rl_deg - self.angle_deg
+        if abs(err) <= p.deadband_deg:
+            self.pwm = 0.0
+            return
+        # deadband compensation: the minimum duty opens the valve, P + I act beyond it
+        u = math.copysign(p.min_pwm, err) + p.kp * err + p.ki * self.integrator
+        if abs(u) < p.max_pwm:  # integrate only when not saturated (anti-windup)
+            self.integrator += err * dt
+        self.pwm = max(-p.max_pwm, min(p.max_pwm, u))
+
+    def _transmit(self, now: int) -> None:
+        nmt = self.node.nmt
+        if now >= self.next_hb_ns and self.p.heartbeat_period_s > 0:
+            code = {"OPERATIONAL": C.NMT_OPERATIONAL, "STOPPED": C.NMT_STOPPED}.get(
+                nmt.state, C.NMT_PREOPERATIONAL)
+            self.network.send_message(C.HEARTBEAT_BASE + self.node_id, bytes([code]))
+            self.next_hb_ns = max(self.next_hb_ns + int(self.p.heartbeat_period_s * 1e9),
+                                  now - int(self.p.heartbeat_period_s * 1e9))
+        if nmt.state == "OPERATIONAL" and now >= self.next_tpdo_ns:
+            t1, t2 = self.node.tpdo[1], self.node.tpdo[2]
+            t1["Status word"].raw = self._status_word()
+            t1["Actual wheel angle"].raw = max(-32768, min(32767, round(self.angle_deg * C.CENTI)))
+            t1["PWM duty"].raw = round(self.pwm * C.CENTI) if self.state is C.State.ENGAGED else 0
+            t1["Fault code"].raw = int(self.last_fault)
+            t2["WAS raw counts"].raw = max(0, min(65535, self.counts))
+            t2["Steering wheel torque"].raw = max(-32768, min(32767,
+                                                              round(self.torque_nm * C.CENTI)))
+            t2["Host command age"].raw = self._cmd_age_ms()
+            t1.transmit()
+            t2.transmit()
+            period = int(self.p.status_period_s * 1e9)
+            self.next_tpdo_ns = max(self.next_tpdo_ns + period, now - period)

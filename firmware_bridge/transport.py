@@ -1,0 +1,129 @@
+"""CAN buses and canopen networks for the host and the simulated VCU.
+
+* :func:`open_bus`: a python-can bus from (interface, channel, bitrate):
+  ``socketcan`` on the vehicle (the bitrate is set by systemd-networkd, not
+  here), ``virtual`` in one process, ``slcan`` across processes over a
+  ``socat`` pty pair.
+* :func:`threaded_network`: canopen's usual network with python-can's
+  Notifier thread, for real buses.
+* :class:`SyncHub` and :class:`SyncNetwork`: python-can ``virtual`` buses in
+  one process whose frames are delivered *before* ``send`` returns, on the
+  sending thread. The simulator uses them so that a run is a deterministic
+  function of its seed, at any speed: no thread decides when a frame arrives.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import threading
+from typing import Any
+
+import can
+import canopen
+
+log = logging.getLogger("rowpilot.can")
+
+SLCAN_TTY_BAUD = 115200  # a pty ignores it; a real USB-serial adapter may not
+NOTIFIER_TIMEOUT_S = 0.05  # the Notifier thread wakes this often to notice a shutdown
+
+_channel_ids = itertools.count()
+
+
+def open_bus(interface: str, channel: str, bitrate: int = 250000) -> can.BusABC:
+    """A python-can bus; errors are python-can's (callers wrap them)."""
+    if interface == "virtual":
+        return can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    if interface == "slcan":
+        return can.Bus(interface="slcan", channel=channel, bitrate=bitrate,
+                       tty_baudrate=SLCAN_TTY_BAUD, sleep_after_open=0.0)
+    if interface == "socketcan":
+        return can.Bus(interface="socketcan", channel=channel)
+    raise ValueError(f"unsupported CAN interface {interface!r}")
+
+
+def threaded_network(bus: can.BusABC) -> canopen.Network:
+    """canopen network on ``bus`` with a Notifier thread delivering frames."""
+    net = canopen.Network(bus)
+    net.NOTIFIER_CYCLE = NOTIFIER_TIMEOUT_S
+    net.connect()
+    return net
+
+
+class SyncHub:
+    """Networks on one virtual channel that deliver each other's frames at once."""
+
+    def __init__(self, channel: str | None = None) -> None:
+        self.channel = channel or f"rowpilot-sync-{next(_channel_ids)}"
+        self.networks: list[SyncNetwork] = []
+        self._pumping = False
+        self._lock = threading.RLock()
+        self.delivered = 0
+        self.handler_errors = 0
+
+    def network(self) -> SyncNetwork:
+        bus = can.Bus(interface="virtual", channel=self.channel, receive_own_messages=False)
+        net = SyncNetwork(bus, self)
+        self.networks.append(net)
+        return net
+
+    def pump(self) -> None:
+        """Deliver every queued frame (and what their handlers send in turn)."""
+        with self._lock:
+            if self._pumping:
+                return  # the outer pump will pick up frames sent by handlers
+            self._pumping = True
+            try:
+                busy = True
+                while busy:
+                    busy = False
+                    for net in self.networks:
+                        if net.bus is None:
+                            continue
+                        while True:
+                            msg = net.bus.recv(timeout=0)
+                            if msg is None:
+                                break
+                            busy = True
+                            self.delivered += 1
+                            if msg.is_error_frame or msg.is_remote_frame:
+                                continue
+                            try:
+                                net.notify(msg.arbitration_id, msg.data, msg.timestamp)
+                            except Exception:
+                                # as canopen's own listener: a bad frame must not stop
+                                # the bus (it is counted and logged)
+                                self.handler_errors += 1
+                                log.warning("frame 0x%X: handler failed", msg.arbitration_id,
+                                            exc_info=True)
+            finally:
+                self._pumping = False
+
+    def close(self) -> None:
+        for net in self.networks:
+            net.close()
+        self.networks.clear()
+
+
+class SyncNetwork(canopen.Network):
+    """A canopen network whose sends are delivered synchronously by its hub."""
+
+    def __init__(self, bus: can.BusABC, hub: SyncHub) -> None:
+        super().__init__(bus)
+        self.hub = hub
+        self.alive = True
+
+    def send_message(self, can_id: int, data: Any, remote: bool = False) -> None:
+        if not self.alive:
+            return  # a powered-off node sends nothing
+        super().send_message(can_id, data, remote)
+        self.hub.pump()
+
+    def connect(self, *args: Any, **kwargs: Any) -> canopen.Network:
+        return self  # frames are pumped, not read by a thread
+
+    def close(self) -> None:
+        self.alive = False
+        if self.bus is not None:
+            self.bus.shutdown()
+            self.bus = None

@@ -1,0 +1,123 @@
+"""``rowpilot vcu-sim``: the simulated VCU firmware as its own process.
+
+It runs the contract's firmware on the simulated steering at its real inner
+loop rate (100 Hz, absolute deadlines) on any python-can bus, so the daemon
+and the VCU can be separate processes as on the vehicle:
+
+    socat pty,raw,echo=0,link=/tmp/canA pty,raw,echo=0,link=/tmp/canB &
+    rowpilot vcu-sim --interface slcan --channel /tmp/canB &
+    rowpilot run --config MACHINE.yaml   # with vcu.bus: slcan on /tmp/canA
+
+With ``--events`` it prints one JSON line per event (EMCY sent, state
+change, valve neutralised) with the monotonic time and the time of the last
+valid host frame, which is how tests measure its reactions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import time
+from typing import Any
+
+NAME = "vcu-sim"
+HELP = "run the simulated steering VCU firmware on a CAN bus (real time)"
+
+
+def add_parser(sub: Any) -> None:
+    p = sub.add_parser(NAME, help=HELP)
+    p.add_argument("--interface", default="slcan", choices=("slcan", "virtual", "socketcan"))
+    p.add_argument("--channel", required=True, help="pty for slcan, can0, or a virtual name")
+    p.add_argument("--bitrate", type=int, default=250000)
+    p.add_argument("--node-id", type=lambda s: int(s, 0), default=0x20)
+    p.add_argument("--config", help="machine YAML: end stops and steering speed of the plant")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--events", action="store_true", help="JSON event lines on stdout")
+    p.add_argument("--fault", action="append", default=[], metavar="KIND@SECONDS",
+                   help="inject was_open, was_stuck or torque at a time after start")
+    p.add_argument("--duration", type=float, help="stop after this many seconds")
+
+
+def run(args: argparse.Namespace) -> int:
+    from drivers.clock import MonotonicClock
+    from drivers.sim.vcu import plant_for
+    from firmware_bridge import contract as C
+    from firmware_bridge.firmware import INNER_LOOP_HZ, VcuFirmware
+    from firmware_bridge.transport import open_bus, threaded_network
+    from pipeline.ratekeeper import RateKeeper
+
+    max_angle, max_rate = 35.0, 30.0
+    if args.config:
+        from pipeline.commands import load_machine_or_report
+
+        m = load_machine_or_report(args.config)
+        if m is None:
+            return 1
+        max_angle, max_rate = m.vehicle.max_wheel_angle_deg, m.vehicle.max_wheel_rate_deg_s
+    faults: list[tuple[float, str]] = []
+    for spec in args.fault:
+        kind, _, at = spec.partition("@")
+        if kind not in ("was_open", "was_stuck", "torque") or not at:
+            print(f"rowpilot vcu-sim: bad --fault {spec!r}", file=sys.stderr)
+            return 2
+        faults.append((float(at), kind))
+    clock = MonotonicClock()
+    try:
+        bus = open_bus(args.interface, args.channel, args.bitrate)
+    except Exception as exc:
+        print(f"rowpilot vcu-sim: cannot open {args.interface}:{args.channel}: {exc}",
+              file=sys.stderr)
+        return 1
+    net = threaded_network(bus)
+    plant = plant_for(max_angle, max_rate, args.seed)
+    fw = VcuFirmware(net, plant, clock, args.node_id)
+
+    def event(what: str, **kw: Any) -> None:
+        if args.events:
+            last = fw.last_valid_cmd_ns
+            print(json.dumps({"t_s": clock.monotonic_ns() / 1e9, "event": what,
+                              "last_host_frame_t_s": None if last is None else last / 1e9,
+                              **kw}), flush=True)
+
+    fw.on_emcy = lambda code: event("emcy", code=code, name=C.fault_name(code))
+    stop = {"now": False}
+    signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
+    signal.signal(signal.SIGINT, lambda *_: stop.update(now=True))
+    rk = RateKeeper(INNER_LOOP_HZ, clock)
+    t0 = time.monotonic()
+    last_ns = clock.monotonic_ns()
+    state, neutral = fw.state, True
+    event("started", node_id=args.node_id)
+    while not stop["now"]:
+        rk.start_tick()
+        el = time.monotonic() - t0
+        if args.duration is not None and el > args.duration:
+            break
+        while faults and faults[0][0] <= el:
+            _, kind = faults.pop(0)
+            if kind == "was_open":
+                plant.was_open = True
+            elif kind == "was_stuck":
+                plant.freeze_sensor()
+            else:
+                plant.torque_nm = 5.0
+            event("fault_injected", kind=kind)
+        now_ns = clock.monotonic_ns()
+        plant.advance((now_ns - last_ns) / 1e9)  # the time the firmware will see, too
+        last_ns = now_ns
+        fw.step()
+        if fw.state is not state:
+            state = fw.state
+            event("state", state=state.name)
+        is_neutral = plant.pwm_cmd == 0.0
+        if is_neutral != neutral:
+            neutral = is_neutral
+            if neutral:
+                event("valve_neutral")
+        rk.keep_time()
+    plant.set_pwm(0.0)
+    event("stopped")
+    net.disconnect()
+    return 0
