@@ -17,7 +17,8 @@ $(VENV)/.test: pyproject.toml $(VENV)/.runtime
 
 ## demo: closed-loop run on the simulated field (the embedded default)
 demo: $(VENV)/.runtime
-	$(VENV)/bin/rowpilot run --duration 5
+	mkdir -p out
+	$(VENV)/bin/rowpilot sim --scenario config/scenarios/path-c.yaml --png out/demo-path-c.png
 
 ## system-deps: socat (slcan across processes) and systemd-analyze, from apt when missing
 system-deps:

@@ -30,7 +30,7 @@ from pipeline.notify import Notifier
 from pipeline.service import Service
 from pipeline.step import Pipeline
 
-CONFIG = Path(__file__).resolve().parents[1] / "config" / "sim.yaml"
+CONFIG = Path(__file__).resolve().parents[1] / "config" / "mock.yaml"
 SETTLE_S = 2.0  # depthai's import starts threads that are busy for about a second
 
 

@@ -226,26 +226,34 @@ class CanopenVcu(SteeringVCU):
         log.warning("vcu EMCY 0x%04X %s", code, C.fault_name(code))
 
     def _on_tpdo1(self, pdo: Any) -> None:
+        data = bytes(pdo.data)
+        if len(data) != C.TPDO1.size:
+            self.counters["rejected:tpdo_length"] += 1
+            return
+        word, angle, pwm, fault = C.TPDO1.unpack(data)
         with self._lock:
-            self._tpdo1 = (int(pdo["Status word"].raw), int(pdo["Actual wheel angle"].raw),
-                           int(pdo["PWM duty"].raw), int(pdo["Fault code"].raw))
+            self._tpdo1 = (word, angle, pwm, fault)
             self._tpdo_ns = self.clock.monotonic_ns()
             self._seq += 1
 
     def _on_tpdo2(self, pdo: Any) -> None:
+        data = bytes(pdo.data)
+        if len(data) != C.TPDO2.size:
+            self.counters["rejected:tpdo_length"] += 1
+            return
+        counts, torque, age, _ = C.TPDO2.unpack(data)
         with self._lock:
-            self._tpdo2 = (int(pdo["WAS raw counts"].raw), int(pdo["Steering wheel torque"].raw),
-                           int(pdo["Host command age"].raw))
+            self._tpdo2 = (counts, torque, age)
 
     # ----------------------------------------------------------------- the loop
 
     def _send(self, cmd: SteeringCommand) -> None:
         node = self.node
         assert node is not None
-        rpdo = node.rpdo[1]
-        rpdo["Target wheel angle"].raw = round(cmd.target_angle_deg * C.CENTI)
-        rpdo["Control word"].raw = C.control_word(cmd.engage, cmd.seq)
-        rpdo.transmit()
+        assert self.network is not None
+        data = C.RPDO1.pack(round(cmd.target_angle_deg * C.CENTI),
+                            C.control_word(cmd.engage, cmd.seq))
+        self.network.send_message(node.rpdo[1].cob_id, data)
 
     def _send_heartbeat(self) -> None:
         assert self.network is not None

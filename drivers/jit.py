@@ -21,7 +21,7 @@ except ImportError:  # pragma: no cover
     numba = None
     ENABLED = False
 
-__all__ = ["ENABLED", "FASTMATH", "jit", "jit_parallel", "numba", "prange"]
+__all__ = ["ENABLED", "FASTMATH", "jit", "jit_inline", "jit_parallel", "numba", "prange"]
 
 
 #: fastmath without the no-NaN/no-inf assumptions (callers use finite sentinels);
@@ -38,11 +38,20 @@ def jit(fn: F, fastmath: bool = False) -> F:
                               fastmath=flags)(fn))
 
 
-def jit_parallel(fn: F) -> F:
+def jit_inline(fn: F) -> F:
+    """A small helper compiled into its callers (numba ``inline="always"``)."""
+    if numba is None or not ENABLED:
+        return fn
+    return cast(F, numba.njit(inline="always", error_model="numpy")(fn))
+
+
+def jit_parallel(fn: F, fastmath: bool = False) -> F:
     """As :func:`jit`, with ``parallel=True`` (``prange`` loops use every core)."""
     if numba is None or not ENABLED:
         return fn
-    return cast(F, numba.njit(cache=True, nogil=True, parallel=True, error_model="numpy")(fn))
+    flags: Any = set(FASTMATH) if fastmath else False
+    return cast(F, numba.njit(cache=True, nogil=True, parallel=True, error_model="numpy",
+                              fastmath=flags)(fn))
 
 
 #: numba.prange inside compiled code (numba needs the object itself), else range

@@ -113,8 +113,6 @@ class MockCameraSettings(CameraCommon):
 class SimCameraSettings(CameraCommon):
     driver: Literal["sim"]
     latency_s: float = param(0.05, ge=0, le=1, doc="capture to delivery")
-    noise_px_at_1m: float = param(0.05, ge=0, le=5, doc="disparity noise sigma scale")
-    max_range_m: float = param(20.0, gt=1, le=200, doc="beyond this pixels are invalid")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -12,6 +12,7 @@ positive steers left), rates in 0.01 deg/s, torque in 0.01 N m.
 from __future__ import annotations
 
 import enum
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,6 +35,11 @@ NMT_BOOTUP, NMT_STOPPED, NMT_OPERATIONAL, NMT_PREOPERATIONAL = 0x00, 0x04, 0x05,
 CENTI = 100.0
 MILLI = 1000.0
 ACKERMANN_SCALE = 1e5  # 0x2400:3 holds gain * 1e5 (per degree)
+
+# the static PDO mapping (0x1600, 0x1A00, 0x1A01), packed without a lookup per field
+RPDO1 = struct.Struct("<hH")  # target angle, control word
+TPDO1 = struct.Struct("<HhhH")  # status word, actual angle, PWM duty, fault code
+TPDO2 = struct.Struct("<HhHH")  # WAS counts, torque, host command age, reserved
 
 # COB-ID bases (CiA 301 predefined connection set)
 EMCY_BASE, TPDO1_BASE, RPDO1_BASE, TPDO2_BASE, HEARTBEAT_BASE = 0x80, 0x180, 0x200, 0x280, 0x700

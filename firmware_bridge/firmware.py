@@ -104,6 +104,10 @@ def _defaults_from_od(od: canopen.ObjectDictionary) -> Params:
     )
 
 
+def _i16(v: float) -> int:
+    return max(-32768, min(32767, round(v)))
+
+
 def counts_to_angle(counts: float, p: Params) -> float:
     """Potentiometer counts to wheel angle (deg, left positive), with the
     quadratic Ackermann correction ``angle = lin + k * lin * |lin|``."""
@@ -243,11 +247,13 @@ class VcuFirmware:
         """RPDO1: copy into the dictionary (LocalNode does not) and check it."""
         if not self.powered:
             return
+        data = bytes(pdo.data)
+        if len(data) != C.RPDO1.size:
+            return  # a stranger's frame on our COB-ID: not a command
         with self.lock:
-            raw_target = int(pdo["Target wheel angle"].raw)
-            word = int(pdo["Control word"].raw)
-            self.node.data_store.setdefault(0x2000, {})[0] = pdo["Target wheel angle"].data
-            self.node.data_store.setdefault(0x2001, {})[0] = pdo["Control word"].data
+            raw_target, word = C.RPDO1.unpack(data)
+            self.node.data_store.setdefault(0x2000, {})[0] = data[0:2]
+            self.node.data_store.setdefault(0x2001, {})[0] = data[2:4]
             if self.node.nmt.state != "OPERATIONAL":
                 return
             engage, seq = C.decode_control(word)
@@ -471,16 +477,12 @@ class VcuFirmware:
             self.next_hb_ns = max(self.next_hb_ns + int(self.p.heartbeat_period_s * 1e9),
                                   now - int(self.p.heartbeat_period_s * 1e9))
         if nmt.state == "OPERATIONAL" and now >= self.next_tpdo_ns:
-            t1, t2 = self.node.tpdo[1], self.node.tpdo[2]
-            t1["Status word"].raw = self._status_word()
-            t1["Actual wheel angle"].raw = max(-32768, min(32767, round(self.angle_deg * C.CENTI)))
-            t1["PWM duty"].raw = round(self.pwm * C.CENTI) if self.state is C.State.ENGAGED else 0
-            t1["Fault code"].raw = int(self.last_fault)
-            t2["WAS raw counts"].raw = max(0, min(65535, self.counts))
-            t2["Steering wheel torque"].raw = max(-32768, min(32767,
-                                                              round(self.torque_nm * C.CENTI)))
-            t2["Host command age"].raw = self._cmd_age_ms()
-            t1.transmit()
-            t2.transmit()
+            pwm = round(self.pwm * C.CENTI) if self.state is C.State.ENGAGED else 0
+            t1 = C.TPDO1.pack(self._status_word(), _i16(self.angle_deg * C.CENTI), _i16(pwm),
+                              int(self.last_fault))
+            t2 = C.TPDO2.pack(max(0, min(65535, self.counts)), _i16(self.torque_nm * C.CENTI),
+                              self._cmd_age_ms(), 0)
+            self.network.send_message(C.TPDO1_BASE + self.node_id, t1)
+            self.network.send_message(C.TPDO2_BASE + self.node_id, t2)
             period = int(self.p.status_period_s * 1e9)
             self.next_tpdo_ns = max(self.next_tpdo_ns + period, now - period)

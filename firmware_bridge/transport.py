@@ -105,6 +105,20 @@ class SyncHub:
         self.networks.clear()
 
 
+class _Frame(can.Message):
+    """A frame that python-can's virtual bus copies shallowly (it deep-copies each
+    frame for each receiver; ours are never changed after sending)."""
+
+    def __deepcopy__(self, memo: Any) -> _Frame:
+        c = _Frame.__new__(_Frame)
+        for k in _FRAME_SLOTS:
+            setattr(c, k, getattr(self, k))
+        return c
+
+
+_FRAME_SLOTS = tuple(k for k in can.Message.__slots__ if k != "__weakref__")
+
+
 class SyncNetwork(canopen.Network):
     """A canopen network whose sends are delivered synchronously by its hub."""
 
@@ -116,7 +130,12 @@ class SyncNetwork(canopen.Network):
     def send_message(self, can_id: int, data: Any, remote: bool = False) -> None:
         if not self.alive:
             return  # a powered-off node sends nothing
-        super().send_message(can_id, data, remote)
+        if self.bus is None:
+            raise RuntimeError("Not connected to CAN bus")
+        msg = _Frame(is_extended_id=can_id > 0x7FF, arbitration_id=can_id, data=bytes(data),
+                     is_remote_frame=remote)
+        with self.send_lock:
+            self.bus.send(msg)
         self.hub.pump()
 
     def connect(self, *args: Any, **kwargs: Any) -> canopen.Network:

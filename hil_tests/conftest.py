@@ -28,4 +28,4 @@ def shared(*parts: str) -> Path:
 
 @pytest.fixture
 def mock_machine_path() -> Path:
-    return CONFIG / "sim.yaml"
+    return CONFIG / "mock.yaml"

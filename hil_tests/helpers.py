@@ -16,7 +16,7 @@ from .conftest import CONFIG
 
 
 def mock_machine() -> MachineConfig:
-    return load_machine(CONFIG / "sim.yaml")
+    return load_machine(CONFIG / "mock.yaml")
 
 
 def mock_service(machine: MachineConfig | None = None, guide: Guide | None = None,

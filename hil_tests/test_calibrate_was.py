@@ -31,8 +31,8 @@ def test_walkthrough_writes_the_machine_file(tmp_path: Path) -> None:
     assert r.stdout.count("press Enter") == 3
     cal = load_machine(p).wheel_angle.calibration
     # the simulated potentiometer: 20 counts/deg (plus a mild cubic), zero at 2050
-    assert cal.counts_per_deg == pytest.approx(20.25, abs=0.1)
-    assert cal.zero_counts == pytest.approx(2050, abs=1)
+    assert cal.counts_per_deg == pytest.approx(20.45, abs=0.1)  # 20 + 1 % + cubic
+    assert cal.zero_counts == pytest.approx(2050, abs=1)  # 2048 + the sensor offset
     assert cal.min_counts < 1350 < 2750 < cal.max_counts
     assert p.read_text().startswith("# my tractor\n")  # the rest of the file is kept
 

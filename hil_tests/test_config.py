@@ -32,7 +32,7 @@ def extending(tmp_path: Path, body: str) -> Path:
     return write(tmp_path, f"extends: {TRACTOR}\n" + textwrap.dedent(body))
 
 
-MACHINE_FILES = [*sorted((CONFIG / "machines").glob("*.yaml")), CONFIG / "sim.yaml"]
+MACHINE_FILES = [*sorted((CONFIG / "machines").glob("*.yaml")), CONFIG / "mock.yaml"]
 
 
 @pytest.mark.parametrize("path", MACHINE_FILES)

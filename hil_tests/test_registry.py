@@ -67,7 +67,7 @@ def test_mock_backends_do_not_import_hardware_libraries() -> None:
         "import sys; from pipeline.app import build_devices; "
         "from drivers.clock import ManualClock; from pipeline.config.machine import load_machine; "
         "from pathlib import Path; "
-        "m = load_machine(Path('config/sim.yaml').resolve()); "
+        "m = load_machine(Path('config/mock.yaml').resolve()); "
         "m = m.__class__(**{**m.__dict__, 'camera': m.camera.__class__(**{**m.camera.__dict__, "
         "'calibration': m.camera.calibration.__class__(file=None, "
         "fallback=m.camera.calibration.fallback)})}); "

@@ -138,7 +138,7 @@ def test_sigterm_in_a_real_process_exits_0_within_1s(tmp_path: Path) -> None:
     sock.settimeout(30)
     env = {**os.environ, "NOTIFY_SOCKET": str(sock_path), "DEPTHAI_LEVEL": "error"}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "pipeline.cli", "run", "--config", str(ROOT / "config/sim.yaml")],
+        [sys.executable, "-m", "pipeline.cli", "run", "--config", str(ROOT / "config/mock.yaml")],
         cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
     )
     try:

@@ -78,7 +78,8 @@ def make_rig(seed: int = 0, m: MachineConfig | None = None) -> Rig:
 
     assert isinstance(m.vcu, CanopenVcuSettings)
     clock = SimClock()
-    plant = plant_for(m.vehicle.max_wheel_angle_deg, m.vehicle.max_wheel_rate_deg_s, seed)
+    plant = plant_for(m.vehicle.max_wheel_angle_deg, m.vehicle.max_wheel_rate_deg_s, seed,
+                      m.wheel_angle.calibration)
     sim = SimulatedVcu(clock, m.vcu, plant)
     ctx = DriverContext(network_factory=sim.network_factory,
                         extras={"was_calibration": m.wheel_angle.calibration})

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-from typing import Any, cast
+from typing import cast
 
 from drivers import registry
 from drivers.base import GnssReceiver, SteeringVCU, StereoCamera, WheelAngleSensor
 from drivers.clock import Clock
 from drivers.registry import DriverContext
+from drivers.samples import CameraCalibration
 from pipeline.config.machine import MachineConfig
 from pipeline.guidance.core import Guide, NoGuide
 from pipeline.service import Devices
@@ -25,6 +26,15 @@ def build_devices(machine: MachineConfig, clock: Clock,
     return Devices(camera=camera, gnss=gnss, vcu=vcu, was=was)
 
 
-def build_guide(machine: MachineConfig, calibration: Any = None) -> Guide:
-    """The guidance source the machine file asks for."""
+def build_guide(machine: MachineConfig, calibration: CameraCalibration | None = None,
+                kernels: str = "auto") -> Guide:
+    """The guidance source the machine file asks for (vision needs the calibration)."""
+    source = machine.guidance.source or machine.perception.mode
+    if source in ("rows", "edge"):
+        if calibration is None:
+            return NoGuide()
+        from pipeline.guidance.vision import VisionGuide
+        from pipeline.perception.detector import build_detector
+
+        return VisionGuide(machine, build_detector(machine, calibration, source, kernels))
     return NoGuide()

@@ -9,7 +9,6 @@ from pathlib import Path
 from drivers.clock import MonotonicClock
 from pipeline.app import build_devices, build_guide
 from pipeline.config.files import is_scenario
-from pipeline.config.loader import ConfigError, ConfigProblem
 from pipeline.config.machine import load_machine
 from pipeline.notify import Notifier
 from pipeline.service import Service
@@ -29,8 +28,9 @@ def run_config(path: Path, duration_s: float | None = None,
     :raises ConfigError: the file is broken (nothing has been opened).
     """
     if is_scenario(path):
-        raise ConfigError([ConfigProblem(str(path), 1, "machine",
-                                         "scenario files need the simulator, not built yet")])
+        from pipeline.simrun import run_scenario_realtime
+
+        return run_scenario_realtime(path, overrides or [], duration_s)
     machine = load_machine(path)
     clock = MonotonicClock()
     devices = build_devices(machine, clock)

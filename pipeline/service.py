@@ -42,7 +42,8 @@ class Devices:
     was: WheelAngleSensor
 
     def all(self) -> tuple[Any, ...]:
-        return (self.vcu, self.was, self.gnss, self.camera)
+        """Opening order (closing is the reverse)."""
+        return (self.gnss, self.vcu, self.was, self.camera)
 
 
 class Recorder(Protocol):
@@ -103,7 +104,7 @@ class Service:
     # ----------------------------------------------------------------- loop
 
     def open_devices(self) -> None:
-        """Open every device (VCU first); raises the first DriverError."""
+        """Open every device in order; raises the first DriverError."""
         for dev in self.devices.all():
             dev.open()
 

@@ -235,6 +235,24 @@ def _stamp_loop(grid: F32, x0: float, y0: float, cell: float, px: F64, py: F64, 
 _stamp = jit(_stamp_loop)
 
 
+BLOCK_CELLS = 8  # the coarse grid of the renderer's empty-space skipping
+
+
+def block_max(grid: F32, b: int) -> F32:
+    """Max height over b x b blocks, then over each block's 3 x 3 neighbourhood:
+    a ray above it for one block's length is above everything it passes."""
+    ny, nx = grid.shape
+    py, px = -ny % b, -nx % b
+    g = np.pad(grid, ((0, py), (0, px)), constant_values=-1e9)
+    m = g.reshape(g.shape[0] // b, b, g.shape[1] // b, b).max(axis=(1, 3))
+    p = np.pad(m, 1, constant_values=-1e9)
+    out = np.full_like(m, -1e9)
+    for dj in (0, 1, 2):
+        for di in (0, 1, 2):
+            np.maximum(out, p[dj:dj + m.shape[0], di:di + m.shape[1]], out=out)
+    return np.ascontiguousarray(out.astype(np.float32))
+
+
 class Field:
     """The rasterised field, ready to be rendered."""
 
@@ -263,6 +281,7 @@ class Field:
         self.height = grid
         self.z_min = float(self.ground.min()) - 0.01
         self.z_max = float(grid.max()) + 0.01
+        self.block_max = block_max(grid, BLOCK_CELLS)
 
     def _ground(self, xs: F64, ys: F64, rng: np.random.Generator) -> F64:
         s = self.spec

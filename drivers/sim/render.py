@@ -25,14 +25,15 @@ import numpy as np
 import numpy.typing as npt
 
 from drivers import geometry
-from drivers.jit import jit, jit_parallel, prange
+from drivers.jit import jit_inline, jit_parallel, prange
 from drivers.samples import CameraCalibration
 from drivers.settings import Mount
-from drivers.sim.field import Field
+from drivers.sim.field import BLOCK_CELLS, Field
 
 SUBPX = 8.0
-NOISE_BANK_FRAMES = 4
-MARGIN_STEPS = 3
+NOISE_BANK_SIZE = 1 << 20  # standard normals, indexed with a per-frame offset
+MARGIN_STEPS = 1.5  # a pixel's march starts this many steps before the hit of the one below
+STEP_CELLS = 1.5  # march step in height-grid cells (the hit is refined by a secant)
 
 
 def _height(g: npt.NDArray[np.float32], x0: float, y0: float, inv: float, x: float,
@@ -50,22 +51,26 @@ def _height(g: npt.NDArray[np.float32], x0: float, y0: float, inv: float, x: flo
                  + (1 - a) * b * g[j + 1, i] + a * b * g[j + 1, i + 1])
 
 
-_height_jit = jit(_height)
+_height_jit = jit_inline(_height)
 
 
-def _raycast_loop(g: npt.NDArray[np.float32], x0: float, y0: float, cell: float,
+def _raycast_loop(g: npt.NDArray[np.float32], bmax: npt.NDArray[np.float32], block: int,
+                  x0: float, y0: float, cell: float,
                   zmin: float, zmax: float, ox: float, oy: float, oz: float,
-                  R: npt.NDArray[np.float64], rays: npt.NDArray[np.float32], max_s: float,
+                  R: npt.NDArray[np.float64], rays: npt.NDArray[np.float64], max_s: float,
                   out: npt.NDArray[np.float32]) -> None:
     H = out.shape[0]
     W = out.shape[1]
     inv = 1.0 / cell
+    inv_b = 1.0 / (cell * block)
+    nbj = bmax.shape[0]
+    nbi = bmax.shape[1]
     for u in prange(W):
         prev = -1.0
         for v in range(H - 1, -1, -1):
-            rx = float(rays[v, u, 0])
-            ry = float(rays[v, u, 1])
-            rz = float(rays[v, u, 2])
+            rx = rays[v, u, 0]
+            ry = rays[v, u, 1]
+            rz = rays[v, u, 2]
             dx = R[0, 0] * rx + R[0, 1] * ry + R[0, 2] * rz
             dy = R[1, 0] * rx + R[1, 1] * ry + R[1, 2] * rz
             dz = R[2, 0] * rx + R[2, 1] * ry + R[2, 2] * rz
@@ -80,12 +85,15 @@ def _raycast_loop(g: npt.NDArray[np.float32], x0: float, y0: float, cell: float,
             s1 = max_s
             if dz < 0.0:
                 s1 = min(max_s, (zmin - oz) / dz)
+            elif dz > 0.0:  # going up: nothing is hit once above the highest point
+                s1 = min(max_s, (zmax - oz) / dz)
             if s1 <= s0:
                 out[v, u] = 0.0
                 prev = -1.0
                 continue
             hor = math.sqrt(dx * dx + dy * dy)
-            step = cell / max(hor, 1e-6)
+            step = STEP_CELLS * cell / max(hor, 1e-6)
+            coarse = block * cell / max(hor, 1e-6)
             s = s0
             if prev > 0.0:
                 s = max(s0, prev - MARGIN_STEPS * step)
@@ -98,6 +106,17 @@ def _raycast_loop(g: npt.NDArray[np.float32], x0: float, y0: float, cell: float,
                 hit = s
             else:
                 while s < s1:
+                    # empty-space skipping: a block's length at once while the ray
+                    # stays above the highest point around it
+                    bi = int((ox + s * dx - x0) * inv_b)
+                    bj = int((oy + s * dy - y0) * inv_b)
+                    top = -1e9
+                    if 0 <= bi < nbi and 0 <= bj < nbj:
+                        top = bmax[bj, bi]
+                    if min(oz + s * dz, oz + (s + coarse) * dz) > top:
+                        s += coarse
+                        f = oz + s * dz - _height_jit(g, x0, y0, inv, ox + s * dx, oy + s * dy)
+                        continue
                     s2 = s + step
                     f2 = oz + s2 * dz - _height_jit(g, x0, y0, inv, ox + s2 * dx, oy + s2 * dy)
                     if f2 <= 0.0:
@@ -106,23 +125,28 @@ def _raycast_loop(g: npt.NDArray[np.float32], x0: float, y0: float, cell: float,
                     s = s2
                     f = f2
             out[v, u] = hit if hit > 0.0 else 0.0
-            prev = hit
+            # a ray that reached the end of its march without a hit: the one above it
+            # cannot hit nearer (the column's hits only grow upward) so it starts there too
+            prev = hit if hit > 0.0 else s
 
 
-_raycast = jit_parallel(_raycast_loop)
+_raycast = jit_parallel(_raycast_loop, fastmath=True)
 
 
-def _disparity_loop(zc: npt.NDArray[np.float32], k_px_m: float, min_disp: float,
+def _disparity_loop(zc: npt.NDArray[np.float32], scale: int, k_px_m: float, min_disp: float,
                     noise: npt.NDArray[np.float32], offset: int, sigma_px: float,
                     out: npt.NDArray[np.uint16]) -> None:
-    """Depth to noisy, quantised disparity with the left-right occlusion check."""
-    H = zc.shape[0]
-    W = zc.shape[1]
-    n = noise.shape[0]
+    """Depth (at 1/scale resolution) to noisy, quantised, full-resolution disparity
+    with the left-right occlusion check."""
+    H = out.shape[0]
+    W = out.shape[1]
+    mask = noise.shape[0] - 1  # a power of two
     for v in prange(H):
         reach = 1e18  # leftmost right-image column seen so far, scanning right to left
+        base = offset + v * W
+        vz = v // scale
         for u in range(W - 1, -1, -1):
-            z = zc[v, u]
+            z = zc[vz, u // scale]
             if z <= 0.0:
                 out[v, u] = 0
                 continue
@@ -135,7 +159,7 @@ def _disparity_loop(zc: npt.NDArray[np.float32], k_px_m: float, min_disp: float,
             if xr < 0.0:  # outside the right camera's view
                 out[v, u] = 0
                 continue
-            dn = d + sigma_px * noise[(v * W + u + offset) % n]
+            dn = d + sigma_px * noise[(base + u) & mask]
             if dn < min_disp:
                 out[v, u] = 0
             else:
@@ -177,14 +201,13 @@ class StereoRenderer:
         self.scale = render_scale
         self.R_mount, self.t_mount = geometry.mount_transform(mount)
         ray_cal = cal.scaled(cal.width_px // render_scale, cal.height_px // render_scale)
-        self.rays = np.ascontiguousarray(geometry.camera_rays(ray_cal).astype(np.float32))
+        self.rays = np.ascontiguousarray(geometry.camera_rays(ray_cal))
         self.max_range_m = max_range_m
         self.noise_px = noise_px
         self.min_disparity_px = min_disparity_px
         self.k_px_m = cal.fx_px * cal.baseline_m
         rng = np.random.default_rng(seed)
-        size = cal.width_px * cal.height_px * NOISE_BANK_FRAMES + 7919
-        self.noise = rng.standard_normal(size).astype(np.float32)
+        self.noise = rng.standard_normal(NOISE_BANK_SIZE).astype(np.float32)
         self._rng = rng
 
     def camera_pose(self, pose: Pose) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
@@ -199,19 +222,26 @@ class StereoRenderer:
         h, w = self.rays.shape[:2]
         out = np.zeros((h, w), np.float32)
         # the ray parameter is z_c (rays have z_c = 1); max range along the optical axis
-        _raycast(fld.height, fld.x0, fld.y0, fld.cell, fld.z_min, fld.z_max,
+        _raycast(fld.height, fld.block_max, BLOCK_CELLS, fld.x0, fld.y0, fld.cell, fld.z_min,
+                 fld.z_max,
                  float(o[0]), float(o[1]), float(o[2]), np.ascontiguousarray(R), self.rays,
                  self.max_range_m, out)
+        return out
+
+    def depth_full(self, fld: Field, pose: Pose) -> npt.NDArray[np.float32]:
+        """Camera depth at the full frame size (blocks of ``scale`` pixels)."""
+        z = self.depth(fld, pose)
         if self.scale == 1:
-            return out
-        return np.ascontiguousarray(np.repeat(np.repeat(out, 2, axis=0), 2, axis=1))
+            return z
+        return np.ascontiguousarray(np.repeat(np.repeat(z, self.scale, 0), self.scale, 1))
 
     def disparity(self, zc: npt.NDArray[np.float32], frame_index: int) -> npt.NDArray[np.uint16]:
-        """OAK-D raw subpixel disparity (uint16, 8 * d px; 0 = invalid)."""
-        out = np.zeros(zc.shape, np.uint16)
+        """OAK-D raw subpixel disparity (uint16, 8 * d px; 0 = invalid) from the
+        depth of :meth:`depth` (at 1/scale resolution)."""
+        out = np.zeros((self.cal.height_px, self.cal.width_px), np.uint16)
         offset = int(frame_index * 104729) % self.noise.shape[0]
-        _disparity(zc, self.k_px_m, self.min_disparity_px, self.noise, offset, self.noise_px,
-                   out)
+        _disparity(zc, self.scale, self.k_px_m, self.min_disparity_px, self.noise, offset,
+                   self.noise_px, out)
         return out
 
     def render(self, fld: Field, pose: Pose, frame_index: int) -> npt.NDArray[np.uint16]:

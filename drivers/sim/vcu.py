@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from drivers.settings import CanBus, CanopenVcuSettings
+from drivers.settings import CanBus, CanopenVcuSettings, WasCalibration
 from drivers.sim.clock import SimClock
 from drivers.sim.plant import PlantParams, SteeringPlant
 from firmware_bridge.firmware import INNER_LOOP_HZ, VcuFirmware
@@ -46,9 +46,19 @@ class SimulatedVcu:
         self.hub.close()
 
 
-def plant_for(max_angle_deg: float, max_rate_deg_s: float, seed: int, **over: Any
-              ) -> SteeringPlant:
-    """A plant whose end stops and speed match the machine file."""
+SENSOR_OFFSET_COUNTS = 2.0  # the real potentiometer sits this far from its calibration
+SENSOR_GAIN_ERROR = 0.01  # and its gain differs by this share
+
+
+def plant_for(max_angle_deg: float, max_rate_deg_s: float, seed: int,
+              was: WasCalibration | None = None, **over: Any) -> SteeringPlant:
+    """A plant whose end stops and speed match the machine file, and whose
+    potentiometer matches the machine's WAS calibration up to a small offset and
+    gain error (as after a calibration on the vehicle)."""
+    sensor: dict[str, float] = {}
+    if was is not None:
+        sensor = {"counts_per_deg": was.counts_per_deg * (1 + SENSOR_GAIN_ERROR),
+                  "zero_counts": was.zero_counts + SENSOR_OFFSET_COUNTS}
     p = PlantParams(max_angle_deg=max_angle_deg + 2.0, max_rate_deg_s=max_rate_deg_s * 1.07,
-                    **over)
+                    **{**sensor, **over})
     return SteeringPlant(p, seed)

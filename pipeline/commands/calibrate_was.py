@@ -183,7 +183,8 @@ def _sim_source(m: Any) -> Source:
     from drivers.sim.vcu import SimulatedVcu, plant_for
 
     clock = SimClock()
-    plant = plant_for(m.vehicle.max_wheel_angle_deg, m.vehicle.max_wheel_rate_deg_s, 7)
+    plant = plant_for(m.vehicle.max_wheel_angle_deg, m.vehicle.max_wheel_rate_deg_s, 7,
+                      m.wheel_angle.calibration)
     sim = SimulatedVcu(clock, m.vcu, plant)
     vcu = CanopenVcu(m.vcu, clock, DriverContext(network_factory=sim.network_factory,
                                                  extras={"was_calibration":

@@ -49,6 +49,7 @@ def run(args: argparse.Namespace) -> int:
     from pipeline.ratekeeper import RateKeeper
 
     max_angle, max_rate = 35.0, 30.0
+    was = None
     if args.config:
         from pipeline.commands import load_machine_or_report
 
@@ -56,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
         if m is None:
             return 1
         max_angle, max_rate = m.vehicle.max_wheel_angle_deg, m.vehicle.max_wheel_rate_deg_s
+        was = m.wheel_angle.calibration
     faults: list[tuple[float, str]] = []
     for spec in args.fault:
         kind, _, at = spec.partition("@")
@@ -71,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 1
     net = threaded_network(bus)
-    plant = plant_for(max_angle, max_rate, args.seed)
+    plant = plant_for(max_angle, max_rate, args.seed, was)
     fw = VcuFirmware(net, plant, clock, args.node_id)
 
     def event(what: str, **kw: Any) -> None:

@@ -6,6 +6,8 @@ from pathlib import Path
 
 from pipeline.config.loader import ConfigError, ConfigProblem, compose_file, mapping_get
 
+__all__ = ["ConfigProblem", "check_file", "is_scenario"]
+
 
 def is_scenario(path: Path) -> bool:
     """A scenario names its machine; a machine file describes a vehicle."""
@@ -20,8 +22,9 @@ def check_file(path: Path) -> list[ConfigProblem]:
     """Every problem of a machine or scenario file (empty when it is good)."""
     try:
         if is_scenario(path):
-            return [ConfigProblem(str(path), 1, "machine",
-                                  "scenario files need the simulator, which is not built yet")]
+            from pipeline.config.scenario import load_scenario
+
+            load_scenario(path)
         else:
             from pipeline.config.machine import load_machine
 

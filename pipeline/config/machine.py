@@ -137,6 +137,15 @@ class PerceptionConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
+class GuidanceConfig:
+    """Which source steers, and how long a source may be silent."""
+
+    source: Literal["rows", "edge", "rtk", "fused"] | None = param(
+        None, doc="default: vision in the perception mode")
+    vision_hold_s: float = param(0.45, gt=0, le=5, doc="an accepted observation is used this long")
+
+
+@dataclass(frozen=True, kw_only=True)
 class ControlConfig:
     """Outer-loop steering law (run at the service rate)."""
 
@@ -169,6 +178,7 @@ class MachineConfig:
     vcu: VcuSettings
     wheel_angle: WasSettings
     perception: PerceptionConfig
+    guidance: GuidanceConfig = param(GuidanceConfig())
     control: ControlConfig
     service: ServiceConfig
 

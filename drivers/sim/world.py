@@ -1,0 +1,248 @@
+"""The simulated world: field, vehicle, steering (VCU firmware on the plant),
+stereo camera, RTK receiver and the fault timeline, on one simulated clock.
+
+Order within each 10 ms step: the VCU's inner loop moves the steering, then
+the vehicle moves with the resulting wheel angle. The receiver emits at
+10 Hz, the camera captures at its rate, the service ticks at 5 Hz; all on
+the clock, so a run is a deterministic function of its seed.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from drivers.geodesy import TangentPlane
+from drivers.samples import CameraCalibration
+from drivers.settings import Antenna, CanopenVcuSettings, Mount, WasCalibration
+from drivers.sim.clock import SimClock
+from drivers.sim.field import Field, FieldSpec
+from drivers.sim.gnss import SimGnss
+from drivers.sim.plant import SteeringPlant
+from drivers.sim.render import Pose, StereoRenderer
+from drivers.sim.vcu import SimulatedVcu, plant_for
+from drivers.sim.vehicle import Vehicle, VehicleGeometry
+
+PHYSICS_HZ = 100
+FIELD_ORIGIN = (41.5749, -93.7506, 280.0)  # the tangent plane of every simulated field
+
+
+@dataclass
+class WorldFaults:
+    camera_lost: bool = False
+    camera_frozen: bool = False
+    bad_command: bool = False
+    overrun_s: float = 0.0
+    speed_override_mps: float | None = None
+    log: list[tuple[float, str, str]] = field(default_factory=list)  # (t_s, kind, on/off)
+
+
+@dataclass
+class Truth:
+    """What really happened, sampled at the physics rate."""
+
+    t_ns: list[int] = field(default_factory=list)
+    x: list[float] = field(default_factory=list)
+    y: list[float] = field(default_factory=list)
+    yaw: list[float] = field(default_factory=list)
+    odo: list[float] = field(default_factory=list)
+    wheel_deg: list[float] = field(default_factory=list)
+
+    def wheels(self, geo: VehicleGeometry) -> np.ndarray:
+        """(n, 8): world x, y of the front-left, front-right, rear-left, rear-right tyres."""
+        x, y, yaw = np.array(self.x), np.array(self.y), np.array(self.yaw)
+        c, s = np.cos(yaw), np.sin(yaw)
+        h = geo.track_width_m / 2
+        out = []
+        for ax, ay in ((geo.front_axle_x_m, h), (geo.front_axle_x_m, -h),
+                       (geo.rear_axle_x_m, h), (geo.rear_axle_x_m, -h)):
+            out += [x + c * ax - s * ay, y + s * ax + c * ay]
+        return np.column_stack(out)
+
+
+@dataclass(frozen=True)
+class WorldSpec:
+    field: FieldSpec
+    seed: int
+    speed_mps: float
+    distance_m: float
+    start_offset_m: float
+    start_heading_deg: float
+    accel_mps2: float
+    render_scale: int
+    camera_noise_px: float
+    gnss_rtk_sigma_m: float
+    gnss_dual_antenna: bool
+    slip_per_roll: float
+    start_ns: int
+
+
+class World:
+    def __init__(self, spec: WorldSpec, clock: SimClock, vehicle_cfg: Any,
+                 vcu_settings: CanopenVcuSettings, cal: CameraCalibration, mount: Mount,
+                 antenna: Antenna, min_disparity_px: float,
+                 was_calibration: WasCalibration | None = None) -> None:
+        self.spec = spec
+        self.clock = clock
+        self.t0_ns = clock.now_ns
+        self.field = Field(spec.field, spec.seed)
+        v = vehicle_cfg
+        self.geometry = VehicleGeometry(
+            wheelbase_m=v.wheelbase_m, fixed_axle_x_m=v.fixed_axle_x_m,
+            steered_front=v.steered_axle == "front", track_width_m=v.track_width_m,
+            front_axle_x_m=v.front_axle_x_m, rear_axle_x_m=v.rear_axle_x_m)
+        self.tyre_width_m = v.tyre_width_m
+        x0, y0, path_yaw = self.field.path.point(0.0)
+        nx, ny = -math.sin(path_yaw), math.cos(path_yaw)
+        yaw = path_yaw + math.radians(spec.start_heading_deg)
+        self.vehicle = Vehicle(self.geometry, x0 + nx * spec.start_offset_m,
+                               y0 + ny * spec.start_offset_m, yaw, spec.slip_per_roll)
+        self.vehicle._attitude(self.field)
+        self.vehicle.speed_mps = spec.speed_mps  # already rolling at the start
+        self.plant: SteeringPlant = plant_for(v.max_wheel_angle_deg, v.max_wheel_rate_deg_s,
+                                              spec.seed, was_calibration)
+        self.vcu = SimulatedVcu(clock, vcu_settings, self.plant)
+        self.renderer = StereoRenderer(cal, mount, noise_px=spec.camera_noise_px,
+                                       min_disparity_px=min_disparity_px, seed=spec.seed,
+                                       render_scale=spec.render_scale)
+        self.plane = TangentPlane(*FIELD_ORIGIN)
+        self.gnss = SimGnss(clock, self.plane, antenna, self.pose_speed_at, spec.seed,
+                            spec.gnss_rtk_sigma_m, spec.gnss_dual_antenna)
+        self.faults = WorldFaults()
+        self.truth = Truth()
+        self._hist_t: list[int] = []
+        self._hist: list[tuple[Pose, float]] = []
+        self.speed_mps = spec.speed_mps
+        self.camera: Any = None
+        self.gnss_driver: Any = None
+        self.finished = False
+        self.dt_s = 1.0 / PHYSICS_HZ
+        self._record(clock.now_ns)
+        clock.every(self.dt_s, self._physics, "physics", phase_s=self.dt_s / 2 + 1e-6)
+
+    # ----------------------------------------------------------------- wiring
+
+    def attach_camera(self, cam: Any) -> None:
+        self.camera = cam
+
+    def attach_gnss_driver(self, drv: Any) -> None:
+        """Make every write wait until the production driver has parsed it."""
+        self.gnss_driver = drv
+
+        def sync(total: int) -> None:
+            if not drv.is_open:
+                return
+            if not drv.wait_consumed(total, timeout_s=2.0):
+                raise RuntimeError("the GNSS driver did not read the simulated receiver")
+
+        self.gnss.sync = sync
+
+    def close(self) -> None:
+        self.gnss.close()
+        self.vcu.close()
+
+    # ----------------------------------------------------------------- physics
+
+    def _physics(self, now_ns: int) -> None:
+        if self.finished:
+            return
+        target = (self.faults.speed_override_mps if self.faults.speed_override_mps is not None
+                  else self.spec.speed_mps)
+        v = self.vehicle
+        dv = self.spec.accel_mps2 * self.dt_s
+        speed = v.speed_mps + max(-dv, min(dv, target - v.speed_mps))
+        v.step(self.dt_s, self.plant.angle_deg, speed, self.field)
+        self._record(now_ns)
+        if v.odometer_m >= self.spec.distance_m:
+            self.finished = True
+
+    def _record(self, now_ns: int) -> None:
+        v = self.vehicle
+        pose = v.pose()
+        self._hist_t.append(now_ns)
+        self._hist.append((pose, v.speed_mps))
+        if len(self._hist_t) > 2000:  # 20 s of history is plenty for latency and GNSS
+            del self._hist_t[:1000]
+            del self._hist[:1000]
+        t = self.truth
+        t.t_ns.append(now_ns)
+        t.x.append(pose.x)
+        t.y.append(pose.y)
+        t.yaw.append(pose.yaw)
+        t.odo.append(v.odometer_m)
+        t.wheel_deg.append(self.plant.angle_deg)
+
+    def pose_speed_at(self, t_ns: int) -> tuple[Pose, float]:
+        """The vehicle's pose (interpolated) and speed at ``t_ns``."""
+        k = bisect.bisect_right(self._hist_t, t_ns)
+        if k <= 0:
+            return self._hist[0]
+        if k >= len(self._hist_t):
+            return self._hist[-1]
+        t0, t1 = self._hist_t[k - 1], self._hist_t[k]
+        a = (t_ns - t0) / (t1 - t0) if t1 > t0 else 0.0
+        (p0, s0), (p1, s1) = self._hist[k - 1], self._hist[k]
+        def lerp(u: float, w: float) -> float:
+            return u + a * (w - u)
+
+        return (Pose(lerp(p0.x, p1.x), lerp(p0.y, p1.y), lerp(p0.z, p1.z),
+                     lerp(p0.yaw, p1.yaw), lerp(p0.roll, p1.roll), lerp(p0.pitch, p1.pitch)),
+                lerp(s0, s1))
+
+    def render(self, t_capture_ns: int, frame_index: int) -> np.ndarray:
+        pose, _ = self.pose_speed_at(t_capture_ns)
+        return self.renderer.render(self.field, pose, frame_index)
+
+    # ----------------------------------------------------------------- faults
+
+    def apply_fault(self, kind: str, on: bool, f: Any) -> None:
+        """Start (``on``) or end one fault of the scenario's timeline."""
+        self.faults.log.append(((self.clock.now_ns - self.t0_ns) / 1e9, kind,
+                                "on" if on else "off"))
+        g = self.gnss.fault
+        if kind == "camera_loss":
+            self.faults.camera_lost = on
+        elif kind == "camera_freeze":
+            self.faults.camera_frozen = on
+        elif kind == "rtk_float":
+            g.quality = 5 if on else None
+        elif kind == "rtk_loss":
+            g.quality = 1 if on else None
+        elif kind == "rtk_age":
+            g.age_s = (f.value or 15.0) if on else None
+        elif kind == "nmea_garbage":
+            g.garbage = on
+        elif kind == "gnss_silence":
+            g.silent = on
+        elif kind == "position_jump":
+            g.jump_m = f.jump_m if on else 0.0
+        elif kind == "vcu_loss":
+            if on:
+                self.vcu.crash()
+        elif kind == "vcu_reboot":
+            if on:
+                self.vcu.reboot()
+        elif kind == "loop_overrun":
+            self.faults.overrun_s = f.delay_s if on else 0.0
+        elif kind == "was_stuck":
+            if on:
+                self.plant.freeze_sensor()
+            else:
+                self.plant.was_frozen_counts = None
+        elif kind == "was_open":
+            self.plant.was_open = on
+        elif kind == "operator_override":
+            self.plant.torque_nm = 5.0 if on else 0.0
+        elif kind == "overspeed":
+            self.faults.speed_override_mps = (f.value or 6.0) if on else None
+        elif kind == "reverse":
+            self.faults.speed_override_mps = -(f.value or 0.5) if on else None
+        elif kind == "bad_command":
+            self.faults.bad_command = on
+        elif kind == "clock_jump" and on:
+            # the wall clock and the receiver's UTC jump; nothing may use them to steer
+            self.gnss.t0_ns -= int((f.value or 3600.0) * 1e9)

@@ -1,0 +1,129 @@
+"""Closed loop on the simulated field: the real service and drivers, the
+hardware simulated (camera by ray casting, RTK receiver on a pty, VCU firmware
+on the in-process CAN bus)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from pipeline.config.loader import ConfigError
+from pipeline.config.scenario import load_scenario
+from pipeline.simrun import run_scenario
+
+from .conftest import CONFIG, ROOT
+
+SCEN = CONFIG / "scenarios"
+WALL_KEYS = {"wall_s", "realtime_factor"}
+
+
+def short(path: Path, metres: float = 30.0, *extra: str) -> dict:  # type: ignore[type-arg]
+    return run_scenario(path, [f"drive.distance_m={metres}", *extra])
+
+
+def test_same_scenario_and_seed_give_the_same_result() -> None:
+    a = short(SCEN / "path-b.yaml")
+    b = short(SCEN / "path-b.yaml")
+    assert {k: v for k, v in a.items() if k not in WALL_KEYS} == \
+        {k: v for k, v in b.items() if k not in WALL_KEYS}
+    c = short(SCEN / "path-b.yaml", 30.0, "seed=2")
+    assert c["rms_m"] != a["rms_m"]
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in SCEN.glob("*.yaml")))
+def test_shipped_scenarios_load(name: str) -> None:
+    s = load_scenario(SCEN / name)
+    assert s.machine.name
+
+
+def scenario_file(tmp_path: Path, body: str) -> Path:
+    p = tmp_path / "s.yaml"
+    p.write_text(textwrap.dedent(body))
+    return p
+
+
+GOOD = """\
+machine: config/machines/jd7700-soybean.yaml
+seed: 1
+field: {row_spacing_m: 0.75, plant_height_m: 0.4,
+        path: {kind: sine, amplitude_m: 0.25, period_m: 58.2},
+        weeds_per_m2: 0, gap_fraction: 0}
+drive: {speed_mps: 2.5, distance_m: 100, start_offset_m: 0, start_heading_deg: 0}
+guidance: {mode: rows}
+faults: []
+"""
+
+
+def test_bad_scenarios_get_clear_errors(tmp_path: Path) -> None:
+    (tmp_path / "config").symlink_to(CONFIG)
+    p = scenario_file(tmp_path, GOOD.replace("seed: 1", "seed: 1\nsped: 3")
+                      .replace("kind: sine", "kind: zigzag")
+                      .replace("faults: []", "faults: [{at_s: 5, kind: meteor}]"))
+    with pytest.raises(ConfigError) as info:
+        load_scenario(p)
+    msgs = [str(x) for x in info.value.problems]
+    assert f"{p}:3: sped: unknown key (did you mean 'seed'?)" in msgs
+    assert any("field.path.kind: 'zigzag' is not one of" in m for m in msgs)
+    assert any("faults[0].kind: 'meteor' is not one of" in m for m in msgs)
+
+
+def test_missing_machine_file(tmp_path: Path) -> None:
+    p = scenario_file(tmp_path, GOOD.replace("jd7700-soybean", "nope"))
+    with pytest.raises(ConfigError, match="not found from"):
+        load_scenario(p)
+
+
+def test_set_overrides_scenario_and_machine_keys(tmp_path: Path) -> None:
+    s = load_scenario(SCEN / "path-c.yaml", ["drive.speed_mps=1.5", "field.path.amplitude_m=0.5",
+                                             "machine.vehicle.wheelbase_m=3.1"])
+    assert s.config.drive.speed_mps == 1.5 and s.config.field.path.amplitude_m == 0.5
+    assert s.machine.vehicle.wheelbase_m == 3.1
+    with pytest.raises(ConfigError) as info:
+        load_scenario(SCEN / "path-c.yaml", ["drive.sped_mps=1.5"])
+    assert str(info.value.problems[0]).startswith("--set drive.sped_mps:1: drive.sped_mps")
+    with pytest.raises(ConfigError, match="above the maximum"):
+        load_scenario(SCEN / "path-c.yaml", ["machine.vehicle.max_wheel_angle_deg=99"])
+
+
+def test_check_config_takes_scenarios(tmp_path: Path) -> None:
+    from pipeline.cli import main
+
+    assert main(["check-config", str(SCEN / "path-a.yaml")]) == 0
+    (tmp_path / "config").symlink_to(CONFIG)
+    bad = scenario_file(tmp_path, GOOD.replace("speed_mps: 2.5", "speed_mps: -1"))
+    assert main(["check-config", str(bad)]) == 1
+
+
+def test_combine_follows_the_cut_edge() -> None:
+    r = short(SCEN / "combine-edge.yaml", 40.0)
+    assert r["rms_m"] < 0.04 and r["disengagements"] == 0
+    assert r["plants_run_over"] == 0 and r["vision_availability"] > 0.95
+
+
+def test_weeds_and_gaps() -> None:
+    for name in ("weedy.yaml", "gaps.yaml"):
+        r = short(SCEN / name, 50.0)
+        assert r["rms_m"] < 0.03 and r["plants_run_over"] == 0, (name, r)
+
+
+def test_sim_command_json_and_png(tmp_path: Path) -> None:
+    png = tmp_path / "run.png"
+    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "sim", "--scenario",
+                        str(SCEN / "path-d.yaml"), "--set", "drive.distance_m=20", "--json",
+                        "--png", str(png)], cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    for key in ("rms_m", "mean_m", "std_m", "p95_abs_m", "max_abs_m", "plants_run_over",
+                "min_row_clearance_m", "vision_availability", "disengagements", "sim_s",
+                "wall_s", "realtime_factor"):
+        assert key in out
+    assert png.stat().st_size > 20_000
+    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "sim", "--scenario",
+                        str(SCEN / "path-d.yaml"), "--set", "drive.nope=1"], cwd=ROOT,
+                       capture_output=True, text=True)
+    assert r.returncode == 1 and "drive.nope: unknown key" in r.stderr

@@ -1,0 +1,178 @@
+"""Scenario files: a machine on a simulated field, a drive, a guidance mode,
+faults on a timeline. Loaded as strictly as machine files; ``--set K=V``
+overrides any key (``machine.K=V`` any key of the machine file)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+from yaml.nodes import MappingNode, ScalarNode
+
+from drivers.settings import param
+from pipeline.config.loader import (
+    ConfigError,
+    ConfigProblem,
+    Source,
+    build,
+    compose_file,
+    mapping_get,
+    set_path,
+)
+from pipeline.config.machine import MachineConfig, build_machine, compose_machine
+
+FAULT_KINDS = (
+    "camera_loss", "camera_freeze", "rtk_float", "rtk_loss", "rtk_age", "nmea_garbage",
+    "gnss_silence", "position_jump", "vcu_loss", "vcu_reboot", "loop_overrun", "was_stuck",
+    "was_open", "operator_override", "overspeed", "reverse", "bad_command", "clock_jump",
+)
+
+
+@dataclass(frozen=True, kw_only=True)
+class PathConfig:
+    kind: Literal["straight", "sine", "arc"]
+    amplitude_m: float = param(0.0, ge=0, le=50)
+    period_m: float = param(50.0, gt=1, le=10000)
+    radius_m: float = param(100.0, gt=5, le=100000)
+    heading_deg: float = param(0.0, ge=-360, le=360, doc="direction of the field (world X = east)")
+    start_straight_m: float = param(0.0, ge=0, le=1000, doc="straight run before the curve")
+
+
+@dataclass(frozen=True, kw_only=True)
+class FieldConfig:
+    row_spacing_m: float = param(gt=0.2, le=3)
+    plant_height_m: float = param(gt=0.02, le=5)
+    path: PathConfig
+    weeds_per_m2: float = param(ge=0, le=50)
+    gap_fraction: float = param(ge=0, lt=0.9, doc="share of the row length missing")
+    gap_length_m: float = param(1.5, gt=0.1, le=100)
+    gaps_m: tuple[tuple[float, float], ...] = param((), doc="explicit [start, end] gaps, m")
+    canopy_width_m: float = param(0.35, gt=0.02, le=2)
+    plant_spacing_m: float = param(0.05, gt=0.01, le=2)
+    plant_height_sd_m: float = param(0.04, ge=0, le=1)
+    weed_height_m: float = param(0.25, gt=0.01, le=2)
+    rows_each_side: int = param(5, ge=0, le=40)
+    crop: Literal["soybean", "corn"] = param("soybean")
+    edge_offset_m: float | None = param(None, ge=-30, le=30, doc="cut edge, left of the path")
+    uncut_side: Literal["left", "right"] = param("right")
+    ground_roll_deg: float = param(0.0, ge=-20, le=20)
+    ground_pitch_deg: float = param(0.0, ge=-20, le=20)
+    bump_height_m: float = param(0.0, ge=0, le=0.5)
+    bump_length_m: float = param(4.0, gt=0.2, le=100)
+
+
+@dataclass(frozen=True, kw_only=True)
+class DriveConfig:
+    speed_mps: float = param(gt=0.05, le=15)
+    distance_m: float = param(gt=1, le=5000)
+    start_offset_m: float = param(ge=-5, le=5, doc="left of the line to follow")
+    start_heading_deg: float = param(ge=-45, le=45, doc="against the line, left positive")
+    accel_mps2: float = param(0.5, gt=0, le=10)
+
+
+@dataclass(frozen=True, kw_only=True)
+class GuidanceChoice:
+    mode: Literal["rows", "edge", "rtk", "fused"]
+    law: Literal["proportional", "pure_pursuit", "stanley"] | None = param(
+        None, doc="overrides control.law of the machine")
+
+
+@dataclass(frozen=True, kw_only=True)
+class FaultConfig:
+    at_s: float = param(ge=0, le=100000)
+    kind: str
+    duration_s: float = param(0.0, ge=0, le=100000)
+    delay_s: float = param(0.3, ge=0, le=100, doc="loop_overrun: how long the loop hangs")
+    jump_m: float = param(1.0, ge=0, le=1000, doc="position_jump: how far")
+    value: float = param(0.0, ge=-1000, le=1000, doc="a fault's own parameter (speed, ...)")
+
+    def check(self) -> list[tuple[str, str]]:
+        if self.kind not in FAULT_KINDS:
+            return [("kind", f"{self.kind!r} is not one of {', '.join(FAULT_KINDS)}")]
+        return []
+
+
+@dataclass(frozen=True, kw_only=True)
+class OperatorConfig:
+    engage_at_s: float | None = param(1.0, ge=0, le=100000, doc="press engage at this time")
+    reengage_after_s: float | None = param(None, gt=0, le=1000, doc="after a disengagement")
+
+
+@dataclass(frozen=True, kw_only=True)
+class SimConfig:
+    render_scale: int = param(2, ge=1, le=2, doc="2: rays at half resolution (4x faster)")
+    camera_noise_px: float = param(0.05, ge=0, le=5)
+    camera_latency_s: float = param(0.05, ge=0, le=1)
+    camera_rate_hz: float = param(15.0, gt=0, le=60)
+    gnss_rtk_sigma_m: float = param(0.012, ge=0, le=1, doc="RTK fixed noise, 1 sigma")
+    gnss_dual_antenna: bool = param(False)
+    wheel_slip_per_roll: float = param(0.0, ge=0, le=1, doc="side slip per unit slope")
+    start_s: float = param(10.0, ge=0, le=1000, doc="simulated clock at the start")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ScenarioConfig:
+    machine: Path
+    seed: int = param(ge=0, le=2**31)
+    field: FieldConfig
+    drive: DriveConfig
+    guidance: GuidanceChoice
+    faults: tuple[FaultConfig, ...] = param(())
+    operator: OperatorConfig = param(OperatorConfig())
+    sim: SimConfig = param(SimConfig())
+    description: str = param("")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A loaded scenario with its machine (after every override)."""
+
+    config: ScenarioConfig
+    machine: MachineConfig
+    path: Path
+
+
+def _find_upward(start: Path, rel: str) -> Path | None:
+    """``rel`` looked up from ``start`` and each of its parents."""
+    for d in [start, *start.parents]:
+        cand = d / rel
+        if cand.is_file():
+            return cand
+    return None
+
+
+def load_scenario(path: Path, overrides: list[str] | None = None) -> Scenario:
+    """Load a scenario and its machine file, applying ``--set`` overrides.
+
+    ``machine:`` is looked up from the scenario's folder upward, so both
+    ``config/machines/x.yaml`` (from the project) and ``../machines/x.yaml``
+    work. :raises ConfigError: every problem, with file, line and key.
+    """
+    node = compose_file(path)
+    mach_over: list[tuple[str, str]] = []
+    for item in overrides or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ConfigError([ConfigProblem("--set", 1, item, "expected KEY=VALUE")])
+        if key.startswith("machine."):
+            mach_over.append((key[len("machine."):], value))
+        else:
+            set_path(node, key, value, f"--set {key}")
+    m_node = mapping_get(node, "machine")
+    if not isinstance(m_node, ScalarNode) or not m_node.value:
+        raise ConfigError([ConfigProblem(str(path), 1, "machine", "missing key (a machine file)")])
+    found = _find_upward(path.resolve().parent, str(m_node.value))
+    if found is None:
+        line = int(m_node.start_mark.line) + 1
+        raise ConfigError([ConfigProblem(str(path), line, "machine",
+                                         f"{m_node.value} not found from {path.parent} upward")])
+    m_node.value = str(found)
+    scen = build(ScenarioConfig, node, Source(str(path)), path.parent)
+    mnode = compose_machine(found)
+    if not isinstance(mnode, MappingNode):
+        raise ConfigError([ConfigProblem(str(found), 1, "", "not a mapping")])
+    for key, value in mach_over:
+        set_path(mnode, key, value, f"--set machine.{key}")
+    machine, _ = build_machine(mnode, found)
+    return Scenario(scen, machine, path)

@@ -1,0 +1,328 @@
+"""Closed-loop runs on the simulated field: the real service, drivers and
+pipeline, with the hardware replaced by the simulated world.
+
+The machine file's devices are swapped: the camera for the simulated one,
+the GNSS receiver for the production NMEA driver on the simulated
+receiver's pty, the VCU for the production CANopen driver on an in-process
+bus to the simulated firmware, the wheel angle for the VCU's report.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drivers import calibration as calib
+from drivers.registry import DriverContext
+from drivers.settings import (
+    CanBus,
+    CanopenVcuSettings,
+    NmeaSerialGnssSettings,
+    SimCameraSettings,
+    VcuWasSettings,
+)
+from drivers.sim.clock import NS_PER_S, SimClock
+from drivers.sim.field import FieldSpec, PathSpec, Plants
+from drivers.sim.world import World, WorldSpec
+from pipeline.app import build_devices, build_guide
+from pipeline.config.machine import MachineConfig
+from pipeline.config.scenario import Scenario, load_scenario
+from pipeline.notify import Notifier
+from pipeline.safety import SupervisorState
+from pipeline.service import Service
+from pipeline.step import Inputs, Outputs, Pipeline
+
+log = logging.getLogger("rowpilot.sim")
+
+SETTLE_M = 5.0  # errors are counted from this far after the start
+TRUTH_SAMPLE_HZ = 10  # lateral error sampled like an RTK logger (001)
+STEM_RADIUS_M = 0.01
+END_MARGIN_S = 5.0
+
+
+def sim_machine(m: MachineConfig, world: World, scen: Scenario) -> MachineConfig:
+    """The machine with its devices replaced by the simulated world's."""
+    c = m.camera
+    s = scen.config.sim
+    common = {f.name: getattr(c, f.name) for f in dataclasses.fields(c)
+              if f.name in {g.name for g in dataclasses.fields(SimCameraSettings)}
+              and f.name != "driver"}
+    common["rate_hz"] = s.camera_rate_hz
+    camera = SimCameraSettings(**{**common, "driver": "sim", "latency_s": s.camera_latency_s})
+    gnss = NmeaSerialGnssSettings(driver="nmea_serial", port=world.gnss.port, baud=115200,
+                                  rate_hz=10.0, max_age_s=m.gnss.max_age_s,
+                                  antenna=m.gnss.antenna)
+    vcu = m.vcu
+    bus = CanBus(interface="virtual", channel=world.vcu.hub.channel)
+    if isinstance(vcu, CanopenVcuSettings):
+        vcu = dataclasses.replace(vcu, bus=bus)
+    else:
+        vcu = CanopenVcuSettings(driver="canopen", bus=bus, rate_hz=50.0, max_age_s=0.1,
+                                 limits=vcu.limits, gains=vcu.gains)
+    w = m.wheel_angle
+    was = VcuWasSettings(driver="vcu", rate_hz=w.rate_hz, max_age_s=w.max_age_s,
+                         calibration=w.calibration)
+    return dataclasses.replace(m, camera=camera, gnss=gnss, vcu=vcu, wheel_angle=was)
+
+
+def world_spec(scen: Scenario) -> WorldSpec:
+    sc = scen.config
+    f = sc.field
+    p = f.path
+    fs = FieldSpec(
+        length_m=sc.drive.distance_m + 40.0, row_spacing_m=f.row_spacing_m,
+        rows_each_side=f.rows_each_side, plant_height_m=f.plant_height_m,
+        plant_height_sd_m=f.plant_height_sd_m, canopy_width_m=f.canopy_width_m,
+        plant_spacing_m=f.plant_spacing_m, gap_fraction=f.gap_fraction,
+        gap_length_m=f.gap_length_m, gaps=f.gaps_m, weeds_per_m2=f.weeds_per_m2,
+        weed_height_m=f.weed_height_m,
+        path=PathSpec(kind=p.kind, amplitude_m=p.amplitude_m, period_m=p.period_m,
+                      radius_m=p.radius_m, heading_deg=p.heading_deg,
+                      start_straight_m=p.start_straight_m),
+        ground_roll_deg=f.ground_roll_deg, ground_pitch_deg=f.ground_pitch_deg,
+        bump_height_m=f.bump_height_m, bump_length_m=f.bump_length_m, crop=f.crop,
+        edge_offset_m=f.edge_offset_m, uncut_side=f.uncut_side)
+    d = sc.drive
+    s = sc.sim
+    return WorldSpec(field=fs, seed=sc.seed, speed_mps=d.speed_mps, distance_m=d.distance_m,
+                     start_offset_m=d.start_offset_m, start_heading_deg=d.start_heading_deg,
+                     accel_mps2=d.accel_mps2, render_scale=s.render_scale,
+                     camera_noise_px=s.camera_noise_px, gnss_rtk_sigma_m=s.gnss_rtk_sigma_m,
+                     gnss_dual_antenna=s.gnss_dual_antenna,
+                     slip_per_roll=s.wheel_slip_per_roll,
+                     start_ns=int(s.start_s * NS_PER_S))
+
+
+@dataclass
+class TickLog:
+    t_ns: list[int] = field(default_factory=list)
+    state: list[str] = field(default_factory=list)
+    mode: list[str] = field(default_factory=list)
+    found: list[bool] = field(default_factory=list)
+    target: list[float] = field(default_factory=list)
+    events: list[tuple[int, str, str]] = field(default_factory=list)
+
+
+class SimRun:
+    """One scenario, assembled and ready to run."""
+
+    def __init__(self, scen: Scenario, realtime: bool = False, kernels: str = "auto",
+                 recorder: Any = None) -> None:
+        self.scen = scen
+        sc = scen.config
+        m = scen.machine
+        if sc.guidance.mode != (m.guidance.source or m.perception.mode) or sc.guidance.law:
+            m = dataclasses.replace(
+                m, guidance=dataclasses.replace(m.guidance, source=sc.guidance.mode),
+                control=dataclasses.replace(m.control, law=sc.guidance.law or m.control.law))
+        self.clock = SimClock(start_ns=int(sc.sim.start_s * NS_PER_S), realtime=realtime)
+        cam = m.camera
+        self.cal = calib.resolve(cam.calibration, cam.width_px, cam.height_px)
+        vcu_settings = m.vcu if isinstance(m.vcu, CanopenVcuSettings) else CanopenVcuSettings(
+            driver="canopen", bus=CanBus(interface="virtual", channel="x"), rate_hz=50,
+            max_age_s=0.1, limits=m.vcu.limits, gains=m.vcu.gains)
+        self.world = World(world_spec(scen), self.clock, m.vehicle, vcu_settings, self.cal,
+                           cam.mount, m.gnss.antenna, cam.min_disparity_px,
+                           m.wheel_angle.calibration)
+        self.machine = sim_machine(m, self.world, scen)
+        ctx = DriverContext(world=self.world, network_factory=self.world.vcu.network_factory,
+                            extras={"was_calibration": m.wheel_angle.calibration,
+                                    "field_plane": self.world.plane})
+        self.devices = build_devices(self.machine, self.clock, ctx)
+        self.world.attach_gnss_driver(self.devices.gnss)
+        guide = build_guide(self.machine, self.cal, kernels)
+        self.pipeline = Pipeline(self.machine, guide)
+        self.service = Service(self.pipeline, self.devices, self.clock, Notifier(""),
+                               recorder=recorder)
+        self.ticks = TickLog()
+        self.service.hooks.append(self._on_tick)
+        self._schedule()
+        self.progress: Callable[[float], None] | None = None
+
+    def _schedule(self) -> None:
+        sc = self.scen.config
+        t0 = self.clock.now_ns
+        op = sc.operator
+        if op.engage_at_s is not None:
+            self.clock.at(t0 + int(op.engage_at_s * NS_PER_S), self._engage, "operator")
+        for f in sc.faults:
+            on_ns = t0 + int(f.at_s * NS_PER_S)
+            self.clock.at(on_ns, self._fault_switch(f, True), f"fault:{f.kind}")
+            dur = f.duration_s if f.duration_s > 0 else (
+                0.1 if f.kind == "position_jump" else 0.0)
+            if dur > 0 or f.kind in ("loop_overrun",):
+                off_ns = on_ns + int(max(dur, 0.001) * NS_PER_S)
+                self.clock.at(off_ns, self._fault_switch(f, False), f"fault_end:{f.kind}")
+
+    def _fault_switch(self, f: Any, on: bool) -> Callable[[int], None]:
+        def switch(now_ns: int) -> None:
+            self.world.apply_fault(f.kind, on, f)
+
+        return switch
+
+    def _engage(self, now_ns: int) -> None:
+        self.service.request_engage()
+
+    def _on_tick(self, service: Service, inputs: Inputs, out: Outputs) -> None:
+        t = self.ticks
+        t.t_ns.append(out.t_ns)
+        t.state.append(out.decision.state.value)
+        t.mode.append(out.guidance.mode)
+        obs = out.guidance.observation
+        t.found.append(bool(obs is not None and obs.found))
+        t.target.append(out.command.target_angle_deg)
+        for ev in out.events:
+            t.events.append((out.t_ns, ev.code, ev.severity.value))
+        w = self.world
+        if w.faults.overrun_s > 0:  # the loop hangs: the world goes on meanwhile
+            delay, w.faults.overrun_s = w.faults.overrun_s, 0.0
+            self.clock.advance(delay)
+        if self.progress is not None:
+            self.progress(w.vehicle.odometer_m / w.spec.distance_m)
+        if w.finished:
+            service.request_stop("distance reached")
+        op = self.scen.config.operator
+        if (op.reengage_after_s is not None and out.decision.state is not
+                SupervisorState.ENGAGED and len(t.state) > 1 and t.state[-2] == "ENGAGED"):
+            self.clock.at(out.t_ns + int(op.reengage_after_s * NS_PER_S), self._engage,
+                          "operator:reengage")
+
+    def run(self) -> dict[str, Any]:
+        sc = self.scen.config
+        limit_s = sc.drive.distance_m / sc.drive.speed_mps + END_MARGIN_S + 5.0
+        wall0 = time.monotonic()
+        self.service.run(duration_s=limit_s, install_signals=self.clock.realtime)
+        wall = time.monotonic() - wall0
+        sim_s = (self.clock.now_ns - self.world.t0_ns) / NS_PER_S
+        res = metrics(self)
+        res.update(sim_s=round(sim_s, 3), wall_s=round(wall, 3),
+                   realtime_factor=round(sim_s / wall, 2) if wall > 0 else None)
+        self.world.close()
+        return res
+
+
+def _lateral_errors(run: SimRun) -> tuple[np.ndarray, np.ndarray]:
+    """(distance along the path, signed error, left positive) at TRUTH_SAMPLE_HZ."""
+    tr = run.world.truth
+    path = run.world.field.path
+    step = max(1, round(100 / TRUTH_SAMPLE_HZ))
+    dist, err = [], []
+    hint = None
+    for i in range(0, len(tr.t_ns), step):
+        e, s, _ = path.project(tr.x[i], tr.y[i], hint)
+        hint = int((s - path.s[0]) / path.STEP_M)
+        dist.append(s)
+        err.append(e)
+    return np.array(dist), np.array(err)
+
+
+def _run_over(run: SimRun) -> tuple[int, float | None]:
+    """Crop plants under a tyre, and the smallest tyre-to-row clearance (m)."""
+    from scipy.spatial import cKDTree
+
+    w = run.world
+    plants: Plants = w.field.plants
+    crop = plants.row != Plants.WEED_ROW
+    if not crop.any():
+        return 0, None
+    pts = np.column_stack([plants.x[crop], plants.y[crop]])
+    odo = np.array(w.truth.odo)
+    after = odo >= SETTLE_M
+    header = run.machine.vehicle.header_width_m
+    if header is not None:  # a combine: what the header swept was harvested, not run over
+        ref = np.column_stack([w.truth.x, w.truth.y])
+        cut: set[int] = set()
+        for idx in cKDTree(pts).query_ball_point(ref[::5], header / 2):
+            cut.update(idx)
+        keep = np.ones(len(pts), bool)
+        keep[list(cut)] = False
+        pts = pts[keep]
+        if not len(pts):
+            return 0, None
+    tree = cKDTree(pts)
+    wheels = w.truth.wheels(w.geometry)  # (n, 8)
+    r = w.tyre_width_m / 2 + STEM_RADIUS_M
+    hit: set[int] = set()
+    for k in range(4):
+        xy = wheels[after][:, 2 * k: 2 * k + 2]
+        for idx in tree.query_ball_point(xy, r):
+            hit.update(idx)
+    # clearance: tyre edge to the nearest row line (rows planted along the path)
+    clear = math.inf
+    sp = w.spec.field.row_spacing_m
+    step = 10
+    path = w.field.path
+    for k in range(4):
+        xy = wheels[after][::step, 2 * k: 2 * k + 2]
+        hint = None
+        for x, y in xy:
+            e, s, _ = path.project(float(x), float(y), hint)
+            hint = int((s - path.s[0]) / path.STEP_M)
+            # rows at (j + 0.5) * spacing from the path
+            nearest = abs(((e / sp) - 0.5) - round((e / sp) - 0.5)) * sp
+            clear = min(clear, nearest - w.tyre_width_m / 2)
+    if w.spec.field.edge_offset_m is not None:
+        clear = math.inf  # a combine runs over cut rows: no clearance to keep
+    return len(hit), (None if not math.isfinite(clear) else clear)
+
+
+def metrics(run: SimRun) -> dict[str, Any]:
+    dist, err = _lateral_errors(run)
+    start = dist[0] if dist.size else 0.0
+    sel = dist >= start + SETTLE_M
+    e = err[sel]
+    t = run.ticks
+    engaged = [s == "ENGAGED" for s in t.state]
+    first = engaged.index(True) if True in engaged else len(engaged)
+    dis = sum(1 for a, b in zip(engaged[first:], engaged[first + 1:], strict=False) if a and not b)
+    n_after = max(1, len(t.found) - first)
+    avail = sum(t.found[first:]) / n_after if t.found else 0.0
+    run_over, clearance = _run_over(run)
+    out: dict[str, Any] = {
+        "rms_m": float(np.sqrt(np.mean(e ** 2))) if e.size else None,
+        "mean_m": float(np.mean(e)) if e.size else None,
+        "std_m": float(np.std(e)) if e.size else None,
+        "p95_abs_m": float(np.percentile(np.abs(e), 95)) if e.size else None,
+        "max_abs_m": float(np.max(np.abs(e))) if e.size else None,
+        "plants_run_over": run_over,
+        "min_row_clearance_m": clearance,
+        "vision_availability": round(float(avail), 4),
+        "disengagements": dis,
+    }
+    modes = t.mode[first:]
+    if modes:
+        out["mode_share"] = {m: round(modes.count(m) / len(modes), 4) for m in sorted(set(modes))}
+    out["engaged_share"] = round(sum(engaged) / max(1, len(engaged)), 4)
+    out["faults"] = [{"t_s": round(ts, 3), "kind": k, "state": st}
+                     for ts, k, st in run.world.faults.log]
+    return out
+
+
+def run_scenario(path: Path, overrides: list[str] | None = None, **kw: Any) -> dict[str, Any]:
+    return SimRun(load_scenario(path, overrides), **kw).run()
+
+
+def run_scenario_realtime(path: Path, overrides: list[str], duration_s: float | None) -> int:
+    """``rowpilot run`` on a scenario: the simulated field at wall-clock speed."""
+    scen = load_scenario(path, overrides)
+    if duration_s is not None:
+        scen = dataclasses.replace(scen, config=dataclasses.replace(
+            scen.config, drive=dataclasses.replace(
+                scen.config.drive,
+                distance_m=min(scen.config.drive.distance_m,
+                               duration_s * scen.config.drive.speed_mps))))
+    run = SimRun(scen, realtime=True)
+    run.service.status_sink = lambda line: print(line, flush=True)
+    run.service.notifier = Notifier()
+    res = run.run()
+    print(f"rms_m={res['rms_m']} plants_run_over={res['plants_run_over']} "
+          f"disengagements={res['disengagements']}", flush=True)
+    return 0
