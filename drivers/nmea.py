@@ -8,7 +8,8 @@ tests all go through it. Policy:
 * only printable ASCII between ``$`` and ``*``; fields are checked for
   syntax and range (a latitude of 95 degrees is rejected, not clamped);
 * any talker (GP, GN, GL, GA, GB, GQ, GI, BD ...); GGA, RMC, VTG, GST, HDT
-  and THS are decoded, other valid sentences are counted and ignored;
+  and THS are decoded, and Trimble's ``PTNL,AVR`` (a dual antenna's roll);
+  other valid sentences are counted and ignored;
 * binary data between sentences (UBX, RTCM3, SiRF) is skipped; a ``$`` inside
   a partial line restarts the line, so a truncated sentence never merges with
   the next one.
@@ -208,6 +209,7 @@ class Decoded:
     sigma_lat_m: float | None = None
     sigma_lon_m: float | None = None
     sigma_alt_m: float | None = None
+    roll_deg: float | None = None
     valid: bool = True
 
 
@@ -217,6 +219,8 @@ def decode(s: Sentence) -> Decoded | None:
     :raises NmeaError: reasons ``truncated`` and ``field``.
     """
     k, f = s.kind, s.fields
+    if s.talker == "P" and k == "TNL" and f and f[0] == "AVR":
+        return _avr(f)
     if s.talker in ("P", "") or k not in DECODED:
         return None
     if k == "GGA":
@@ -268,6 +272,25 @@ def decode(s: Sentence) -> Decoded | None:
     ok = f[1] in ("A", "E")
     return Decoded(s.talker, k, heading_deg=_float(f[0], "heading", 0, 360) if ok else None,
                    valid=ok)
+
+
+AVR_QUALITY_OK = (2, 3)  # RTK float, RTK fixed: the antennas' baseline is resolved
+
+
+def _avr(f: tuple[str, ...]) -> Decoded:
+    """``PTNL,AVR,time,yaw,Yaw,tilt,Tilt,roll,Roll,range,quality,pdop,sats``: an
+    antenna pair along the vehicle fills tilt, one across it fills roll (the other
+    pair of fields is empty). Trimble does not document the roll's sign: we pass it
+    on as sent and the machine file says how to read it (``rtk.roll_invert``)."""
+    _need(f, 10, "PTNL,AVR")
+    if f[3] != "Yaw" or f[5] not in ("Tilt", "") or f[7] not in ("Roll", ""):
+        raise NmeaError("field", "PTNL,AVR: the Yaw/Tilt/Roll labels are wrong")
+    _float(f[2], "yaw", -360, 360)
+    _float(f[4], "tilt", -90, 90)
+    roll = _float(f[6], "roll", -90, 90) if f[7] == "Roll" else None
+    q = _int(f[9], "AVR quality", 0, 9)
+    ok = q in AVR_QUALITY_OK and roll is not None
+    return Decoded("P", "AVR", time_utc=_time(f[1]), roll_deg=roll if ok else None, valid=ok)
 
 
 # --------------------------------------------------------------------------- streams
@@ -342,6 +365,9 @@ class FixAssembler:
     _epoch: str | None = None
     _gst: Decoded | None = None
     _heading: float | None = None
+    _roll: float | None = None
+    _heading_epoch: str | None = None
+    _roll_epoch: str | None = None
     _motion: Decoded | None = None
 
     def _new_fix(self, d: Decoded, t_rx_ns: int) -> GnssFix:
@@ -358,6 +384,7 @@ class FixAssembler:
             sigma_lat_m=gst.sigma_lat_m if gst else None,
             sigma_lon_m=gst.sigma_lon_m if gst else None,
             sigma_alt_m=gst.sigma_alt_m if gst else None, talker=d.talker,
+            roll_deg=self._roll,
         )
 
     def add(self, d: Decoded, t_rx_ns: int) -> tuple[GnssFix | None, GnssFix | None]:
@@ -368,6 +395,12 @@ class FixAssembler:
         if d.kind in ("GGA", "RMC"):
             if d.time_utc != self._epoch or self._fix is None:
                 completed = self._fix
+                # a heading or roll joins the epoch it came in and the next one (it
+                # usually follows the GGA); one the last epoch did not renew is gone
+                if self._heading_epoch != self._epoch:
+                    self._heading = None
+                if self._roll_epoch != self._epoch:
+                    self._roll = None
                 self._epoch = d.time_utc
                 self._motion = None
                 if d.kind == "RMC" and not d.valid:
@@ -399,7 +432,15 @@ class FixAssembler:
                                     sigma_lon_m=d.sigma_lon_m, sigma_alt_m=d.sigma_alt_m)
                 return self._fix, None
             return None, None
+        if d.kind == "AVR":
+            self._roll_epoch = self._epoch
+            self._roll = d.roll_deg if d.valid else None
+            if self._fix is not None:
+                self._fix = replace(self._fix, roll_deg=self._roll)
+                return self._fix, None
+            return None, None
         # HDT / THS
+        self._heading_epoch = self._epoch
         self._heading = d.heading_deg if d.valid else None
         if self._fix is not None:
             self._fix = replace(self._fix, heading_deg=self._heading)

@@ -118,6 +118,8 @@ class GnssFix:
 
     :ivar quality: GGA fix quality 0-8 (1 GPS, 2 DGPS, 4 RTK fixed, 5 RTK float).
     :ivar age_s: age of differential corrections.
+    :ivar roll_deg: from a dual-antenna receiver (Trimble ``PTNL,AVR``), right side
+        down positive.
     """
 
     t_rx_ns: int
@@ -137,6 +139,7 @@ class GnssFix:
     sigma_lon_m: float | None
     sigma_alt_m: float | None
     talker: str = ""
+    roll_deg: float | None = None  # dual antenna (PTNL,AVR), right side down positive
 
     @property
     def has_position(self) -> bool:

@@ -246,7 +246,9 @@ def objects(node_id: int = DEFAULT_NODE_ID) -> tuple[Obj, ...]:
             Var("Override time", UNSIGNED16, r, 30, "ms", high=1000),
             Var("WAS stuck time", UNSIGNED16, r, 80, "ms", low=10, high=5000,
                 doc="of hard driving (twice the minimum duty) without the sensor moving; "
-                    "longer than the valve's dead time"),
+                    "longer than the valve's dead time. A slow drift faults sooner: when "
+                    "the valve model (flow from the minimum duty, 50 ms late) says the "
+                    "wheel went 0.4 deg and the sensor moved less than 2 counts"),
             Var("WAS rate margin", UNSIGNED16, r, 150, "%", low=100, high=1000,
                 doc="a WAS rate above this share of the max angle rate is implausible"))),
     )

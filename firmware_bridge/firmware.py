@@ -17,6 +17,7 @@ operator (steering-wheel torque, or the wheel leaving the target).
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
 import threading
@@ -38,6 +39,8 @@ SDO_VALUE_TOO_LOW = 0x06090032
 SDO_STATE_REFUSED = 0x08000022  # data cannot be stored in the present device state
 STUCK_MIN_COUNTS = 2  # a driven wheel must move the sensor at least this much
 STUCK_DRIVE_FACTOR = 2.0  # "driving hard": this many times the minimum duty
+STUCK_TRAVEL_DEG = 0.4  # the valve model says the wheel moved this far: the sensor must show it
+STUCK_MODEL_DEAD_TIME_S = 0.05  # the model's flow starts this late (above the valve's dead time)
 OVERRIDE_HOLD_S = 1.0  # the override bit stays set this long after the operator lets go
 RATE_NOISE_DEG_S = 20.0  # sensor noise between two samples, allowed above the steering's rate
 OVERRIDE_MIN_RATE_DEG_S = 2.0  # a wheel turning against the valve faster than this: the operator
@@ -175,6 +178,9 @@ class VcuFirmware:
             self.angle_dev_since_ns: int | None = None
             self.stuck_drive_s = 0.0
             self.stuck_ref_counts = 0
+            self.stuck_travel_deg = 0.0
+            self.pwm_history: collections.deque[float] = collections.deque(
+                [0.0] * max(1, round(STUCK_MODEL_DEAD_TIME_S * INNER_LOOP_HZ)))
             self.out_of_limits = False
             self.torque_nm = 0.0
             now = self.clock.monotonic_ns()
@@ -375,17 +381,7 @@ class VcuFirmware:
             elif not rate_ok:
                 self._enter_fault(C.Fault.WAS_IMPLAUSIBLE_RATE)
             else:
-                # stuck: the valve drives hard, the sensor does not move
-                if abs(self.pwm) >= STUCK_DRIVE_FACTOR * p.min_pwm:
-                    if self.stuck_drive_s == 0.0:
-                        self.stuck_ref_counts = c
-                    self.stuck_drive_s += dt
-                    if abs(c - self.stuck_ref_counts) >= STUCK_MIN_COUNTS:
-                        self.stuck_drive_s = 0.0
-                    elif self.stuck_drive_s >= p.stuck_time_s:
-                        self._enter_fault(C.Fault.WAS_STUCK)
-                else:
-                    self.stuck_drive_s = 0.0
+                self._check_stuck(c, dt)
         if in_range:
             if self.prev_angle is not None:
                 inst = (angle - self.prev_angle) / max(dt, 1.0 / INNER_LOOP_HZ)
@@ -393,6 +389,40 @@ class VcuFirmware:
             self.angle_deg = angle
         self.prev_angle = angle if in_range else None
         self.prev_counts = c
+
+    def model_rate_deg_s(self, pwm: float) -> float:
+        """The wheel's rate the valve should give at ``pwm`` (a lower bound: flow
+        counted from the minimum duty, at most the angle-rate limit)."""
+        p = self.p
+        span = max(1.0, p.max_pwm - p.min_pwm)
+        frac = min(1.0, max(0.0, (abs(pwm) - p.min_pwm) / span))
+        return math.copysign(frac * p.max_rate_deg_s, pwm)
+
+    def _check_stuck(self, c: int, dt: float) -> None:
+        """A sensor that does not follow the valve: either the valve drove hard for
+        ``stuck_time_s``, or the valve model says the wheel went STUCK_TRAVEL_DEG
+        (slow drift), and the sensor moved less than STUCK_MIN_COUNTS meanwhile."""
+        p = self.p
+        self.pwm_history.append(self.pwm)
+        delayed = self.pwm_history.popleft()
+        if abs(c - self.stuck_ref_counts) >= STUCK_MIN_COUNTS:
+            self.stuck_ref_counts = c
+            self.stuck_drive_s = 0.0
+            self.stuck_travel_deg = 0.0
+            return
+        self.stuck_travel_deg += abs(self.model_rate_deg_s(delayed)) * dt
+        if abs(self.pwm) >= STUCK_DRIVE_FACTOR * p.min_pwm:
+            self.stuck_drive_s += dt
+        else:
+            self.stuck_drive_s = 0.0
+        if self.stuck_drive_s >= p.stuck_time_s or self.stuck_travel_deg >= STUCK_TRAVEL_DEG:
+            self._enter_fault(C.Fault.WAS_STUCK)
+
+    def _reset_stuck(self) -> None:
+        self.stuck_drive_s = 0.0
+        self.stuck_travel_deg = 0.0
+        self.stuck_ref_counts = self.counts
+        self.pwm_history = collections.deque([0.0] * len(self.pwm_history))
 
     def _supervise(self, now: int) -> None:
         p = self.p
@@ -442,7 +472,7 @@ class VcuFirmware:
                 self.state = C.State.ENGAGED
                 self.target_rl_deg = self.angle_deg
                 self.integrator = 0.0
-                self.stuck_drive_s = 0.0
+                self._reset_stuck()
             elif not self.is_configured:
                 self._emcy(C.Fault.NOT_CONFIGURED)
         elif self.state is C.State.BOOT and edge and not self.is_configured:

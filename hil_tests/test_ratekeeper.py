@@ -27,11 +27,11 @@ def test_overrun_is_counted_and_missed_deadlines_are_skipped() -> None:
     rk.start_tick()
     clk.advance(0.45)  # misses the deadlines at 0.2 and 0.4
     assert rk.keep_time() is True
-    assert rk.overruns == 2 and rk.consecutive_overruns == 1
+    assert rk.overruns == 2 and rk.consecutive_overruns == 2  # two deadlines in a row
     rk.start_tick()  # starts at once, late by 50 ms against the 0.4 s deadline
     assert abs(rk.lag_s - 0.05) < 1e-9
     assert rk.keep_time() is False  # finishes in time: back on the grid
-    assert clk.now_ns == 3 * PERIOD_NS * 1 + 0 or clk.now_ns == 600_000_000
+    assert clk.now_ns == 600_000_000
     assert rk.consecutive_overruns == 0
 
 

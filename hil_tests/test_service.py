@@ -163,3 +163,32 @@ def test_sigterm_in_a_real_process_exits_0_within_1s(tmp_path: Path) -> None:
     assert code == 0
     assert elapsed < 1.0, f"took {elapsed:.2f} s to stop"
     assert msgs[-1] == "STOPPING=1"
+
+
+def test_vision_is_built_from_the_camera_s_own_calibration_once_open() -> None:
+    """``rowpilot run``: the device's calibration (read after open) makes the detector;
+    a bring-up hook that fails leaves the devices closed and exits 1."""
+    from pipeline.guidance.guides import VisionGuide
+    from pipeline.runner import use_camera_calibration
+
+    svc, _clk = mock_service()
+    machine = svc.pipeline.machine
+    seen: list[object] = []
+    svc.on_open.append(lambda s: use_camera_calibration(s, machine))
+    svc.on_open.append(lambda s: seen.append(s.pipeline.guide))
+
+    def stop(service, inputs, outputs):  # type: ignore[no-untyped-def]
+        service.request_stop("test")
+
+    svc.hooks.append(stop)
+    assert svc.run(install_signals=False) == 0
+    assert isinstance(seen[0], VisionGuide)
+
+    svc2, _ = mock_service()
+
+    def broken(s):  # type: ignore[no-untyped-def]
+        raise RuntimeError("calibration unreadable")
+
+    svc2.on_open.append(broken)
+    assert svc2.run(duration_s=1.0, install_signals=False) == 1
+    assert not svc2.devices.camera.is_open and svc2.actions[0] == "disengage"

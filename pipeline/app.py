@@ -29,12 +29,14 @@ def build_devices(machine: MachineConfig, clock: Clock,
 def build_guide(machine: MachineConfig, calibration: CameraCalibration | None = None,
                 kernels: str = "auto") -> Guide:
     """The guidance source the machine file asks for (vision needs the calibration)."""
-    source = machine.guidance.source or machine.perception.mode
-    if source in ("rows", "edge"):
-        if calibration is None:
-            return NoGuide()
-        from pipeline.guidance.vision import VisionGuide
-        from pipeline.perception.detector import build_detector
+    from pipeline.guidance import guides
+    from pipeline.perception.detector import build_detector
 
-        return VisionGuide(machine, build_detector(machine, calibration, source, kernels))
-    return NoGuide()
+    source = machine.guidance.source or machine.perception.mode
+    if source == "rtk":
+        return guides.build(machine, None)  # type: ignore[no-any-return]
+    if calibration is None:
+        return NoGuide()
+    mode = source if source in ("rows", "edge") else machine.perception.mode
+    det = build_detector(machine, calibration, mode, kernels)
+    return guides.build(machine, det)  # type: ignore[no-any-return]

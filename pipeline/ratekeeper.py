@@ -21,7 +21,8 @@ class RateKeeper:
 
     :ivar frame: ticks started so far.
     :ivar overruns: deadlines missed in total.
-    :ivar consecutive_overruns: ticks in a row that ended late (0 after an on-time tick).
+    :ivar consecutive_overruns: deadlines missed in a row (0 after an on-time tick); one
+        hang over two deadlines counts two.
     :ivar lag_s: how late the current tick started, seconds.
     """
 
@@ -57,7 +58,7 @@ class RateKeeper:
         if now > self.next_ns:
             missed = (now - self.next_ns) // self.period_ns + 1
             self.overruns += int(missed)
-            self.consecutive_overruns += 1
+            self.consecutive_overruns += int(missed)
             self.next_ns += int(missed) * self.period_ns
             # start the next tick now, late; its deadline is the missed one
             self.next_ns -= self.period_ns

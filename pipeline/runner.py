@@ -9,7 +9,8 @@ from pathlib import Path
 from drivers.clock import MonotonicClock
 from pipeline.app import build_devices, build_guide
 from pipeline.config.files import is_scenario
-from pipeline.config.machine import load_machine
+from pipeline.config.machine import MachineConfig, load_machine
+from pipeline.guidance.record import PathRecorder
 from pipeline.notify import Notifier
 from pipeline.service import Service
 from pipeline.step import Pipeline
@@ -19,6 +20,18 @@ log = logging.getLogger("rowpilot.run")
 
 def _status(line: str) -> None:
     print(line, flush=True)
+
+
+def use_camera_calibration(service: Service, machine: MachineConfig) -> None:
+    """Vision needs the camera's calibration: the device's own, read once it is open."""
+    source = machine.guidance.source or machine.perception.mode
+    if source == "rtk":
+        return
+    cal = service.devices.camera.calibration()
+    service.pipeline = Pipeline(machine, build_guide(machine, cal))
+    service.state = service.pipeline.initial_state()
+    log.info("vision uses the camera's calibration (fx %.1f px, baseline %.4f m)",
+             cal.fx_px, cal.baseline_m)
 
 
 def run_config(path: Path, duration_s: float | None = None,
@@ -36,6 +49,10 @@ def run_config(path: Path, duration_s: float | None = None,
     devices = build_devices(machine, clock)
     service = Service(Pipeline(machine, build_guide(machine)), devices, clock, Notifier(),
                       status_sink=_status)
+    service.on_open.append(lambda s: use_camera_calibration(s, machine))
+    record = machine.guidance.rtk.record_path
+    if record is not None:
+        service.hooks.append(PathRecorder(record, machine))
     code = service.run(duration_s)
     print(service.status_line(), file=sys.stderr)
     return code

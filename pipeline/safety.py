@@ -57,6 +57,7 @@ class Conditions:
     speed_mps: float | None
     min_speed_mps: float
     max_speed_mps: float
+    stop_speed_mps: float
     guidance_ok: bool
     guidance_reason: str
     overruns: int
@@ -131,6 +132,10 @@ def _disable_events(c: Conditions, mem: SupervisorMemory, t_ns: int) -> list[Eve
         ev.append(Event(t_ns, "no_speed", imm, "speed unknown"))
     elif c.speed_mps < 0:
         ev.append(Event(t_ns, "reverse", imm, "reversing"))
+    elif c.speed_mps < c.stop_speed_mps:
+        # stopping: the next motion may be backwards, and GNSS cannot tell yet
+        ev.append(Event(t_ns, "stopped", Severity.SOFT_DISABLE,
+                        f"speed {c.speed_mps:.2f} m/s: direction of travel unknown"))
     elif c.speed_mps > c.max_speed_mps:
         ev.append(Event(t_ns, "overspeed", imm, f"speed {c.speed_mps:.2f} m/s"))
     if not c.guidance_ok:

@@ -68,6 +68,9 @@ class Service:
         self.recorder = recorder
         self.status_sink = status_sink
         self.hooks: list[TickHook] = []
+        #: called once the devices are open (e.g. to build vision from the camera's
+        #: own calibration); may replace ``pipeline`` before the first tick
+        self.on_open: list[Callable[[Service], None]] = []
         self.counters: Counter[str] = Counter()
         self.state: State = pipeline.initial_state()
         self.last_outputs: Outputs | None = None
@@ -207,6 +210,13 @@ class Service:
             log.error("bring-up failed: %s", exc)
             self._shutdown()
             return 1
+        for fn in self.on_open:
+            try:
+                fn(self)
+            except Exception as exc:
+                log.error("bring-up failed: %s", exc)
+                self._shutdown()
+                return 1
         self.notifier.ready("drivers up")
         period = self.pipeline.machine.service.rate_hz
         self.rate = RateKeeper(period, self.clock)
@@ -241,6 +251,19 @@ class Service:
         self.devices.vcu.safe_state(seq)
         with contextlib.suppress(DriverError):
             self.devices.vcu.send_heartbeat()
+        save = getattr(self.pipeline.guide, "on_shutdown", None)
+        if callable(save):
+            try:
+                save(self.state.guidance)
+            except Exception:
+                log.exception("saving the guidance state failed")
+        for hook in self.hooks:
+            close = getattr(hook, "close", None)
+            if callable(close):
+                try:
+                    close()
+                except Exception:
+                    log.exception("closing a tick hook failed")
         self.actions.append("stopping")
         self.notifier.stopping()
         if self.recorder is not None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -31,10 +32,14 @@ from drivers.settings import (
 )
 from drivers.sim.clock import NS_PER_S, SimClock
 from drivers.sim.field import FieldSpec, PathSpec, Plants
+from drivers.sim.gnss import CORRECTION_AGE_BASE_S
 from drivers.sim.world import World, WorldSpec
 from pipeline.app import build_devices, build_guide
-from pipeline.config.machine import MachineConfig
+from pipeline.config.machine import GeoPoint, LineConfig, MachineConfig
 from pipeline.config.scenario import Scenario, load_scenario
+from pipeline.guidance.core import GuidanceEstimate, GuidanceMemory
+from pipeline.guidance.lines import write_path_csv
+from pipeline.guidance.record import PathRecorder
 from pipeline.notify import Notifier
 from pipeline.safety import SupervisorState
 from pipeline.service import Service
@@ -46,6 +51,29 @@ SETTLE_M = 5.0  # errors are counted from this far after the start
 TRUTH_SAMPLE_HZ = 10  # lateral error sampled like an RTK logger (001)
 STEM_RADIUS_M = 0.01
 END_MARGIN_S = 5.0
+PLANTED_SPACING_M = 0.5  # the planter's recorded track: a point every this many metres
+
+
+class _FaultyGuide:
+    """The machine's guide, with the scenario's ``bad_command`` fault: a NaN angle."""
+
+    def __init__(self, guide: Any, world: World) -> None:
+        self.guide = guide
+        self.world = world
+
+    def initial(self) -> GuidanceMemory:
+        g: GuidanceMemory = self.guide.initial()
+        return g
+
+    def update(self, mem: GuidanceMemory, inp: Inputs, health: Any, speed: float | None,
+               now_ns: int) -> tuple[GuidanceMemory, GuidanceEstimate]:
+        m, est = self.guide.update(mem, inp, health, speed, now_ns)
+        if self.world.faults.bad_command and est.ok:
+            est = dataclasses.replace(est, target_angle_deg=float("nan"))
+        return m, est
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.guide, name)
 
 
 def sim_machine(m: MachineConfig, world: World, scen: Scenario) -> MachineConfig:
@@ -119,10 +147,10 @@ class SimRun:
         self.scen = scen
         sc = scen.config
         m = scen.machine
-        if sc.guidance.mode != (m.guidance.source or m.perception.mode) or sc.guidance.law:
-            m = dataclasses.replace(
-                m, guidance=dataclasses.replace(m.guidance, source=sc.guidance.mode),
-                control=dataclasses.replace(m.control, law=sc.guidance.law or m.control.law))
+        m = dataclasses.replace(
+            m, guidance=dataclasses.replace(m.guidance, source=sc.guidance.mode),
+            control=dataclasses.replace(m.control, law=sc.guidance.law or m.control.law))
+        self._tmp = tempfile.TemporaryDirectory(prefix="rowpilot-sim-")
         self.clock = SimClock(start_ns=int(sc.sim.start_s * NS_PER_S), realtime=realtime)
         cam = m.camera
         self.cal = calib.resolve(cam.calibration, cam.width_px, cam.height_px)
@@ -132,6 +160,10 @@ class SimRun:
         self.world = World(world_spec(scen), self.clock, m.vehicle, vcu_settings, self.cal,
                            cam.mount, m.gnss.antenna, cam.min_disparity_px,
                            m.wheel_angle.calibration)
+        line = self._rtk_line(sc)
+        if line is not None:
+            m = dataclasses.replace(m, guidance=dataclasses.replace(
+                m.guidance, rtk=dataclasses.replace(m.guidance.rtk, line=line)))
         self.machine = sim_machine(m, self.world, scen)
         ctx = DriverContext(world=self.world, network_factory=self.world.vcu.network_factory,
                             extras={"was_calibration": m.wheel_angle.calibration,
@@ -139,11 +171,15 @@ class SimRun:
         self.devices = build_devices(self.machine, self.clock, ctx)
         self.world.attach_gnss_driver(self.devices.gnss)
         guide = build_guide(self.machine, self.cal, kernels)
-        self.pipeline = Pipeline(self.machine, guide)
+        self.pipeline = Pipeline(self.machine, _FaultyGuide(guide, self.world))
         self.service = Service(self.pipeline, self.devices, self.clock, Notifier(""),
                                recorder=recorder)
         self.ticks = TickLog()
+        self.hang_ends_ns: list[int] = []
         self.service.hooks.append(self._on_tick)
+        if self.machine.guidance.rtk.record_path is not None:
+            self.service.hooks.append(PathRecorder(self.machine.guidance.rtk.record_path,
+                                                   self.machine))
         self._schedule()
         self.progress: Callable[[float], None] | None = None
 
@@ -158,8 +194,8 @@ class SimRun:
             self.clock.at(on_ns, self._fault_switch(f, True), f"fault:{f.kind}")
             dur = f.duration_s if f.duration_s > 0 else (
                 0.1 if f.kind == "position_jump" else 0.0)
-            if dur > 0 or f.kind in ("loop_overrun",):
-                off_ns = on_ns + int(max(dur, 0.001) * NS_PER_S)
+            if dur > 0 and f.kind != "loop_overrun":  # a hang ends by itself
+                off_ns = on_ns + int(dur * NS_PER_S)
                 self.clock.at(off_ns, self._fault_switch(f, False), f"fault_end:{f.kind}")
 
     def _fault_switch(self, f: Any, on: bool) -> Callable[[int], None]:
@@ -167,6 +203,37 @@ class SimRun:
             self.world.apply_fault(f.kind, on, f)
 
         return switch
+
+    def _rtk_line(self, sc: Any) -> LineConfig | None:
+        """The RTK line the scenario asks for, in WGS84, as a machine file would hold it."""
+        g = sc.guidance
+        if g.rtk_line == "none":
+            return None
+        if g.rtk_line == "machine":
+            return self.scen.machine.guidance.rtk.line
+        w = self.world
+        path = w.field.path
+        off = g.rtk_line_offset_m
+
+        def geo(x: float, y: float) -> GeoPoint:
+            lat, lon, _ = w.plane.to_geodetic(x, y, 0.0)
+            return GeoPoint(lat_deg=lat, lon_deg=lon)
+
+        if g.rtk_line == "ab":
+            (ax, ay, h0), (bx, by, _) = path.point(0.0), path.point(sc.drive.distance_m)
+            nx, ny = -math.sin(h0), math.cos(h0)
+            return LineConfig(kind="ab", a=geo(ax + nx * off, ay + ny * off),
+                              b=geo(bx + nx * off, by + ny * off))
+        pts = []
+        s = path.s[0]
+        while s < path.s[-1]:
+            x, y, h = path.point(s)
+            lat, lon, _ = w.plane.to_geodetic(x - math.sin(h) * off, y + math.cos(h) * off, 0)
+            pts.append((lat, lon))
+            s += PLANTED_SPACING_M
+        f = Path(self._tmp.name) / "planted.csv"
+        write_path_csv(f, pts)
+        return LineConfig(kind="path", file=f)
 
     def _engage(self, now_ns: int) -> None:
         self.service.request_engage()
@@ -185,6 +252,7 @@ class SimRun:
         if w.faults.overrun_s > 0:  # the loop hangs: the world goes on meanwhile
             delay, w.faults.overrun_s = w.faults.overrun_s, 0.0
             self.clock.advance(delay)
+            self.hang_ends_ns.append(self.clock.now_ns)
         if self.progress is not None:
             self.progress(w.vehicle.odometer_m / w.spec.distance_m)
         if w.finished:
@@ -206,6 +274,7 @@ class SimRun:
         res.update(sim_s=round(sim_s, 3), wall_s=round(wall, 3),
                    realtime_factor=round(sim_s / wall, 2) if wall > 0 else None)
         self.world.close()
+        self._tmp.cleanup()
         return res
 
 
@@ -274,10 +343,169 @@ def _run_over(run: SimRun) -> tuple[int, float | None]:
     return len(hit), (None if not math.isfinite(clear) else clear)
 
 
+#: fault kind -> (expected reaction, deadline in s from the onset)
+REACTIONS: dict[str, tuple[str, float | None]] = {
+    "vcu_loss": ("disengage", 0.3), "vcu_reboot": ("disengage", 0.3),
+    "loop_overrun": ("overrun", 0.2), "camera_loss": ("camera", 0.4),
+    "camera_freeze": ("camera", 0.4), "rtk_float": ("rtk", 1.0), "rtk_loss": ("rtk", 1.0),
+    "rtk_age": ("rtk", 10.0), "nmea_garbage": ("disengage", 0.4),
+    "gnss_silence": ("disengage", 0.4), "position_jump": ("jump", 0.4),
+    "was_stuck": ("vcu_fault", 0.05), "was_open": ("vcu_fault", 0.05),
+    "operator_override": ("vcu_override", 0.05), "overspeed": ("speed", 0.2),
+    "reverse": ("speed", 0.2), "bad_command": ("refuse", 0.0), "clock_jump": ("none", None),
+}
+STILL_S = 2.0  # "no effect": nothing changes for this long
+OVERRUN_LATE_NS = 1_000_000  # a tick this soon after a hang started late
+WAS_WRONG_DEG = 0.1  # two counts: a frozen sensor is wrong once the wheel moved this far
+TABLE_CORRECTION_AGE_S = 10.0  # issue 6's fault table: "correction age > 10 s"
+
+
+def _reaction(run: SimRun, f: Any) -> dict[str, Any]:
+    """How and how fast the system answered one injected fault."""
+    t = run.ticks
+    w = run.world
+    t0 = w.t0_ns
+    onset = t0 + int(f.at_s * NS_PER_S)
+    kind = f.kind
+    expect, deadline = REACTIONS[kind]
+    out: dict[str, Any] = {"kind": kind, "at_s": f.at_s, "deadline_s": deadline,
+                           "reaction": None, "reaction_s": None}
+    if kind == "rtk_age":
+        # corrections stop at the fault; the table's condition holds once their age
+        # passes TABLE_CORRECTION_AGE_S, and the clock starts there
+        onset += int((TABLE_CORRECTION_AGE_S - CORRECTION_AGE_BASE_S) * NS_PER_S)
+        out["age_exceeded_s"] = round((onset - t0) / NS_PER_S, 3)
+    ticks = [(tn, st, md) for tn, st, md in zip(t.t_ns, t.state, t.mode, strict=True)
+             if tn >= onset]
+    if ticks:
+        out["first_tick_s"] = round((ticks[0][0] - onset) / NS_PER_S, 3)
+    before = [md for tn, md in zip(t.t_ns, t.mode, strict=True) if tn < onset]
+    mode0 = before[-1] if before else "none"
+    engaged0 = bool(t.state) and any(tn < onset and st == "ENGAGED"
+                                     for tn, st in zip(t.t_ns, t.state, strict=True))
+
+    def first(pred: Callable[[str, str], bool]) -> int | None:
+        for tn, st, md in ticks:
+            if pred(st, md):
+                return tn
+        return None
+
+    def done(what: str, tn: int | None, origin_ns: int | None = None) -> dict[str, Any]:
+        out["reaction"] = what
+        o = onset if origin_ns is None else origin_ns
+        out["reaction_s"] = None if tn is None else round((tn - o) / NS_PER_S, 3)
+        return out
+
+    disengaged = first(lambda st, md: st != "ENGAGED")
+    if expect in ("vcu_fault", "vcu_override"):
+        want = "FAULT" if expect == "vcu_fault" else "READY"
+        vt = next((tn for tn, st, _ in w.vcu.state_log if tn >= onset and st == want), None)
+        if kind == "was_stuck":
+            # a stuck sensor is right until the wheel moves: the clock starts when the
+            # wheel has left the frozen reading by the sensor's resolution
+            tr = w.truth
+            k0 = next((i for i, tn in enumerate(tr.t_ns) if tn >= onset), None)
+            if k0 is not None:
+                a0 = tr.wheel_deg[k0]
+                wrong = next((tn for tn, a in zip(tr.t_ns[k0:], tr.wheel_deg[k0:], strict=True)
+                              if abs(a - a0) > WAS_WRONG_DEG), None)
+                if vt is not None:
+                    kf = next((i for i, tn in enumerate(tr.t_ns) if tn >= vt), len(tr.t_ns) - 1)
+                    out["wheel_error_at_fault_deg"] = round(abs(tr.wheel_deg[kf] - a0), 3)
+                if wrong is not None:
+                    out["sensor_wrong_after_s"] = round((wrong - onset) / NS_PER_S, 3)
+                    onset = wrong
+        out["host_disengage_s"] = None if disengaged is None else round(
+            (disengaged - onset) / NS_PER_S, 3)
+        return done(f"vcu_{want.lower()}", vt)
+    if expect == "refuse":
+        return done("refused_and_disengaged", disengaged)
+    if expect == "none":
+        end = onset + int(STILL_S * NS_PER_S)
+        moved = [tn for tn, st, md in ticks if tn <= end and (st != "ENGAGED" or md != mode0)]
+        return done("no_effect" if not moved else "changed", None if not moved else moved[0])
+    if expect == "overrun":
+        # nothing runs while the loop hangs (the VCU's command timeout covers that); the
+        # clock starts when it comes back, and the first tick must react
+        resume = next((h for h in run.hang_ends_ns if h >= onset), None)
+        if resume is None:
+            return done("no_hang", None)
+        out["hang_s"] = f.delay_s
+        k = next((i for i, tn in enumerate(t.t_ns) if tn >= resume), None)
+        if k is None or k == 0:
+            return done("no_tick_after_hang", None)
+        tn, st = t.t_ns[k], t.state[k]
+        if tn - resume > OVERRUN_LATE_NS:  # the tick after the hang was on time
+            return done("no_deadline_missed", tn, resume)
+        if st != "ENGAGED":
+            return done("disengaged", tn, resume)
+        if t.target[k] == t.target[k - 1]:
+            later = [u for u, s2 in zip(t.t_ns[k:], t.state[k:], strict=True)
+                     if u <= tn + int(STILL_S * NS_PER_S) and s2 != "ENGAGED"]
+            return done("resent_last_command" if not later else "resent_then_disengaged",
+                        tn, resume)
+        return done("new_command_after_hang", tn, resume)
+    if expect == "speed":
+        tr = w.truth
+        lim = run.machine.vehicle
+        crossing = next((tn for tn, sp in zip(tr.t_ns, _speeds(w), strict=True)
+                         if tn >= onset and (sp > lim.max_engage_speed_mps or sp < 0)), None)
+        if crossing is not None:
+            onset = crossing  # the clock starts when the speed leaves the window
+            out["speed_left_window_s"] = round((crossing - t0) / NS_PER_S - f.at_s, 3)
+        return done("disengaged", disengaged)
+    if expect in ("camera", "rtk", "jump"):
+        if expect == "jump" and (f.duration_s or 0.1) <= 0.11:
+            end = onset + int(STILL_S * NS_PER_S)
+            moved = [tn for tn, st, md in ticks if tn <= end and (st != "ENGAGED" or md != mode0)]
+            if moved:
+                return done("disengaged" if any(tn == moved[0] and st != "ENGAGED"
+                                                for tn, st, _ in ticks) else "mode_changed",
+                            moved[0])
+            # the tick reads the newest fix: a single bad epoch may never be read at all
+            dropped = next((tn for tn, code, _ in t.events
+                            if code == "rtk_jump_dropped" and onset <= tn <= end), None)
+            return done("sample_dropped" if dropped is not None else "sample_never_read",
+                        dropped)
+        other = {"camera": "rtk", "rtk": "vision", "jump": "vision"}[expect]
+        if mode0 == "fused":
+            sw = first(lambda st, md: md == other or st != "ENGAGED")
+            sw_state = next((st for tn, st, md in ticks if tn == sw), None)
+            return done(f"mode_{other}" if sw_state == "ENGAGED" else "disengaged", sw)
+        uses = {"camera": ("vision",), "rtk": ("rtk",), "jump": ("rtk",)}[expect]
+        if mode0 in uses:
+            return done("disengaged", disengaged)
+        moved = [tn for tn, st, _ in ticks if tn <= onset + int(STILL_S * NS_PER_S)
+                 and st != "ENGAGED"]
+        return done("not_used_no_effect" if not moved else "disengaged",
+                    None if not moved else moved[0])
+    del engaged0
+    return done("disengaged", disengaged)
+
+
+def _speeds(w: World) -> list[float]:
+    tr = w.truth
+    odo = np.array(tr.odo)
+    t = np.array(tr.t_ns) / NS_PER_S
+    sp = np.gradient(odo, t) if len(t) > 1 else np.zeros(len(t))
+    rev = w.faults.speed_override_mps is not None and w.faults.speed_override_mps < 0
+    del rev
+    # the odometer counts distance; reversing shows as heading against motion
+    yaw = np.array(tr.yaw)
+    x, y = np.array(tr.x), np.array(tr.y)
+    vx, vy = np.gradient(x, t), np.gradient(y, t)
+    forward = vx * np.cos(yaw) + vy * np.sin(yaw)
+    return [float(s) if fw >= 0 else -float(s) for s, fw in zip(sp, forward, strict=True)]
+
+
 def metrics(run: SimRun) -> dict[str, Any]:
     dist, err = _lateral_errors(run)
+    sc = run.scen.config
     start = dist[0] if dist.size else 0.0
     sel = dist >= start + SETTLE_M
+    e_rows = err[sel]
+    if sc.guidance.mode == "rtk":  # rtk alone follows its line, not the rows
+        err = err - sc.guidance.rtk_line_offset_m
     e = err[sel]
     t = run.ticks
     engaged = [s == "ENGAGED" for s in t.state]
@@ -292,6 +520,7 @@ def metrics(run: SimRun) -> dict[str, Any]:
         "std_m": float(np.std(e)) if e.size else None,
         "p95_abs_m": float(np.percentile(np.abs(e), 95)) if e.size else None,
         "max_abs_m": float(np.max(np.abs(e))) if e.size else None,
+        "rms_vs_rows_m": float(np.sqrt(np.mean(e_rows ** 2))) if e_rows.size else None,
         "plants_run_over": run_over,
         "min_row_clearance_m": clearance,
         "vision_availability": round(float(avail), 4),
@@ -301,6 +530,14 @@ def metrics(run: SimRun) -> dict[str, Any]:
     if modes:
         out["mode_share"] = {m: round(modes.count(m) / len(modes), 4) for m in sorted(set(modes))}
     out["engaged_share"] = round(sum(engaged) / max(1, len(engaged)), 4)
+    lim = run.pipeline.max_angle_deg
+    out["commands_finite"] = all(math.isfinite(a) and abs(a) <= lim + 1e-9 for a in t.target)
+    out["reaction_times_s"] = [_reaction(run, f) for f in sc.faults]
+    bias = getattr(run.pipeline.guide, "learned_bias", None)
+    if callable(bias):
+        lb = bias(run.service.state.guidance)
+        if lb is not None:
+            out["learned_bias_m"] = round(lb[0], 4)
     out["faults"] = [{"t_s": round(ts, 3), "kind": k, "state": st}
                      for ts, k, st in run.world.faults.log]
     return out

@@ -20,11 +20,17 @@ from drivers.samples import (
     WheelAngle,
 )
 from pipeline.config.machine import MachineConfig
+from pipeline.control import limit
 from pipeline.guidance.core import GuidanceEstimate, GuidanceMemory, Guide
 from pipeline.health import InputHealth, InputSpec, assess
 from pipeline.safety import Conditions, Decision, Event, SupervisorMemory, supervise
 
 SEQ_MODULO = 256
+ACCEL_FILTER = 0.5  # first-order filter on the acceleration between fixes
+
+
+def _wrap_deg(a: float) -> float:
+    return (a + 180.0) % 360.0 - 180.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -67,6 +73,11 @@ class State:
     last_command: SteeringCommand = SteeringCommand(False, 0.0, 0)
     last_speed_mps: float | None = None
     last_engage_switch: bool = False
+    reversing: bool = False
+    last_course_deg: float | None = None
+    fix_speed_mps: float | None = None  # the last fix's, signed
+    fix_t_ns: int | None = None
+    accel_mps2: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -120,11 +131,36 @@ class Pipeline:
         m = self.machine
         health = self._health(state.health, inp, now_ns)
 
-        # speed: from a live fix; held briefly when the fix drops
-        speed = state.last_speed_mps
-        if health.gnss.alive and inp.fix is not None and inp.fix.speed_mps is not None:
-            speed = inp.fix.speed_mps
-        elif not health.gnss.alive and health.gnss.age_s > 2 * m.gnss.max_age_s:
+        # speed: from a live fix, extrapolated to now with the acceleration between
+        # fixes (the receiver's latency must not delay an overspeed); held briefly when
+        # the fix drops; negative when the course over ground flips (reversing: no
+        # vehicle turns 120 deg in one fix)
+        sf = m.safety
+        reversing = state.reversing
+        course = state.last_course_deg
+        v_fix, t_fix, accel = state.fix_speed_mps, state.fix_t_ns, state.accel_mps2
+        fix = inp.fix
+        if (health.gnss.alive and health.gnss.new_sample and fix is not None
+                and fix.speed_mps is not None and math.isfinite(fix.speed_mps)):
+            if fix.course_deg is not None and fix.speed_mps >= sf.stop_speed_mps:
+                if course is not None and abs(_wrap_deg(fix.course_deg - course)) > 120.0:
+                    reversing = not reversing
+                course = fix.course_deg
+            v_new = -fix.speed_mps if reversing else fix.speed_mps
+            if v_fix is not None and t_fix is not None and fix.t_rx_ns > t_fix:
+                a = (v_new - v_fix) / ((fix.t_rx_ns - t_fix) / 1e9)
+                a = max(-sf.max_accel_mps2, min(sf.max_accel_mps2, a))
+                accel += ACCEL_FILTER * (a - accel)
+            v_fix, t_fix = v_new, fix.t_rx_ns
+        speed: float | None
+        if v_fix is None or t_fix is None:
+            speed = None
+        elif health.gnss.alive or health.gnss.age_s <= sf.speed_hold_s:
+            ahead = min(max(0.0, (now_ns - t_fix) / 1e9), sf.speed_hold_s)
+            speed = v_fix + accel * ahead
+            if (speed < 0) != (v_fix < 0):  # extrapolation never reverses the machine
+                speed = 0.0
+        else:
             speed = None
 
         gmem, est = self.guide.update(state.guidance, inp, health, speed, now_ns)
@@ -147,6 +183,7 @@ class Pipeline:
             was_ok=was_ok,
             speed_mps=speed,
             min_speed_mps=m.vehicle.min_engage_speed_mps,
+            stop_speed_mps=sf.stop_speed_mps,
             max_speed_mps=m.vehicle.max_engage_speed_mps,
             guidance_ok=est.ok,
             guidance_reason=est.reason,
@@ -166,13 +203,18 @@ class Pipeline:
             angle = 0.0
         elif decision.engage and command_ok:
             assert target is not None
-            angle = max(-self.max_angle_deg, min(self.max_angle_deg, target))
+            prev = state.last_command.target_angle_deg if state.last_command.engage else (
+                inp.was.angle_deg if inp.was is not None else 0.0)
+            dt = 1.0 / m.service.rate_hz
+            angle = limit(target, prev, self.max_angle_deg, m.vehicle.max_wheel_rate_deg_s, dt)
         else:
             angle = 0.0
         cmd = SteeringCommand(engage=decision.engage, target_angle_deg=angle, seq=seq)
         new_state = replace(
             state, seq=seq, tick=state.tick + 1, health=health, supervisor=smem,
             guidance=gmem, last_command=cmd, last_speed_mps=speed, last_engage_switch=switch,
+            reversing=reversing, last_course_deg=course, fix_speed_mps=v_fix, fix_t_ns=t_fix,
+            accel_mps2=accel,
         )
         out = Outputs(
             t_ns=now_ns, tick=new_state.tick, command=cmd, decision=decision, guidance=est,

@@ -23,7 +23,7 @@ camera:
   width_px: 640
   height_px: 400
   rate_hz: 15
-  max_age_s: 0.3
+  max_age_s: 0.2     # three frames lost: stale (switch within 400 ms)
   min_disparity_px: 0.5
   calibration:
     # The real OAK-D EEPROM dump in the shared test data; the oakd driver
@@ -45,7 +45,7 @@ gnss:
   port: /dev/ttyACM0
   baud: 115200
   rate_hz: 10
-  max_age_s: 0.35
+  max_age_s: 0.2    # two fixes lost: stale (disengage within 400 ms)
   antenna: {x_m: 0.0, y_m: 0.0, z_m: 2.2}   # on the cab over the CG, 2.2 m high (001)
 
 vcu:
@@ -88,8 +88,11 @@ perception:
     min_heading_sections: 4
 
 control:
-  law: proportional
-  proportional_gain: 1.0
+  law: pure_pursuit          # no worse than 001's a*phi on paths A-D at 1-3 m/s (issue 6)
+  proportional_gain: 1.0     # a in 001's delta = a*phi (law: proportional)
+  lookahead_min_m: 3.5
+  lookahead_time_s: 0.4      # 3.5 m + 0.4 s of travel; vision: at most to the nav point
+  lookahead_max_m: 8.0
 
 service:
   rate_hz: 5.0

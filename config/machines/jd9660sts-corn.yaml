@@ -24,7 +24,7 @@ camera:
   width_px: 640
   height_px: 400
   rate_hz: 15
-  max_age_s: 0.3
+  max_age_s: 0.2     # three frames lost: stale (switch within 400 ms)
   min_disparity_px: 0.5
   calibration:
     file: ../../../shared/data/oakd/OAK-D_BW1098OBC_14442C10218CCCD200.json
@@ -44,7 +44,7 @@ gnss:
   port: /dev/ttyACM0
   baud: 115200
   rate_hz: 10
-  max_age_s: 0.35
+  max_age_s: 0.2    # two fixes lost: stale (disengage within 400 ms)
   antenna: {x_m: -1.0, y_m: 0.0, z_m: 3.9}  # on the cab roof (assumed)
 
 vcu:
@@ -98,8 +98,11 @@ perception:
     lookahead_m: 6.0
 
 control:
-  law: proportional
+  law: pure_pursuit          # combine-edge: 0.8 cm RMS against 1.7 cm with a*phi
   proportional_gain: 1.0
+  lookahead_min_m: 3.5
+  lookahead_time_s: 0.4
+  lookahead_max_m: 8.0
 
 service:
   rate_hz: 5.0

@@ -23,6 +23,7 @@ import numpy as np
 from pynmeagps import GET, NMEAMessage
 
 from drivers.geodesy import TangentPlane
+from drivers.nmea import checksum
 from drivers.settings import Antenna
 from drivers.sim.clock import SimClock
 from drivers.sim.render import Pose
@@ -35,10 +36,13 @@ NOISE_M = {4: 0.012, 5: 0.15, 2: 0.5, 1: 1.5}
 WALK_TAU_S = 20.0
 
 
+CORRECTION_AGE_BASE_S = 1.0  # the correction age just after a correction arrived
+
+
 @dataclass
 class GnssFaultState:
     quality: int | None = None  # forced fix quality
-    age_s: float | None = None  # forced correction age
+    corrections_lost_ns: int | None = None  # corrections stopped then: the age grows
     silent: bool = False
     garbage: bool = False
     jump_m: float = 0.0
@@ -110,15 +114,23 @@ class SimGnss:
         nn = y + n[1]
         up = z + float(self.rng.standard_normal()) * sigma * 2
         lat, lon, h = self.plane.to_geodetic(e, nn, up)
-        age = f.age_s if f.age_s is not None else (1.0 + 0.1 * (self.epochs % 10))
-        self._write(self._sentences(now_ns, (lat, lon, h), q, speed, pose.yaw, age, sigma))
+        age = CORRECTION_AGE_BASE_S + 0.1 * (self.epochs % 10)  # a correction every second
+        if f.corrections_lost_ns is not None:
+            age = CORRECTION_AGE_BASE_S + (now_ns - f.corrections_lost_ns) / 1e9
+        self._write(self._sentences(now_ns, (lat, lon, h), q, speed, pose.yaw, age, sigma,
+                                    pose.roll))
 
     def _sentences(self, now_ns: int, pos: tuple[float, float, float] | None, q: int,
-                   speed: float, yaw: float, age: float, sigma: float = 1.0) -> bytes:
+                   speed: float, yaw: float, age: float, sigma: float = 1.0,
+                   roll: float = 0.0) -> bytes:
         self.epochs += 1
         utc = UTC_BASE + datetime.timedelta(seconds=(now_ns - self.t0_ns) / 1e9)
         t = utc.time()
-        course = (90.0 - math.degrees(yaw)) % 360.0
+        heading = (90.0 - math.degrees(yaw)) % 360.0
+        # course and speed over ground follow the motion: reversing, the course is the
+        # heading's opposite and the speed stays positive
+        course = heading if speed >= 0 else (heading + 180.0) % 360.0
+        speed = abs(speed)
         talker = "GN"
         if pos is None:
             gga = NMEAMessage(talker, "GGA", GET, time=t, quality=0, numSV=0)
@@ -143,10 +155,17 @@ class SimGnss:
                         stdLat=round(sigma, 4), stdLong=round(sigma, 4),
                         stdAlt=round(2 * sigma, 4)),
         ]
+        out = b"".join(bytes(m.serialize()) for m in msgs)
         if self.dual:
-            msgs.append(NMEAMessage(talker, "HDT", GET, headingT=round(course, 2),
-                                    headingTu="T"))
-        return b"".join(bytes(m.serialize()) for m in msgs)
+            out += bytes(NMEAMessage(talker, "HDT", GET, headingT=round(heading, 2),
+                                     headingTu="T").serialize())
+            # an antenna pair across the cab: Trimble's AVR with the roll (right side
+            # down positive, as the machine files read it), 0.05 deg of noise
+            r = math.degrees(roll) + 0.05 * float(self.rng.standard_normal())
+            body = (f"PTNL,AVR,{utc:%H%M%S}.{utc.microsecond // 10000:02d},"
+                    f"{heading:+.4f},Yaw,,,{r:+.4f},Roll,1.500,{3 if q == 4 else 2},1.2,18")
+            out += f"${body}*{checksum(body):02X}\r\n".encode("ascii")
+        return out
 
     def _write(self, data: bytes) -> None:
         view = memoryview(data)

@@ -23,10 +23,16 @@ class SimulatedVcu:
         self.firmware = VcuFirmware(self.hub.network(), plant, clock, settings.node_id)
         self.dt_s = 1.0 / INNER_LOOP_HZ
         self.task = clock.every(self.dt_s, self._step, "vcu", phase_s=self.dt_s / 2)
+        self.state_log: list[tuple[int, str, str]] = []  # (t_ns, state, fault) on changes
+        self._last_state = self.firmware.state
 
     def _step(self, now_ns: int) -> None:
         self.plant.advance(self.dt_s)
         self.firmware.step()
+        fw = self.firmware
+        if fw.state is not self._last_state:
+            self._last_state = fw.state
+            self.state_log.append((now_ns, fw.state.name, fw.last_fault.name))
 
     def network_factory(self, bus: CanBus) -> SyncNetwork:
         return self.hub.network()

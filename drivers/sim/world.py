@@ -213,7 +213,7 @@ class World:
         elif kind == "rtk_loss":
             g.quality = 1 if on else None
         elif kind == "rtk_age":
-            g.age_s = (f.value or 15.0) if on else None
+            g.corrections_lost_ns = self.clock.now_ns if on else None
         elif kind == "nmea_garbage":
             g.garbage = on
         elif kind == "gnss_silence":
@@ -227,7 +227,8 @@ class World:
             if on:
                 self.vcu.reboot()
         elif kind == "loop_overrun":
-            self.faults.overrun_s = f.delay_s if on else 0.0
+            if on:  # the next tick hangs this long (once)
+                self.faults.overrun_s = f.delay_s
         elif kind == "was_stuck":
             if on:
                 self.plant.freeze_sensor()

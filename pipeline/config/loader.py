@@ -59,6 +59,9 @@ class ConfigError(Exception):
         self.problems = problems
         super().__init__("\n".join(str(p) for p in problems))
 
+    def __reduce__(self) -> tuple[type[ConfigError], tuple[list[ConfigProblem]]]:
+        return ConfigError, (self.problems,)  # survives pickling (a process pool)
+
 
 @dataclass
 class Source:

@@ -137,12 +137,76 @@ class PerceptionConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
+class GeoPoint:
+    lat_deg: float = param(ge=-90, le=90)
+    lon_deg: float = param(ge=-180, le=180)
+
+
+@dataclass(frozen=True, kw_only=True)
+class LineConfig:
+    """The RTK guidance line: AB, A plus heading, or a recorded path (CSV of
+    ``lat_deg,lon_deg`` rows, recorded while driving)."""
+
+    kind: Literal["ab", "a_heading", "path"]
+    a: GeoPoint | None = param(None)
+    b: GeoPoint | None = param(None)
+    heading_deg: float | None = param(None, ge=0, le=360, doc="clockwise from north (a_heading)")
+    file: Path | None = param(None, doc="recorded path (kind: path)")
+
+    def check(self) -> list[tuple[str, str]]:
+        if self.kind == "ab" and (self.a is None or self.b is None):
+            return [("kind", "an AB line needs a and b")]
+        if self.kind == "a_heading" and (self.a is None or self.heading_deg is None):
+            return [("kind", "an A+heading line needs a and heading_deg")]
+        if self.kind == "path" and self.file is None:
+            return [("file", "a path line needs a file")]
+        return []
+
+
+@dataclass(frozen=True, kw_only=True)
+class RtkConfig:
+    line: LineConfig | None = param(None, doc="none: RTK gives speed and health only")
+    projection: Literal["tangent", "utm"] = param("tangent", doc="local plane at point A, or UTM")
+    roll_source: Literal["none", "fixed", "dual_antenna"] = param(
+        "none", doc="dual_antenna: the receiver's PTNL,AVR roll (an antenna pair across)")
+    roll_fixed_deg: float = param(0.0, ge=-30, le=30, doc="right side down positive")
+    roll_invert: bool = param(False, doc="the receiver's roll is right side up positive")
+    max_correction_age_s: float = param(10.0, gt=0, le=120, doc="older: RTK degraded")
+    jump_threshold_m: float = param(0.30, gt=0.01, le=100, doc="beyond prediction: a jump")
+    min_course_speed_mps: float = param(0.3, gt=0, le=5, doc="below: course over ground unused")
+    lost_after_s: float = param(0.6, gt=0, le=10, doc="no usable fixed fix this long: RTK lost")
+    record_path: Path | None = param(None, doc="append the control point's track here (CSV)")
+    record_spacing_m: float = param(0.5, gt=0.05, le=50)
+    bias_file: Path | None = param(None, doc="the learned row-to-line bias, per field")
+
+
+@dataclass(frozen=True, kw_only=True)
+class FusionConfig:
+    """The filter over lateral offset, heading error and the row-to-line bias."""
+
+    vision_sigma_m: float = param(0.015, gt=0, le=1, doc="at quality 1")
+    vision_heading_sigma_deg: float = param(0.6, gt=0, le=30)
+    vision_quality_floor: float = param(0.5, ge=0, lt=1, doc="sigma grows to infinity here")
+    rtk_sigma_min_m: float = param(0.01, gt=0, le=1, doc="never trust GST below this")
+    rtk_heading_sigma_deg: float = param(0.5, gt=0, le=30)
+    process_offset_mps: float = param(0.02, gt=0, le=5, doc="offset random walk, m/sqrt(s)")
+    process_heading_deg_s: float = param(0.8, gt=0, le=90, doc="heading random walk")
+    bias_walk_m_per_s: float = param(0.002, ge=0, le=1, doc="row-to-line bias drift")
+    bias_prior_m: float = param(0.1, gt=0, le=10, doc="initial bias sigma")
+    gate_chi2: float = param(11.8, gt=0, le=100, doc="innovation gate (99.7 % for 2 dof)")
+    max_gated: int = param(3, ge=1, le=100, doc="this many rejections in a row: source unhealthy")
+
+
+@dataclass(frozen=True, kw_only=True)
 class GuidanceConfig:
     """Which source steers, and how long a source may be silent."""
 
     source: Literal["rows", "edge", "rtk", "fused"] | None = param(
         None, doc="default: vision in the perception mode")
     vision_hold_s: float = param(0.45, gt=0, le=5, doc="an accepted observation is used this long")
+    vision_min_quality: float = param(0.0, ge=0, le=1, doc="lower quality: vision unhealthy")
+    rtk: RtkConfig = param(RtkConfig())
+    fusion: FusionConfig = param(FusionConfig())
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -157,6 +221,20 @@ class ControlConfig:
     stanley_gain: float = param(1.0, gt=0, le=20)
     stanley_softening_mps: float = param(0.5, gt=0, le=10)
     latency_compensation: bool = param(True)
+    command_latency_s: float = param(0.05, ge=0, le=1, doc="command to wheel motion, added")
+
+
+GNSS_MIN_PERIODS_OF_AGE = 1.5  # a fix is at most this many periods old when nothing is lost
+
+
+@dataclass(frozen=True, kw_only=True)
+class SafetyConfig:
+    speed_hold_s: float = param(0.2, gt=0, le=5,
+                                doc="speed kept this long after the GNSS went stale")
+    stop_speed_mps: float = param(0.2, ge=0.05, le=2,
+                                  doc="below: the direction of travel is unknown, disengage")
+    max_accel_mps2: float = param(3.0, gt=0, le=20,
+                                  doc="speed extrapolated to the tick with at most this")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -180,6 +258,7 @@ class MachineConfig:
     perception: PerceptionConfig
     guidance: GuidanceConfig = param(GuidanceConfig())
     control: ControlConfig
+    safety: SafetyConfig = param(SafetyConfig())
     service: ServiceConfig
 
     def check(self) -> list[tuple[str, str]]:
@@ -187,6 +266,11 @@ class MachineConfig:
         lim = self.vcu.limits.max_angle_deg
         if lim > self.vehicle.max_wheel_angle_deg:
             out.append(("vcu.limits.max_angle_deg", "exceeds vehicle.max_wheel_angle_deg"))
+        if self.safety.stop_speed_mps >= self.vehicle.min_engage_speed_mps:
+            out.append(("safety.stop_speed_mps", "must be below vehicle.min_engage_speed_mps"))
+        if self.gnss.max_age_s * self.gnss.rate_hz < GNSS_MIN_PERIODS_OF_AGE:
+            out.append(("gnss.max_age_s", f"shorter than {GNSS_MIN_PERIODS_OF_AGE} periods at "
+                        f"{self.gnss.rate_hz:g} Hz: every fix would look stale"))
         return out
 
 

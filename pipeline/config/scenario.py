@@ -76,6 +76,17 @@ class GuidanceChoice:
     mode: Literal["rows", "edge", "rtk", "fused"]
     law: Literal["proportional", "pure_pursuit", "stanley"] | None = param(
         None, doc="overrides control.law of the machine")
+    rtk_line: Literal["none", "ab", "planted", "machine"] = param(
+        "none", doc="ab: through the field's start and end; planted: the planter's track; "
+                    "machine: the machine file's guidance.rtk.line (e.g. a recorded path)")
+    rtk_line_offset_m: float = param(0.0, ge=-2, le=2,
+                                     doc="the RTK line left of the rows' centre (planting bias)")
+
+    def check(self) -> list[tuple[str, str]]:
+        if self.mode in ("rtk", "fused") and self.rtk_line == "none":
+            return [("rtk_line", f"mode {self.mode} needs an RTK line (ab, planted or "
+                                 "machine)")]
+        return []
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -85,7 +96,8 @@ class FaultConfig:
     duration_s: float = param(0.0, ge=0, le=100000)
     delay_s: float = param(0.3, ge=0, le=100, doc="loop_overrun: how long the loop hangs")
     jump_m: float = param(1.0, ge=0, le=1000, doc="position_jump: how far")
-    value: float = param(0.0, ge=-1000, le=1000, doc="a fault's own parameter (speed, ...)")
+    value: float = param(0.0, ge=-1e6, le=1e6,
+                         doc="a fault's own parameter (speed m/s, clock jump s)")
 
     def check(self) -> list[tuple[str, str]]:
         if self.kind not in FAULT_KINDS:
@@ -122,6 +134,8 @@ class ScenarioConfig:
     operator: OperatorConfig = param(OperatorConfig())
     sim: SimConfig = param(SimConfig())
     description: str = param("")
+    machine_set: tuple[str, ...] = param(
+        (), doc="KEY=VALUE overrides of the machine file, applied before --set machine.*")
 
 
 @dataclass(frozen=True)
@@ -172,6 +186,12 @@ def load_scenario(path: Path, overrides: list[str] | None = None) -> Scenario:
     mnode = compose_machine(found)
     if not isinstance(mnode, MappingNode):
         raise ConfigError([ConfigProblem(str(found), 1, "", "not a mapping")])
+    for item in scen.machine_set:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ConfigError([ConfigProblem(str(path), 1, "machine_set",
+                                             f"{item!r}: expected KEY=VALUE")])
+        set_path(mnode, key, value, f"{path}: machine_set {key}")
     for key, value in mach_over:
         set_path(mnode, key, value, f"--set machine.{key}")
     machine, _ = build_machine(mnode, found)

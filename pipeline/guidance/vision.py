@@ -1,5 +1,4 @@
-"""Vision guidance: the row or edge detector on each new frame, and the seed's
-steering law ``delta = a * phi`` (001, eq. 10), mirrored for rear steer.
+"""Reading the camera: the row or edge detector on each new frame.
 
 An accepted observation is held for ``hold_s`` (a frame or two of rows with
 a gap, a weedy cross-section); beyond that vision is not healthy and says
@@ -8,12 +7,10 @@ why. Perception runs here, inside the pure step, so a recording replays it.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
-from pipeline.config.machine import MachineConfig
-from pipeline.guidance.core import GuidanceEstimate, GuidanceMemory
+from pipeline.guidance.core import GuidanceMemory
 from pipeline.perception.detector import Detector
 from pipeline.perception.observation import Observation, PerceptionInputError
 from pipeline.safety import Event, Severity
@@ -64,39 +61,3 @@ def read_camera(detector: Detector, mem: VisionMemory, inp: Inputs, health: Heal
         return m, VisionReading(obs, None, age, "vision_no_rows" if obs is not None
                                 else "vision_waiting", events)
     return m, VisionReading(obs, m.last, age, "ok", events)
-
-
-def seed_law_deg(obs: Observation, gain: float, front_steer: bool) -> float:
-    """``delta = a * phi``: phi the bearing of the navigation point (001, eq. 9-10)."""
-    assert obs.bearing_rad is not None
-    d = gain * math.degrees(obs.bearing_rad)
-    return d if front_steer else -d
-
-
-class VisionGuide:
-    """Vision only, steering with the seed's law or the configured one."""
-
-    def __init__(self, machine: MachineConfig, detector: Detector) -> None:
-        self.machine = machine
-        self.detector = detector
-        self.hold_s = machine.guidance.vision_hold_s
-        self.front = machine.vehicle.steered_axle == "front"
-
-    def initial(self) -> GuidanceMemory:
-        return VisionMemory()
-
-    def update(self, mem: GuidanceMemory, inp: Inputs, health: Health, speed_mps: float | None,
-               now_ns: int) -> tuple[GuidanceMemory, GuidanceEstimate]:
-        assert isinstance(mem, VisionMemory)
-        m, r = read_camera(self.detector, mem, inp, health, now_ns, self.hold_s)
-        if r.held is None:
-            return m, GuidanceEstimate(ok=False, mode="none", reason=r.reason,
-                                       observation=r.observation, events=r.events)
-        o = r.held
-        angle = seed_law_deg(o, self.machine.control.proportional_gain, self.front)
-        return m, GuidanceEstimate(
-            ok=True, mode="vision", reason="ok",
-            lateral_offset_m=None if o.line_offset_m is None else -o.line_offset_m,
-            heading_error_rad=None if o.heading_rad is None else -o.heading_rad,
-            target_angle_deg=angle, quality=o.quality, observation=r.observation,
-            events=r.events)

@@ -1,0 +1,96 @@
+"""``rowpilot sim-table``: many closed-loop runs, one Markdown table.
+
+Every scenario given, at every combination of the ``--vary`` keys (a
+scenario key, or ``machine.KEY``, with comma-separated values), over
+processes. Each line: RMS, 95th percentile and max lateral error, plants run
+over, disengagements, mode share. For example the steering laws on 001's
+paths at three speeds::
+
+    rowpilot sim-table --scenario config/scenarios/path-{a,b,c,d}.yaml \\
+        --vary guidance.law=proportional,pure_pursuit,stanley --vary drive.speed_mps=1,2,3
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import os
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+NAME = "sim-table"
+HELP = "run scenarios over combinations of settings and print one table"
+
+
+def add_parser(sub: Any) -> None:
+    p = sub.add_parser(NAME, help=HELP)
+    p.add_argument("--scenario", nargs="+", required=True, help="scenario YAML files")
+    p.add_argument("--vary", action="append", default=[], metavar="KEY=V1,V2",
+                   help="a key and the values to try (repeatable: every combination)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="an override for every run")
+    p.add_argument("--jobs", type=int, default=None, help="processes (default: all cores)")
+    p.add_argument("--json", action="store_true", help="one JSON object per run, no table")
+
+
+def _one(job: tuple[str, list[str]]) -> dict[str, Any]:
+    from pipeline.simrun import run_scenario
+
+    path, over = job
+    return run_scenario(Path(path), over)
+
+
+def _fmt(v: Any, scale: float = 100.0) -> str:
+    return "-" if v is None else f"{v * scale:.2f}"
+
+
+def run(args: argparse.Namespace) -> int:
+    from pipeline.config.loader import ConfigError
+    from pipeline.config.scenario import load_scenario
+
+    axes: list[tuple[str, list[str]]] = []
+    for v in args.vary:
+        key, sep, vals = v.partition("=")
+        if not sep or not key or not vals:
+            print(f"--vary {v!r}: expected KEY=V1,V2,...", file=sys.stderr)
+            return 2
+        axes.append((key, vals.split(",")))
+    combos = [list(zip([k for k, _ in axes], c, strict=True))
+              for c in itertools.product(*[vals for _, vals in axes])]
+    jobs: list[tuple[str, list[str]]] = []
+    labels: list[tuple[str, str]] = []
+    for s in args.scenario:
+        for c in combos:
+            over = [*args.set, *(f"{k}={v}" for k, v in c)]
+            try:
+                load_scenario(Path(s), over)  # every problem before any run
+            except ConfigError as exc:
+                for p in exc.problems:
+                    print(p, file=sys.stderr)
+                return 1
+            jobs.append((s, over))
+            labels.append((Path(s).stem, ", ".join(f"{k.split('.')[-1]}={v}" for k, v in c)))
+    n = args.jobs or min(len(jobs), os.cpu_count() or 1)
+    if n <= 1:
+        results = [_one(j) for j in jobs]
+    else:
+        import multiprocessing as mp
+
+        with ProcessPoolExecutor(n, mp_context=mp.get_context("spawn")) as ex:
+            results = list(ex.map(_one, jobs))
+    if args.json:
+        for (sc, combo), r in zip(labels, results, strict=True):
+            print(json.dumps({"scenario": sc, "settings": combo, **r}))
+        return 0
+    print("| scenario | settings | RMS cm | p95 cm | max cm | plants run over | "
+          "disengagements | mode share |")
+    print("|---|---|---|---|---|---|---|---|")
+    for (sc, combo), r in zip(labels, results, strict=True):
+        share = ", ".join(f"{k} {v * 100:.0f} %" for k, v in (r.get("mode_share") or {}).items())
+        print(f"| {sc} | {combo} | {_fmt(r.get('rms_m'))} | {_fmt(r.get('p95_abs_m'))} | "
+              f"{_fmt(r.get('max_abs_m'))} | {r.get('plants_run_over')} | "
+              f"{r.get('disengagements')} | {share} |")
+    return 0

@@ -1,0 +1,218 @@
+"""Issue 6's fault table, run on the simulated field: every row's faults,
+injected into a closed-loop run per seed, with the reaction and its time
+measured from the fault's onset (``rowpilot.simrun``'s ``reaction_times_s``).
+
+``rowpilot fault-table --seeds 20`` prints the table; the tests run the same
+cases. Each case is a scenario (``config/scenarios/faults-base.yaml``,
+fused guidance on path C) with overrides, the reaction expected, and the
+deadline. The runs are independent, so they spread over processes.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+BASE = Path(__file__).resolve().parents[1] / "config" / "scenarios" / "faults-base.yaml"
+FAULT_AT_S = 4.0  # engaged at 1 s, settled by 4 s
+AFTER_S = 3.0  # the run goes on this long after the last fault starts
+SPEED_MPS = 2.5
+TICK_S = 0.2  # the machines' 5 Hz loop
+PHASE_STEP = 0.618034  # golden-ratio steps: the seeds' onsets spread over the tick
+#: was_stuck: the VCU cannot see a frozen sensor before the wheel has moved; what it must
+#: bound is how far the wheel goes unseen (issue 6's 50 ms holds for was_open)
+WAS_STUCK_MAX_WHEEL_ERROR_DEG = 1.0
+SAME_TICK = 0.0  # deadline: the first tick after the onset
+UNTIMED = ("sample_never_read", "no_effect")  # reactions that are the absence of one
+
+
+@dataclass(frozen=True)
+class Case:
+    """One injected fault (or a pair, the first setting the scene)."""
+
+    row: str
+    name: str
+    mode: str
+    faults: tuple[dict[str, Any], ...]
+    expect: tuple[str, ...]
+    deadline_s: float | None
+    until_s: float = FAULT_AT_S + AFTER_S
+    extra: tuple[str, ...] = field(default=())
+
+    def overrides(self, seed: int) -> list[str]:
+        # each seed moves the onset against the 5 Hz tick grid, so the seeds sample
+        # every phase of the fault against the loop (the worst case included)
+        shift = round((seed * PHASE_STEP) % 1.0 * TICK_S, 4)
+        fl = ", ".join("{" + ", ".join(f"{k}: {v + shift if k == 'at_s' else v}"
+                                       for k, v in f.items()) + "}"
+                       for f in self.faults)
+        line = "none" if self.mode == "rows" else "planted"
+        return [f"seed={seed}", f"guidance.mode={self.mode}", f"guidance.rtk_line={line}",
+                f"drive.distance_m={self.until_s * SPEED_MPS:.1f}", f"faults=[{fl}]",
+                *self.extra]
+
+
+def _f(kind: str, at_s: float = FAULT_AT_S, **kw: Any) -> dict[str, Any]:
+    return {"at_s": at_s, "kind": kind, **kw}
+
+
+EARLY_S = FAULT_AT_S - 2.0  # the scene-setting fault of a pair
+
+CASES: tuple[Case, ...] = (
+    Case("VCU heartbeat lost or rebooted", "vcu_loss", "fused", (_f("vcu_loss"),),
+         ("disengaged",), 0.3),
+    Case("VCU heartbeat lost or rebooted", "vcu_reboot", "fused", (_f("vcu_reboot"),),
+         ("disengaged",), 0.3),
+    Case("loop overrun", "one missed deadline", "fused", (_f("loop_overrun", delay_s=0.3),),
+         ("resent_last_command",), 0.2),
+    Case("loop overrun", "two missed deadlines", "fused", (_f("loop_overrun", delay_s=0.5),),
+         ("disengaged",), 0.2),
+    Case("camera stale or lost, RTK fixed", "camera_loss", "fused",
+         (_f("camera_loss", duration_s=2),), ("mode_rtk",), 0.4),
+    Case("camera stale or lost, RTK fixed", "camera_freeze", "fused",
+         (_f("camera_freeze", duration_s=2),), ("mode_rtk",), 0.4),
+    Case("camera lost and RTK not fixed", "camera_loss, RTK float", "fused",
+         (_f("rtk_float", EARLY_S, duration_s=5), _f("camera_loss", duration_s=2)),
+         ("disengaged",), 0.4),
+    Case("camera lost and RTK not fixed", "camera_loss, vision only", "rows",
+         (_f("camera_loss", duration_s=2),), ("disengaged",), 0.4),
+    Case("RTK fixed drops, vision healthy", "rtk_float", "fused",
+         (_f("rtk_float", duration_s=2),), ("mode_vision",), 1.0),
+    Case("RTK fixed drops, vision healthy", "rtk_loss", "fused",
+         (_f("rtk_loss", duration_s=2),), ("mode_vision",), 1.0),
+    Case("RTK lost and no vision", "rtk_loss, RTK only", "rtk",
+         (_f("rtk_loss", duration_s=2),), ("disengaged",), 1.0),
+    Case("RTK lost and no vision", "rtk_loss, camera lost", "fused",
+         (_f("camera_loss", EARLY_S, duration_s=5), _f("rtk_loss", duration_s=2)),
+         ("disengaged",), 1.0),
+    Case("correction age > 10 s", "rtk_age, fused", "fused",
+         (_f("rtk_age", duration_s=12),), ("mode_vision",), 10.0, until_s=FAULT_AT_S + 12),
+    Case("correction age > 10 s", "rtk_age, RTK only", "rtk",
+         (_f("rtk_age", duration_s=12),), ("disengaged",), 10.0, until_s=FAULT_AT_S + 12),
+    Case("NMEA stale or bad checksums", "nmea_garbage", "fused",
+         (_f("nmea_garbage", duration_s=2),), ("disengaged",), 0.4),
+    Case("NMEA stale or bad checksums", "gnss_silence", "rtk",
+         (_f("gnss_silence", duration_s=2),), ("disengaged",), 0.4),
+    # one jumped epoch: dropped by the tick that reads it (or never read: the tick takes
+    # the newest fix), and never steered on. Two in a row is RTK lost, whose deadline
+    # is 1 s: the second jumped epoch the tick reads comes a tick after the first
+    Case("position jump", "one sample", "fused", (_f("position_jump", jump_m=1.0),),
+         ("sample_dropped", "sample_never_read"), 0.4),
+    Case("position jump", "two in a row, vision healthy", "fused",
+         (_f("position_jump", jump_m=1.0, duration_s=1),), ("mode_vision",), 1.0),
+    Case("position jump", "two in a row, RTK only", "rtk",
+         (_f("position_jump", jump_m=1.0, duration_s=1),), ("disengaged",), 1.0),
+    Case("WAS out of range, stuck or implausible", "was_open", "fused", (_f("was_open"),),
+         ("vcu_fault",), 0.05),
+    Case("WAS out of range, stuck or implausible", "was_stuck", "fused", (_f("was_stuck"),),
+         ("vcu_fault",), None, until_s=FAULT_AT_S + 6),
+    Case("operator turns the wheel", "operator_override", "fused",
+         (_f("operator_override", duration_s=0.5),), ("vcu_ready",), 0.05),
+    Case("speed out of range or reversing", "overspeed", "fused",
+         (_f("overspeed", value=6.0),), ("disengaged",), 0.2, until_s=FAULT_AT_S + 5),
+    Case("speed out of range or reversing", "reverse", "fused",
+         (_f("reverse", value=0.5),), ("disengaged",), 0.2, until_s=FAULT_AT_S + 8),
+    Case("NaN or out-of-range command", "bad_command", "fused",
+         (_f("bad_command", duration_s=1),), ("refused_and_disengaged",), 0.0),
+    Case("wall-clock jump", "clock_jump", "fused", (_f("clock_jump", value=3600.0),),
+         ("no_effect",), None),
+)
+
+
+@dataclass(frozen=True)
+class Outcome:
+    case: Case
+    seed: int
+    reaction: str | None
+    reaction_s: float | None
+    detail: dict[str, Any]
+    problem: str | None  # why it failed, None when it passed
+
+
+def judge(case: Case, r: dict[str, Any]) -> str | None:
+    """Why one measured reaction fails its row (None: it passes)."""
+    if r["reaction"] not in case.expect:
+        return f"reaction {r['reaction']!r}, expected {'/'.join(case.expect)}"
+    t = r["reaction_s"]
+    if case.deadline_s == SAME_TICK:
+        if t is None or t > r["first_tick_s"] + 1e-9:
+            return f"reaction after {t} s, not the first tick ({r['first_tick_s']} s)"
+        return None
+    if r["reaction"] in UNTIMED:
+        return None
+    if case.name == "was_stuck":
+        err = r.get("wheel_error_at_fault_deg")
+        if err is None or err > WAS_STUCK_MAX_WHEEL_ERROR_DEG:
+            return f"wheel went {err} deg before the VCU saw it"
+        return None
+    if case.deadline_s is not None and (t is None or t > case.deadline_s + 1e-9):
+        return f"reaction after {t} s, deadline {case.deadline_s} s"
+    return None
+
+
+def run_case(case: Case, seed: int) -> Outcome:
+    """One closed-loop run of one case; the reaction to its last fault."""
+    from pipeline.simrun import run_scenario
+
+    res = run_scenario(BASE, case.overrides(seed))
+    reactions = res.get("reaction_times_s") or []
+    r = reactions[-1] if reactions else {"reaction": None, "reaction_s": None}
+    if case.row == "NaN or out-of-range command" and not res.get("commands_finite", True):
+        return Outcome(case, seed, r["reaction"], r["reaction_s"], r,
+                       "a non-finite command reached the VCU")
+    return Outcome(case, seed, r.get("reaction"), r.get("reaction_s"), r, judge(case, r))
+
+
+def _run(args: tuple[int, int]) -> Outcome:
+    return run_case(CASES[args[0]], args[1])
+
+
+def sweep(seeds: Sequence[int], cases: Sequence[int] | None = None, jobs: int | None = None
+          ) -> list[Outcome]:
+    """Every case (indices into CASES) at every seed, over ``jobs`` processes."""
+    idx = range(len(CASES)) if cases is None else cases
+    work = [(i, s) for i in idx for s in seeds]
+    jobs = jobs or min(len(work), os.cpu_count() or 1)
+    if jobs <= 1:
+        return [_run(w) for w in work]
+    import multiprocessing as mp
+
+    with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn")) as ex:
+        return list(ex.map(_run, work, chunksize=2))
+
+
+def _stat(xs: list[float]) -> str:
+    if not xs:
+        return "-"
+    xs = sorted(xs)
+    return f"{xs[0]:.3f} / {xs[len(xs) // 2]:.3f} / {xs[-1]:.3f}"
+
+
+def table(outcomes: Sequence[Outcome]) -> str:
+    """Markdown: one line per case, reaction times min / median / max over the seeds."""
+    lines = ["| row | case | reaction | reaction s (min / median / max) | deadline s | "
+             "passed |", "|---|---|---|---|---|---|"]
+    by: dict[tuple[str, str], list[Outcome]] = {}
+    for o in outcomes:
+        by.setdefault((o.case.row, o.case.name), []).append(o)
+    for os_ in by.values():
+        case = os_[0].case
+        ts = [o.reaction_s for o in os_ if o.reaction_s is not None
+              and math.isfinite(o.reaction_s)]
+        labels = sorted({str(o.reaction) for o in os_})
+        ok = sum(o.problem is None for o in os_)
+        dl = ("-" if case.deadline_s is None else "same tick" if case.deadline_s == SAME_TICK
+              else f"{case.deadline_s:g}")
+        extra = ""
+        if case.name == "was_stuck":
+            errs = [o.detail.get("wheel_error_at_fault_deg") or 0.0 for o in os_]
+            extra = f"; wheel error at fault max {max(errs):.2f} deg"
+            dl = f"wheel <= {WAS_STUCK_MAX_WHEEL_ERROR_DEG} deg"
+        lines.append(f"| {case.row} | {case.name} | {', '.join(labels)} | {_stat(ts)}{extra} "
+                     f"| {dl} | {ok}/{len(os_)} |")
+    return "\n".join(lines)

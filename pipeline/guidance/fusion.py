@@ -1,0 +1,141 @@
+"""Vision and RTK fused in one filter (spec section 5).
+
+State ``x = [e, psi, b]``: the control point's offset from the RTK line (m,
+left positive), the heading error against it (rad, left positive), and the
+offset of the crop rows (or edge line) from the RTK line (m): the bias
+between the line the planter was meant to follow and the rows it planted.
+Vision measures ``e - b`` and ``psi``, with noise that grows as its quality
+(correlation or confidence index) falls; RTK measures ``e`` and, with a
+heading, ``psi``, with GST's noise. Each measurement is gated by its
+innovation (chi-square); a source rejected too often in a row is unhealthy.
+Between measurements the state moves with the vehicle's speed and yaw rate.
+All of it is pure: the state is a tuple passed in and returned.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.config.machine import FusionConfig
+
+N = 3
+BIG = 1e6
+
+
+@dataclass(frozen=True)
+class FilterState:
+    x: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    p: tuple[float, ...] = (BIG, 0, 0, 0, BIG, 0, 0, 0, 0.01)
+    t_ns: int | None = None
+    initialised: bool = False
+    gated_vision: int = 0
+    gated_rtk: int = 0
+
+    @property
+    def P(self) -> np.ndarray:  # noqa: N802 (the covariance's usual name)
+        return np.array(self.p).reshape(N, N)
+
+    @property
+    def bias_m(self) -> float:
+        return self.x[2]
+
+    @property
+    def bias_sigma_m(self) -> float:
+        return float(math.sqrt(max(self.P[2, 2], 0.0)))
+
+
+def initial(cfg: FusionConfig, bias_m: float = 0.0, bias_sigma_m: float | None = None
+            ) -> FilterState:
+    sb = cfg.bias_prior_m if bias_sigma_m is None else bias_sigma_m
+    return FilterState(x=(0.0, 0.0, bias_m), p=(BIG, 0, 0, 0, BIG, 0, 0, 0, sb * sb))
+
+
+def predict(s: FilterState, cfg: FusionConfig, now_ns: int, speed_mps: float,
+            yaw_rate_rad_s: float, curvature_per_m: float) -> FilterState:
+    """Move the state to ``now_ns`` with the vehicle's motion against the line."""
+    if s.t_ns is None:
+        return FilterState(s.x, s.p, now_ns, s.initialised, s.gated_vision, s.gated_rtk)
+    dt = max(0.0, (now_ns - s.t_ns) / 1e9)
+    e, psi, b = s.x
+    v = speed_mps
+    e2 = e + v * math.sin(psi) * dt
+    psi2 = psi + (yaw_rate_rad_s - v * curvature_per_m) * dt
+    F = np.array([[1.0, v * math.cos(psi) * dt, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    q = np.diag([(cfg.process_offset_mps ** 2) * dt,
+                 (math.radians(cfg.process_heading_deg_s) ** 2) * dt,
+                 (cfg.bias_walk_m_per_s ** 2) * dt])
+    P = F @ s.P @ F.T + q
+    return FilterState((e2, psi2, b), tuple(P.reshape(-1)), now_ns, s.initialised,
+                       s.gated_vision, s.gated_rtk)
+
+
+def update(s: FilterState, z: np.ndarray, H: np.ndarray, R: np.ndarray, gate: float
+           ) -> tuple[FilterState, bool, float]:
+    """One measurement: (state, accepted, normalised innovation squared)."""
+    x = np.array(s.x)
+    P = s.P
+    nu = z - H @ x
+    if H.shape[0] >= 2 and abs(H[1, 1]) > 0:
+        nu[1] = math.atan2(math.sin(nu[1]), math.cos(nu[1]))
+    S = H @ P @ H.T + R
+    try:
+        Si = np.linalg.inv(S)
+    except np.linalg.LinAlgError:
+        return s, False, math.inf
+    d2 = float(nu @ Si @ nu)
+    if s.initialised and d2 > gate:
+        return s, False, d2
+    K = P @ H.T @ Si
+    x2 = x + K @ nu
+    P2 = (np.eye(N) - K @ H) @ P
+    P2 = 0.5 * (P2 + P2.T)
+    return FilterState((float(x2[0]), float(x2[1]), float(x2[2])), tuple(P2.reshape(-1)),
+                       s.t_ns, True, s.gated_vision, s.gated_rtk), True, d2
+
+
+def vision_sigma(cfg: FusionConfig, quality: float) -> float:
+    """Vision's offset noise: ``sigma`` at quality 1, growing without bound toward
+    ``vision_quality_floor``."""
+    q = (quality - cfg.vision_quality_floor) / (1.0 - cfg.vision_quality_floor)
+    return math.inf if q <= 0 else cfg.vision_sigma_m / q
+
+
+def measure_vision(s: FilterState, cfg: FusionConfig, offset_m: float, heading_rad: float | None,
+                   quality: float) -> tuple[FilterState, bool]:
+    sig = vision_sigma(cfg, quality)
+    if not math.isfinite(sig):
+        return s, False
+    if heading_rad is None:
+        z, H = np.array([offset_m]), np.array([[1.0, 0.0, -1.0]])
+        R = np.array([[sig * sig]])
+        gate = cfg.gate_chi2 / 2
+    else:
+        sh = math.radians(cfg.vision_heading_sigma_deg) * (sig / cfg.vision_sigma_m)
+        z = np.array([offset_m, heading_rad])
+        H = np.array([[1.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+        R = np.diag([sig * sig, sh * sh])
+        gate = cfg.gate_chi2
+    s2, ok, _ = update(s, z, H, R, gate)
+    gv = 0 if ok else s.gated_vision + 1
+    return FilterState(s2.x, s2.p, s2.t_ns, s2.initialised, gv, s2.gated_rtk), ok
+
+
+def measure_rtk(s: FilterState, cfg: FusionConfig, offset_m: float, heading_rad: float | None,
+                sigma_m: float) -> tuple[FilterState, bool]:
+    sig = max(sigma_m, cfg.rtk_sigma_min_m)
+    if heading_rad is None:
+        z, H = np.array([offset_m]), np.array([[1.0, 0.0, 0.0]])
+        R = np.array([[sig * sig]])
+        gate = cfg.gate_chi2 / 2
+    else:
+        sh = math.radians(cfg.rtk_heading_sigma_deg)
+        z = np.array([offset_m, heading_rad])
+        H = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+        R = np.diag([sig * sig, sh * sh])
+        gate = cfg.gate_chi2
+    s2, ok, _ = update(s, z, H, R, gate)
+    gr = 0 if ok else s.gated_rtk + 1
+    return FilterState(s2.x, s2.p, s2.t_ns, s2.initialised, s2.gated_vision, gr), ok

@@ -1,0 +1,99 @@
+"""Record the path driven, to follow it later as an RTK line (``kind: path``).
+
+A tick hook of the service (the I/O shell, not the pure step): every new RTK
+fixed fix becomes the control point (antenna lever arm and roll removed, as
+:func:`pipeline.guidance.rtk.read_fix` does), and a point is appended to the
+CSV (``lat_deg,lon_deg``) each ``record_spacing_m``. Each row is flushed, and
+synced to disk every FSYNC_EVERY_S, so a crash or a power cut loses at most
+the last seconds. An existing file is continued (a pass may be driven in
+parts).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import os
+from pathlib import Path
+from typing import IO, TYPE_CHECKING, Any
+
+from pipeline.config.machine import MachineConfig
+from pipeline.guidance.lines import LocalFrame
+from pipeline.guidance.rtk import QUALITY_RTK_FIXED, control_point, roll_rad
+
+if TYPE_CHECKING:
+    from pipeline.step import Inputs, Outputs
+
+log = logging.getLogger("rowpilot.record")
+FSYNC_EVERY_S = 2.0
+
+
+class PathRecorder:
+    """Service tick hook: ``hook(service, inputs, outputs)``."""
+
+    def __init__(self, path: Path, machine: MachineConfig) -> None:
+        self.path = path
+        self.cfg = machine.guidance.rtk
+        self.antenna = machine.gnss.antenna
+        self.frame: LocalFrame | None = None
+        self.last_xy: tuple[float, float] | None = None
+        self.last_seq: int | None = None
+        self.last_sync_ns = 0
+        self.rows = 0
+        self.errors = 0
+        self._f: IO[str] | None = None
+
+    def _open(self) -> IO[str]:
+        if self._f is None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            new = not self.path.exists() or self.path.stat().st_size == 0
+            self._f = open(self.path, "a", encoding="ascii", newline="")  # noqa: SIM115
+            if new:
+                self._f.write("lat_deg,lon_deg\n")
+        return self._f
+
+    def __call__(self, service: Any, inputs: Inputs, out: Outputs) -> None:
+        fix = inputs.fix
+        if (fix is None or fix.seq == self.last_seq or fix.quality != QUALITY_RTK_FIXED
+                or fix.lat_deg is None or fix.lon_deg is None or not out.inputs_alive[1]):
+            return
+        self.last_seq = fix.seq
+        if fix.heading_deg is not None:
+            yaw = math.radians(90.0 - fix.heading_deg)
+        elif fix.course_deg is not None and (fix.speed_mps or 0.0) >= self.cfg.min_course_speed_mps:
+            yaw = math.radians(90.0 - fix.course_deg)
+        else:
+            return  # standing still: no heading, no point
+        roll = roll_rad(self.cfg, fix)
+        if roll is None:
+            return
+        if self.frame is None:
+            self.frame = LocalFrame(fix.lat_deg, fix.lon_deg)
+        x, y = control_point(*self.frame.to_local(fix.lat_deg, fix.lon_deg), yaw,
+                             self.antenna, roll)
+        if self.last_xy is not None and math.hypot(x - self.last_xy[0], y - self.last_xy[1]) \
+                < self.cfg.record_spacing_m:
+            return
+        self.last_xy = (x, y)
+        lat, lon = self.frame.to_geodetic(x, y)
+        try:
+            f = self._open()
+            f.write(f"{lat:.9f},{lon:.9f}\n")
+            f.flush()
+            self.rows += 1
+            if inputs.t_ns - self.last_sync_ns >= FSYNC_EVERY_S * 1e9:
+                os.fsync(f.fileno())
+                self.last_sync_ns = inputs.t_ns
+        except OSError as exc:  # a full disk must not stop the steering
+            self.errors += 1
+            if self.errors == 1:
+                log.error("recording the path to %s failed: %s", self.path, exc)
+
+    def close(self) -> None:
+        if self._f is not None:
+            with contextlib.suppress(OSError):
+                self._f.flush()
+                os.fsync(self._f.fileno())
+            self._f.close()
+            self._f = None

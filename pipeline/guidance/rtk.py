@@ -1,0 +1,162 @@
+"""RTK measurements against the guidance line (spec section 4).
+
+Each new fix becomes the control point's position (the antenna's lever arm
+removed, turned by the heading and the roll when a roll source is
+configured: on 0.4 deg of roll a 2.2 m high antenna moves 1.5 cm sideways),
+its cross-track error, and its heading error when a heading is known (a dual
+antenna's HDT, else the course over ground above a minimum speed). A fix is
+usable only when it is RTK fixed with corrections younger than the limit;
+a fix inconsistent with the last one moved by the speed is a position jump
+and is dropped (two in a row: RTK lost).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+from drivers.samples import GnssFix
+from drivers.settings import Antenna
+from pipeline.config.machine import RtkConfig
+from pipeline.guidance.lines import LocalFrame, Polyline
+
+QUALITY_RTK_FIXED = 4
+SIGMA_BY_QUALITY_M = {4: 0.02, 5: 0.3, 2: 1.0, 1: 3.0}
+JUMPS_FOR_LOSS = 2
+
+
+def wrap(a: float) -> float:
+    return math.atan2(math.sin(a), math.cos(a))
+
+
+@dataclass(frozen=True)
+class RtkMemory:
+    last_x: float | None = None
+    last_y: float | None = None
+    last_t_ns: int | None = None
+    last_seq: int | None = None
+    last_speed: float = 0.0
+    last_yaw: float | None = None
+    jumps_in_row: int = 0
+    last_good_ns: int | None = None
+    hint: int | None = None
+    course_prev_deg: float | None = None
+
+
+@dataclass(frozen=True)
+class RtkReading:
+    """This tick's RTK view. ``usable``: fixed, fresh, young corrections, no jump."""
+
+    usable: bool
+    reason: str
+    offset_m: float | None = None
+    heading_err_rad: float | None = None
+    sigma_m: float = 1.0
+    yaw_rad: float | None = None
+    curvature_per_m: float = 0.0
+    x_m: float | None = None
+    y_m: float | None = None
+    new: bool = False
+    t_ns: int | None = None
+    reverse: bool = False
+    jump: bool = False
+
+
+def control_point(x: float, y: float, yaw: float | None, ant: Antenna, roll_rad: float
+                  ) -> tuple[float, float]:
+    """Ground position of the vehicle reference point from the antenna's (east, north)."""
+    if yaw is None:
+        return x, y
+    # antenna offset in the vehicle frame, the lateral part moved by the roll
+    # (roll positive: right side down, so a high antenna moves right)
+    ax = ant.x_m
+    ay = ant.y_m * math.cos(roll_rad) - ant.z_m * math.sin(roll_rad)
+    c, s = math.cos(yaw), math.sin(yaw)
+    return x - (c * ax - s * ay), y - (s * ax + c * ay)
+
+
+def roll_rad(cfg: RtkConfig, fix: GnssFix) -> float | None:
+    """The roll to correct the lever arm with (right side down positive); None when
+    the configured source (a dual antenna) sent none."""
+    if cfg.roll_source == "fixed":
+        return math.radians(cfg.roll_fixed_deg)
+    if cfg.roll_source == "dual_antenna":
+        if fix.roll_deg is None:
+            return None
+        return math.radians(-fix.roll_deg if cfg.roll_invert else fix.roll_deg)
+    return 0.0
+
+
+def read_fix(cfg: RtkConfig, frame: LocalFrame | None, line: Polyline | None, ant: Antenna,
+             mem: RtkMemory, fix: GnssFix | None, alive: bool, now_ns: int
+             ) -> tuple[RtkMemory, RtkReading]:
+    """One tick of RTK (pure)."""
+    def lost(reason: str, m: RtkMemory) -> tuple[RtkMemory, RtkReading]:
+        return m, RtkReading(False, reason)
+
+    if fix is None or not alive:
+        return lost("rtk_stale", mem)
+    if not fix.has_position:
+        return lost("rtk_no_fix", mem)
+    new = fix.seq != mem.last_seq
+    course = fix.course_deg
+    speed = fix.speed_mps or 0.0
+    reverse = False
+    if new and course is not None and mem.course_prev_deg is not None \
+            and speed >= cfg.min_course_speed_mps:
+        # a vehicle cannot turn more than 120 deg in one fix interval: it reversed
+        reverse = abs(wrap(math.radians(course - mem.course_prev_deg))) > math.radians(120)
+    if fix.heading_deg is not None:
+        yaw: float | None = math.radians(90.0 - fix.heading_deg)
+    elif course is not None and speed >= cfg.min_course_speed_mps:
+        yaw = math.radians(90.0 - course)
+        if reverse or (mem.last_yaw is not None
+                       and abs(wrap(yaw - mem.last_yaw)) > math.radians(120)):
+            yaw = wrap(yaw + math.pi)  # moving backwards: the body points the other way
+    else:
+        yaw = mem.last_yaw
+    if frame is None or line is None:
+        return replace(mem, last_seq=fix.seq, last_speed=speed, last_yaw=yaw,
+                       course_prev_deg=course if new else mem.course_prev_deg), \
+            RtkReading(False, "rtk_no_line", yaw_rad=yaw, new=new, reverse=reverse)
+    assert fix.lat_deg is not None and fix.lon_deg is not None
+    ax, ay = frame.to_local(fix.lat_deg, fix.lon_deg)
+    roll = roll_rad(cfg, fix)
+    if roll is None:  # on a slope the antenna's height moves it sideways
+        return replace(mem, last_seq=fix.seq), RtkReading(False, "rtk_no_roll", new=new)
+    x, y = control_point(ax, ay, yaw, ant, roll)
+    m = replace(mem, last_seq=fix.seq, last_speed=speed, last_yaw=yaw,
+                course_prev_deg=course if new else mem.course_prev_deg)
+    jump = False
+    if new and mem.last_x is not None and mem.last_t_ns is not None and mem.last_y is not None:
+        dt = max(0.0, (fix.t_rx_ns - mem.last_t_ns) / 1e9)
+        py_yaw = mem.last_yaw if mem.last_yaw is not None else 0.0
+        px = mem.last_x + mem.last_speed * dt * math.cos(py_yaw)
+        py = mem.last_y + mem.last_speed * dt * math.sin(py_yaw)
+        # the speed may be off by a tenth; beyond that and the threshold: a jump
+        if math.hypot(x - px, y - py) > cfg.jump_threshold_m + 0.1 * mem.last_speed * dt:
+            jump = True
+    if jump:
+        m = replace(m, jumps_in_row=m.jumps_in_row + 1)
+        if m.jumps_in_row >= JUMPS_FOR_LOSS:
+            # a real relocation: start again from here
+            m = replace(m, last_x=x, last_y=y, last_t_ns=fix.t_rx_ns)
+            return m, RtkReading(False, "rtk_position_jump", jump=True, reverse=reverse)
+        return m, RtkReading(False, "rtk_jump_dropped", jump=True, reverse=reverse)
+    if new:
+        m = replace(m, last_x=x, last_y=y, last_t_ns=fix.t_rx_ns, jumps_in_row=0)
+    proj = line.project(x, y, mem.hint)
+    m = replace(m, hint=proj.segment)
+    herr = None if yaw is None else wrap(yaw - proj.heading_rad)
+    sig = SIGMA_BY_QUALITY_M.get(fix.quality, 3.0)
+    if fix.sigma_lat_m is not None and fix.sigma_lon_m is not None:
+        sig = max(math.hypot(fix.sigma_lat_m, fix.sigma_lon_m) / math.sqrt(2), 1e-3)
+    base = RtkReading(False, "", proj.offset_m, herr, sig, yaw, proj.curvature_per_m, x, y,
+                      new, fix.t_rx_ns, reverse)
+    if fix.quality != QUALITY_RTK_FIXED:
+        reason = "rtk_float" if fix.quality == 5 else "rtk_not_fixed"
+        return m, replace(base, reason=reason)
+    if fix.age_s is not None and fix.age_s > cfg.max_correction_age_s:
+        return m, replace(base, reason="rtk_correction_age")
+    m = replace(m, last_good_ns=now_ns)
+    return m, replace(base, usable=True, reason="ok")
