@@ -1,0 +1,69 @@
+"""The systemd unit and the CAN .network file: what issue 7 asks of them, and
+``systemd-analyze security --offline=true`` scoring the unit 2.0 or lower (CI
+installs systemd for the command; a machine without it skips, saying why)."""
+
+from __future__ import annotations
+
+import configparser
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from .conftest import ROOT
+
+UNIT = ROOT / "systemd" / "rowpilot.service"
+NETWORK = ROOT / "systemd" / "80-can0.network"
+MAX_EXPOSURE = 2.0
+
+
+def unit_values(path: Path) -> dict[str, list[str]]:
+    """key -> every value it is given (systemd keys repeat)."""
+    out: dict[str, list[str]] = {}
+    for raw in path.read_text(encoding="utf-8").splitlines():
+        line = raw.strip()
+        if not line or line.startswith(("#", ";", "[")):
+            continue
+        k, _, v = line.partition("=")
+        out.setdefault(k.strip(), []).append(v.strip())
+    return out
+
+
+def test_unit_is_a_hardened_notify_service() -> None:
+    u = unit_values(UNIT)
+    one = {k: v[-1] for k, v in u.items()}
+    assert one["Type"] == "notify"
+    wd = float(one["WatchdogSec"].rstrip("s"))
+    assert 0.4 <= wd <= 2.0  # a few 5 Hz ticks
+    assert one["Restart"] == "on-failure"
+    assert int(one["StartLimitBurst"]) >= 1 and one["StartLimitIntervalSec"]
+    assert one["DynamicUser"] == "yes" or one.get("User", "root") != "root"
+    assert set(one["RestrictAddressFamilies"].split()) == {"AF_CAN", "AF_UNIX", "AF_NETLINK"}
+    assert one["CapabilityBoundingSet"] == "" and one["AmbientCapabilities"] == ""
+    assert one["NoNewPrivileges"] == "yes"
+    assert one["ProtectSystem"] == "strict" and one["StateDirectory"] == "rowpilot"
+    assert one["DevicePolicy"] == "closed"
+    assert {v.split()[0] for v in u["DeviceAllow"]} == {
+        "char-ttyACM", "char-ttyUSB", "char-usb_device"}
+    assert "ip link" not in UNIT.read_text()  # networkd brings the bus up, not the daemon
+
+
+def test_can_network_file_sets_the_contract_bitrate() -> None:
+    cp = configparser.ConfigParser()
+    cp.optionxform = str  # type: ignore[assignment,method-assign]
+    cp.read(NETWORK)
+    assert cp["Match"]["Name"] == "can0"
+    assert cp["CAN"]["BitRate"] == "250K"  # the VCU contract's bus speed
+
+
+def test_security_exposure_at_most_2() -> None:
+    exe = shutil.which("systemd-analyze")
+    if exe is None:
+        pytest.skip("systemd-analyze is not installed (make test installs the systemd package)")
+    res = subprocess.run([exe, "security", "--offline=true", "--no-pager", str(UNIT)],
+                         capture_output=True, text=True, timeout=60)
+    m = re.search(r"Overall exposure level for \S+: (\d+(?:\.\d+)?)", res.stdout + res.stderr)
+    assert m, res.stdout[-2000:] + res.stderr[-2000:]
+    assert float(m.group(1)) <= MAX_EXPOSURE, m.group(0)
