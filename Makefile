@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 PIP := $(PY) -m pip --disable-pip-version-check -q
 
-.PHONY: demo test lint typecheck unit bench system-deps clean
+.PHONY: demo test lint typecheck unit bench system-deps clean replay-fixture
 
 $(VENV)/.runtime: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -42,6 +42,12 @@ unit: $(VENV)/.test system-deps
 
 ## test: lint, type-check (strict on pipeline/ and drivers/) and the whole suite
 test: lint typecheck unit
+
+## replay-fixture: regenerate the committed recording the replay test checks bit for bit
+replay-fixture: $(VENV)/.runtime
+	$(VENV)/bin/rowpilot sim --scenario config/scenarios/replay-fixture.yaml --kernels numpy \
+	  --record hil_tests/data/replay-fused.mcap
+	$(VENV)/bin/rowpilot replay hil_tests/data/replay-fused.mcap --check
 
 bench: $(VENV)/.runtime
 	$(PY) bench/loop.py

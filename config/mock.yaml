@@ -10,3 +10,5 @@ vcu:
   driver: mock
 wheel_angle:
   driver: mock
+recording:
+  enabled: false             # tests and the bench write nothing

@@ -23,15 +23,22 @@ def _status(line: str) -> None:
 
 
 def use_camera_calibration(service: Service, machine: MachineConfig) -> None:
-    """Vision needs the camera's calibration: the device's own, read once it is open."""
+    """Once the devices are open: vision from the camera's own calibration, and the
+    recorder (which keeps that calibration for replay)."""
     source = machine.guidance.source or machine.perception.mode
-    if source == "rtk":
-        return
-    cal = service.devices.camera.calibration()
-    service.pipeline = Pipeline(machine, build_guide(machine, cal))
-    service.state = service.pipeline.initial_state()
-    log.info("vision uses the camera's calibration (fx %.1f px, baseline %.4f m)",
-             cal.fx_px, cal.baseline_m)
+    cal = None
+    if source != "rtk":
+        cal = service.devices.camera.calibration()
+        service.pipeline = Pipeline(machine, build_guide(machine, cal))
+        service.state = service.pipeline.initial_state()
+        log.info("vision uses the camera's calibration (fx %.1f px, baseline %.4f m)",
+                 cal.fx_px, cal.baseline_m)
+    if machine.recording.enabled and service.recorder is None:
+        from pipeline.recording import Recorder
+
+        service.recorder = Recorder(machine.recording, machine, cal,
+                                    extra_meta={"kernels": "auto"})
+        log.info("recording to %s", service.recorder.folder)
 
 
 def run_config(path: Path, duration_s: float | None = None,

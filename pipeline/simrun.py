@@ -35,12 +35,13 @@ from drivers.sim.field import FieldSpec, PathSpec, Plants
 from drivers.sim.gnss import CORRECTION_AGE_BASE_S
 from drivers.sim.world import World, WorldSpec
 from pipeline.app import build_devices, build_guide
-from pipeline.config.machine import GeoPoint, LineConfig, MachineConfig
+from pipeline.config.machine import GeoPoint, LineConfig, MachineConfig, RecordingConfig
 from pipeline.config.scenario import Scenario, load_scenario
 from pipeline.guidance.core import GuidanceEstimate, GuidanceMemory
 from pipeline.guidance.lines import write_path_csv
 from pipeline.guidance.record import PathRecorder
 from pipeline.notify import Notifier
+from pipeline.recording import Recorder
 from pipeline.safety import SupervisorState
 from pipeline.service import Service
 from pipeline.step import Inputs, Outputs, Pipeline
@@ -143,7 +144,7 @@ class SimRun:
     """One scenario, assembled and ready to run."""
 
     def __init__(self, scen: Scenario, realtime: bool = False, kernels: str = "auto",
-                 recorder: Any = None) -> None:
+                 record: Path | None = None) -> None:
         self.scen = scen
         sc = scen.config
         m = scen.machine
@@ -172,8 +173,13 @@ class SimRun:
         self.world.attach_gnss_driver(self.devices.gnss)
         guide = build_guide(self.machine, self.cal, kernels)
         self.pipeline = Pipeline(self.machine, _FaultyGuide(guide, self.world))
+        self.recorder: Recorder | None = None
+        if record is not None:
+            self.recorder = Recorder(RecordingConfig(enabled=True), self.machine, self.cal,
+                                     file=record, extra_meta={
+                                         "scenario": str(scen.path), "kernels": kernels})
         self.service = Service(self.pipeline, self.devices, self.clock, Notifier(""),
-                               recorder=recorder)
+                               recorder=self.recorder)
         self.ticks = TickLog()
         self.hang_ends_ns: list[int] = []
         self.service.hooks.append(self._on_tick)

@@ -104,6 +104,12 @@ control:
   lookahead_time_s: 0.4
   lookahead_max_m: 8.0
 
+recording:                   # every tick to MCAP: rowpilot replay / evaluate (docs/install.md)
+  enabled: true              # under systemd: /var/lib/rowpilot/recordings
+  max_file_mb: 512
+  max_total_mb: 16384        # the oldest files go first
+  flush_every_s: 2.0         # a crash loses at most this much
+
 service:
   rate_hz: 5.0
   status_period_s: 1.0

@@ -25,6 +25,8 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--json", action="store_true", help="print exactly one JSON object")
     p.add_argument("--png", metavar="OUT.png", help="draw the run")
     p.add_argument("--kernels", choices=("auto", "numba", "numpy"), default="auto")
+    p.add_argument("--record", metavar="OUT.mcap",
+                   help="record every tick (replay it: rowpilot replay OUT.mcap --check)")
 
 
 def _bar(frac: float, width: int = 40) -> str:
@@ -65,7 +67,8 @@ def run(args: argparse.Namespace) -> int:
         for p in exc.problems:
             print(p, file=sys.stderr)
         return 1
-    run_ = SimRun(scen, kernels=args.kernels)
+    run_ = SimRun(scen, kernels=args.kernels,
+                  record=Path(args.record) if args.record else None)
     tty = sys.stderr.isatty() and not args.json
     if tty:
         run_.progress = lambda f: print("\r" + _bar(f), end="", file=sys.stderr, flush=True)

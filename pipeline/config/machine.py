@@ -238,6 +238,25 @@ class SafetyConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
+class RecordingConfig:
+    """Every tick's inputs and outputs to MCAP (``pipeline/recording.py``)."""
+
+    enabled: bool = param(False)
+    dir: Path | None = param(None, doc="none: $STATE_DIRECTORY/recordings, else ./recordings")
+    max_file_mb: float = param(512.0, gt=0.01, le=100000, doc="a new file beyond this size")
+    max_total_mb: float = param(8192.0, gt=0.01, le=10000000,
+                                doc="the oldest files are deleted beyond this total")
+    chunk_kb: int = param(1024, ge=16, le=65536, doc="zstd-compressed chunks of this size")
+    flush_every_s: float = param(2.0, gt=0, le=60,
+                                 doc="a chunk is closed at least this often (lost on a crash)")
+
+    def check(self) -> list[tuple[str, str]]:
+        if self.max_total_mb < 2 * self.max_file_mb:
+            return [("max_total_mb", "must hold two files at least (2 x max_file_mb)")]
+        return []
+
+
+@dataclass(frozen=True, kw_only=True)
 class ServiceConfig:
     rate_hz: float = param(5.0, gt=0.5, le=100)
     status_period_s: float = param(1.0, gt=0, le=60, doc="how often a status line is printed")
@@ -259,6 +278,7 @@ class MachineConfig:
     guidance: GuidanceConfig = param(GuidanceConfig())
     control: ControlConfig
     safety: SafetyConfig = param(SafetyConfig())
+    recording: RecordingConfig = param(RecordingConfig())
     service: ServiceConfig
 
     def check(self) -> list[tuple[str, str]]:
@@ -346,3 +366,24 @@ def load_machine(path: Path) -> MachineConfig:
     """
     node = compose_machine(path)
     return build_machine(node, path)[0]
+
+
+def to_plain(obj: object) -> object:
+    """A config (or any frozen dataclass tree) as plain YAML/JSON data."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, tuple | list):
+        return [to_plain(v) for v in obj]
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def machine_from_plain(data: object, name: str = "recorded-machine.yaml") -> MachineConfig:
+    """The machine :func:`to_plain` wrote (a recording's), checked like a file."""
+    import yaml
+
+    node = yaml.compose(yaml.safe_dump(data, sort_keys=False))
+    if node is None:
+        raise ConfigError([Source(name).problem("", "empty machine")])
+    return build_machine(node, Path(name))[0]

@@ -51,7 +51,9 @@ def crop_model(cfg: RowsConfig) -> F64:
     n = int(math.floor(cfg.model_periods * cfg.row_spacing_m / cfg.cell_m + 1e-9)) + 1
     phase = np.arange(n) * cfg.cell_m / cfg.row_spacing_m  # in periods
     if cfg.model == "cosine":
-        return np.asarray(np.cos(2 * np.pi * phase))
+        # math.cos, not numpy's: numpy picks SIMD cosines by CPU, and a recording
+        # must replay bit for bit on another machine
+        return np.array([math.cos(2 * math.pi * float(p)) for p in phase])
     frac = phase % 1.0
     half = cfg.rect_row_fraction / 2
     return np.where((frac < half) | (frac > 1 - half), 1.0, 0.0)

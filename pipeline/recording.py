@@ -1,0 +1,433 @@
+"""Recording every tick to MCAP, and reading it back.
+
+Channels (JSON messages, JSON-schema schemas, so Foxglove shows them):
+
+* ``/camera/depth``: ``foxglove.RawImage`` (16UC1 or 32FC1, bit for bit), once
+  per new frame;
+* ``/gnss/fix``: ``foxglove.LocationFix``, with the whole fix under ``rowpilot``;
+* ``/vcu/status``, ``/vcu/was``: the VCU's status and the wheel angle;
+* ``/rowpilot/tick``: per tick, which samples the step saw (by ``seq``), the
+  operator requests and the overruns (``inputs``), and everything the step
+  decided (``outputs``: command, supervisor state and events, guidance mode
+  and reason, offsets, observation, fusion state).
+
+A sample is written once, the first tick it is seen; the tick names it by
+``seq``. The file's ``rowpilot`` metadata holds the machine config and the
+camera calibration the run used, and the files it read (an RTK path, a
+learned bias) are attachments, so :mod:`pipeline.replay` needs nothing else.
+
+Chunks are zstd-compressed and closed at least every ``flush_every_s`` (and
+synced to disk), so a killed process leaves a file readable up to its last
+complete chunk. Files rotate at ``max_file_mb``; the oldest are deleted when
+the folder holds more than ``max_total_mb``. Any error writing (a full disk)
+stops the recording, logged and counted, never the steering.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import enum
+import json
+import logging
+import math
+import os
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from drivers.mcap_frames import TOPIC as FRAME_TOPIC
+from drivers.mcap_frames import frame_from_message, frame_message
+from drivers.samples import CameraCalibration, DepthFrame, GnssFix, VcuState, VcuStatus, WheelAngle
+from pipeline.config.machine import MachineConfig, RecordingConfig, to_plain
+
+__all__ = ["FIX_TOPIC", "FRAME_TOPIC", "TICK_TOPIC", "VCU_TOPIC", "WAS_TOPIC", "Recorder",
+           "Recording", "iter_ticks", "outputs_plain", "plain", "read"]
+
+log = logging.getLogger("rowpilot.recording")
+
+FORMAT_VERSION = 1
+PREFIX = "rowpilot-"
+FIX_TOPIC = "/gnss/fix"
+VCU_TOPIC = "/vcu/status"
+WAS_TOPIC = "/vcu/was"
+TICK_TOPIC = "/rowpilot/tick"
+MB = 1024 * 1024
+
+_TIME = {"type": "object", "properties": {"sec": {"type": "integer"},
+                                          "nsec": {"type": "integer"}}}
+SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
+    FRAME_TOPIC: ("foxglove.RawImage", {
+        "type": "object", "properties": {
+            "timestamp": _TIME, "frame_id": {"type": "string"}, "width": {"type": "integer"},
+            "height": {"type": "integer"}, "encoding": {"type": "string"},
+            "step": {"type": "integer"},
+            "data": {"type": "string", "contentEncoding": "base64"}}}),
+    FIX_TOPIC: ("foxglove.LocationFix", {
+        "type": "object", "properties": {
+            "timestamp": _TIME, "frame_id": {"type": "string"},
+            "latitude": {"type": "number"}, "longitude": {"type": "number"},
+            "altitude": {"type": "number"},
+            "position_covariance": {"type": "array", "items": {"type": "number"},
+                                    "minItems": 9, "maxItems": 9},
+            "position_covariance_type": {"type": "integer"},
+            "rowpilot": {"type": "object", "description": "the whole GnssFix"}}}),
+    VCU_TOPIC: ("rowpilot.VcuStatus", {"type": "object", "description": "drivers.samples"}),
+    WAS_TOPIC: ("rowpilot.WheelAngle", {"type": "object", "description": "drivers.samples"}),
+    TICK_TOPIC: ("rowpilot.Tick", {
+        "type": "object", "properties": {
+            "t_ns": {"type": "integer"}, "tick": {"type": "integer"},
+            "inputs": {"type": "object"}, "outputs": {"type": "object"}}}),
+}
+
+
+# --------------------------------------------------------------------------- encoding
+
+
+def plain(obj: Any) -> Any:
+    """JSON data for any sample or output, exact: floats keep every bit (``repr``),
+    non-finite ones become the strings ``nan``, ``inf``, ``-inf``; arrays and the
+    perception's working data (``detail``) are left out."""
+    if isinstance(obj, enum.Enum):  # before int: some are IntEnums
+        return obj.name if isinstance(obj, VcuState) else plain(obj.value)
+    if isinstance(obj, bool) or obj is None or isinstance(obj, int | str):
+        return obj
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else repr(obj)
+    if isinstance(obj, np.generic):
+        return plain(obj.item())
+    if isinstance(obj, Path):
+        return str(obj)
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)
+                if f.name != "detail" and not isinstance(getattr(obj, f.name), np.ndarray)}
+    if isinstance(obj, dict):
+        return {str(k): plain(v) for k, v in obj.items() if not isinstance(v, np.ndarray)}
+    if isinstance(obj, tuple | list):
+        return [plain(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return None
+    return repr(obj)
+
+
+def _num(v: Any) -> float:
+    return float(v)  # "nan" / "inf" strings too
+
+
+def fix_from_plain(d: dict[str, Any]) -> GnssFix:
+    kw: dict[str, Any] = {f.name: d.get(f.name) for f in dataclasses.fields(GnssFix)}
+    for k, v in kw.items():
+        if isinstance(v, str) and k not in ("time_utc", "talker"):
+            kw[k] = _num(v)
+    return GnssFix(**kw)
+
+
+def vcu_from_plain(d: dict[str, Any]) -> VcuStatus:
+    kw = {f.name: d[f.name] for f in dataclasses.fields(VcuStatus) if f.name in d}
+    kw["state"] = VcuState[d["state"]]
+    for k in ("actual_angle_deg", "pwm_duty_pct", "heartbeat_age_s"):
+        kw[k] = _num(kw[k])
+    return VcuStatus(**kw)
+
+
+def was_from_plain(d: dict[str, Any]) -> WheelAngle:
+    return WheelAngle(t_rx_ns=d["t_rx_ns"], seq=d["seq"], angle_deg=_num(d["angle_deg"]),
+                      raw_counts=d["raw_counts"], valid=d["valid"])
+
+
+def _location_fix(fix: GnssFix) -> dict[str, Any]:
+    t = fix.t_rx_ns
+    sl = fix.sigma_lat_m if fix.sigma_lat_m is not None else math.nan
+    so = fix.sigma_lon_m if fix.sigma_lon_m is not None else math.nan
+    sa = fix.sigma_alt_m if fix.sigma_alt_m is not None else math.nan
+    known = all(math.isfinite(x) for x in (sl, so, sa))
+    cov = [so * so, 0.0, 0.0, 0.0, sl * sl, 0.0, 0.0, 0.0, sa * sa] if known else [0.0] * 9
+    return {"timestamp": {"sec": t // 1_000_000_000, "nsec": t % 1_000_000_000},
+            "frame_id": "gnss", "latitude": fix.lat_deg or 0.0, "longitude": fix.lon_deg or 0.0,
+            "altitude": fix.alt_m or 0.0, "position_covariance": cov,
+            "position_covariance_type": 2 if known else 0, "rowpilot": plain(fix)}
+
+
+# --------------------------------------------------------------------------- writing
+
+
+def _platform() -> dict[str, str]:
+    """Where a recording was made (floating point can differ between CPUs)."""
+    import platform
+
+    cpu = platform.processor() or platform.machine()
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    return {"python": platform.python_version(), "numpy": np.__version__, "cpu": cpu}
+
+
+def default_dir() -> Path:
+    state = os.environ.get("STATE_DIRECTORY")
+    return (Path(state.split(":")[0]) if state else Path.cwd()) / "recordings"
+
+
+@dataclass
+class RecorderStats:
+    files: list[Path] = field(default_factory=list)
+    ticks: int = 0
+    bytes: int = 0
+    deleted: list[Path] = field(default_factory=list)
+    error: str | None = None
+
+
+class Recorder:
+    """The service's recorder: ``write_tick(inputs, outputs)`` and ``close()``."""
+
+    def __init__(self, cfg: RecordingConfig, machine: MachineConfig,
+                 calibration: CameraCalibration | None, file: Path | None = None,
+                 extra_meta: dict[str, str] | None = None) -> None:
+        """``file``: record to this file (rotations beside it as ``STEM-001.mcap``...),
+        else to ``rowpilot-SESSION-NNN.mcap`` files in ``cfg.dir``."""
+        self.cfg = cfg
+        self.file = file
+        self.folder = file.parent if file is not None else (cfg.dir or default_dir())
+        self.meta = {"format": str(FORMAT_VERSION), "machine": json.dumps(to_plain(machine)),
+                     "calibration": json.dumps(plain(calibration)),
+                     "created_unix_s": f"{time.time():.3f}", **_platform(),
+                     **(extra_meta or {})}
+        self.attachments: list[tuple[str, bytes]] = []
+        rtk = machine.guidance.rtk
+        for role, p in (("rtk_line", rtk.line.file if rtk.line is not None else None),
+                        ("bias", rtk.bias_file)):
+            if p is not None and Path(p).is_file():
+                self.attachments.append((f"{role}:{p}", Path(p).read_bytes()))
+        self.stats = RecorderStats()
+        self.session = time.strftime("%Y%m%d-%H%M%S")
+        self._index = 0
+        self._writer: Any = None
+        self._stream: IO[bytes] | None = None
+        self._channels: dict[str, int] = {}
+        self._seen: dict[str, int | None] = {}
+        self._last_flush_ns: int | None = None
+        self.failed = False
+
+    # ---------------------------------------------------------------- files
+
+    def _open_next(self) -> None:
+        from mcap.writer import CompressionType, Writer
+
+        self.folder.mkdir(parents=True, exist_ok=True)
+        if self.file is not None:
+            path = self.file if self._index == 0 else self.file.with_name(
+                f"{self.file.stem}-{self._index:03d}{self.file.suffix}")
+        else:
+            path = self.folder / f"{PREFIX}{self.session}-{self._index:03d}.mcap"
+        self._index += 1
+        self._stream = open(path, "wb")  # noqa: SIM115 (closed in _close_file)
+        w = Writer(self._stream, chunk_size=self.cfg.chunk_kb * 1024,
+                   compression=CompressionType.ZSTD)
+        w.start(profile="", library="rowpilot")
+        meta = {**self.meta, "session": self.session, "file_index": str(self._index - 1)}
+        w.add_metadata("rowpilot", meta)
+        for name, data in self.attachments:
+            w.add_attachment(0, 0, name, "application/octet-stream", data)
+        self._channels = {}
+        for topic, (name, schema) in SCHEMAS.items():
+            sid = w.register_schema(name, "jsonschema", json.dumps(schema).encode())
+            self._channels[topic] = w.register_channel(topic, "json", sid)
+        self._writer = w
+        self._seen = {}  # every file repeats the samples its ticks name
+        self.stats.files.append(path)
+        self._enforce_cap()
+
+    def _close_file(self) -> None:
+        if self._writer is not None:
+            self._writer.finish()
+            self._writer = None
+        if self._stream is not None:
+            self._stream.flush()
+            with contextlib.suppress(OSError):
+                os.fsync(self._stream.fileno())
+            self._stream.close()
+            self._stream = None
+
+    def _enforce_cap(self) -> None:
+        if self.file is not None:
+            return  # a file the user named: their folder, their files
+        files = sorted(self.folder.glob(f"{PREFIX}*.mcap"), key=lambda p: p.stat().st_mtime)
+        total = sum(p.stat().st_size for p in files)
+        cap = self.cfg.max_total_mb * MB
+        current = self.stats.files[-1] if self.stats.files else None
+        for p in files:
+            if total <= cap:
+                break
+            if p == current:
+                continue
+            size = p.stat().st_size
+            p.unlink()
+            total -= size
+            self.stats.deleted.append(p)
+            log.info("recording cap: deleted %s", p.name)
+
+    # ---------------------------------------------------------------- ticks
+
+    def _add(self, topic: str, t_ns: int, msg: dict[str, Any]) -> None:
+        data = json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
+        self._writer.add_message(self._channels[topic], log_time=t_ns, data=data,
+                                 publish_time=t_ns)
+
+    def write_tick(self, inputs: Any, outputs: Any) -> None:
+        if self.failed:
+            return
+        try:
+            self._write_tick(inputs, outputs)
+        except (OSError, ValueError) as exc:  # a full disk, a closed file
+            self.failed = True
+            self.stats.error = f"{type(exc).__name__}: {exc}"
+            log.error("recording stopped (steering goes on): %s", exc)
+            with contextlib.suppress(Exception):
+                self._close_file()
+
+    def _write_tick(self, inputs: Any, outputs: Any) -> None:
+        if self._writer is None:
+            self._open_next()
+        t = inputs.t_ns
+        samples = ((FRAME_TOPIC, inputs.frame), (FIX_TOPIC, inputs.fix),
+                   (VCU_TOPIC, inputs.vcu), (WAS_TOPIC, inputs.was))
+        refs: dict[str, int | None] = {}
+        for topic, s in samples:
+            seq = None if s is None else int(s.seq)
+            refs[topic] = seq
+            if s is None or self._seen.get(topic) == seq:
+                continue
+            self._seen[topic] = seq
+            if topic == FRAME_TOPIC:
+                msg = frame_message(s)
+            elif topic == FIX_TOPIC:
+                msg = _location_fix(s)
+            else:
+                msg = plain(s)
+            self._add(topic, t, msg)
+        tick = {"t_ns": t, "tick": outputs.tick,
+                "inputs": {"frame_seq": refs[FRAME_TOPIC], "fix_seq": refs[FIX_TOPIC],
+                           "vcu_seq": refs[VCU_TOPIC], "was_seq": refs[WAS_TOPIC],
+                           "operator_engage": inputs.operator_engage,
+                           "operator_disengage": inputs.operator_disengage,
+                           "overruns": inputs.overruns, "errors": list(inputs.errors)},
+                "outputs": outputs_plain(outputs)}
+        self._add(TICK_TOPIC, t, tick)
+        self.stats.ticks += 1
+        if self._last_flush_ns is None:
+            self._last_flush_ns = t
+        if t - self._last_flush_ns >= self.cfg.flush_every_s * 1e9:
+            self._writer.flush()
+            assert self._stream is not None
+            os.fsync(self._stream.fileno())
+            self._last_flush_ns = t
+        assert self._stream is not None
+        size = self._stream.tell()
+        if size >= self.cfg.max_file_mb * MB:
+            self.stats.bytes += size
+            self._close_file()
+            self._open_next()
+
+    def close(self) -> None:
+        if self._stream is not None:
+            self.stats.bytes += self._stream.tell()
+        try:
+            self._close_file()
+        except (OSError, ValueError) as exc:
+            self.stats.error = f"{type(exc).__name__}: {exc}"
+            log.error("closing the recording failed: %s", exc)
+
+
+def outputs_plain(out: Any) -> dict[str, Any]:
+    """What replay compares: the step's outputs as plain data."""
+    g = out.guidance
+    return {"tick": out.tick, "command": plain(out.command),
+            "state": out.decision.state.value, "engage": out.decision.engage,
+            "hold_last_command": out.decision.hold_last_command,
+            "hold_straight": out.decision.hold_straight,
+            "events": plain(out.decision.events), "blockers": list(out.decision.blockers),
+            "guidance": {"ok": g.ok, "mode": g.mode, "reason": g.reason,
+                         "lateral_offset_m": plain(g.lateral_offset_m),
+                         "heading_error_rad": plain(g.heading_error_rad),
+                         "target_angle_deg": plain(g.target_angle_deg),
+                         "quality": plain(g.quality), "observation": plain(g.observation),
+                         "detail": plain(g.detail)},
+            "speed_mps": plain(out.speed_mps), "inputs_alive": list(out.inputs_alive)}
+
+
+# --------------------------------------------------------------------------- reading
+
+
+@dataclass
+class Recording:
+    """What a recording holds, in file order."""
+
+    meta: dict[str, str]
+    attachments: dict[str, bytes]
+    messages: list[tuple[str, int, dict[str, Any]]]  # topic, log time, message
+    truncated: str | None = None  # why reading stopped early (a killed writer)
+    files: list[Path] = field(default_factory=list)
+
+
+def read(paths: Sequence[Path]) -> Recording:
+    """Read one recording (several files of one session, in order); a file cut off
+    by a crash is read up to its last complete chunk."""
+    from mcap.records import Attachment, Channel, Message, Metadata
+    from mcap.stream_reader import StreamReader
+
+    rec = Recording({}, {}, [], None, list(paths))
+    for path in paths:
+        channels: dict[int, str] = {}
+        with open(path, "rb") as f:
+            try:
+                for r in StreamReader(f, validate_crcs=True).records:
+                    if isinstance(r, Channel):
+                        channels[r.id] = r.topic
+                    elif isinstance(r, Message):
+                        topic = channels.get(r.channel_id)
+                        if topic is not None:
+                            rec.messages.append((topic, r.log_time, json.loads(r.data)))
+                    elif isinstance(r, Metadata) and r.name == "rowpilot":
+                        if not rec.meta:
+                            rec.meta = dict(r.metadata)
+                    elif isinstance(r, Attachment):
+                        rec.attachments.setdefault(r.name, bytes(r.data))
+            except Exception as exc:  # a file cut off mid-record
+                rec.truncated = f"{path.name}: {type(exc).__name__}: {exc}"
+    return rec
+
+
+def iter_ticks(rec: Recording) -> Iterator[tuple[dict[str, Any], dict[str, Any]]]:
+    """(tick message, the samples it names: topic -> sample) for every tick."""
+    latest: dict[str, dict[int, Any]] = {t: {} for t in (FRAME_TOPIC, FIX_TOPIC, VCU_TOPIC,
+                                                          WAS_TOPIC)}
+    decode: dict[str, Callable[[dict[str, Any]], Any]] = {
+              FRAME_TOPIC: frame_from_message,
+              FIX_TOPIC: lambda m: fix_from_plain(m["rowpilot"]),
+              VCU_TOPIC: vcu_from_plain, WAS_TOPIC: was_from_plain}
+    for topic, _t, msg in rec.messages:
+        if topic in decode:
+            s = decode[topic](msg)
+            d = latest[topic]
+            d[s.seq] = s
+            if len(d) > 8:  # a tick names the newest sample: keep a few
+                del d[next(iter(d))]
+        elif topic == TICK_TOPIC:
+            inp = msg["inputs"]
+            named = {}
+            for topic_, key in ((FRAME_TOPIC, "frame_seq"), (FIX_TOPIC, "fix_seq"),
+                                (VCU_TOPIC, "vcu_seq"), (WAS_TOPIC, "was_seq")):
+                seq = inp[key]
+                named[topic_] = None if seq is None else latest[topic_].get(seq, KeyError)
+            yield msg, named
+
+
+def frames(rec: Recording) -> Iterator[DepthFrame]:
+    for topic, _t, msg in rec.messages:
+        if topic == FRAME_TOPIC:
+            yield frame_from_message(msg)
