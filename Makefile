@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 PIP := $(PY) -m pip --disable-pip-version-check -q
 
-.PHONY: demo test lint typecheck unit bench system-deps clean replay-fixture
+.PHONY: demo test lint typecheck unit bench system-deps clean replay-fixture opencv-samples
 
 $(VENV)/.runtime: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -31,13 +31,26 @@ system-deps:
 	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$missing >/dev/null; \
 	fi
 
+## opencv-samples: OpenCV's real chessboard photographs (Debian's opencv-doc) for the
+## measure-track test, unpacked into .cache/ (the test skips without them)
+SAMPLES := .cache/opencv-samples/usr/share/doc/opencv-doc/examples/data
+opencv-samples:
+	@if [ ! -f $(SAMPLES)/left01.jpg ]; then \
+	  mkdir -p .cache/opencv-samples/deb && cd .cache/opencv-samples/deb && \
+	  (apt-get download opencv-doc >/dev/null 2>&1 || \
+	   (apt-get update -qq >/dev/null 2>&1 && apt-get download opencv-doc >/dev/null 2>&1)) && \
+	  dpkg-deb --fsys-tarfile opencv-doc_*.deb | tar -x -C .. --wildcards \
+	    './usr/share/doc/opencv-doc/examples/data/left*.jpg' './usr/share/doc/opencv-doc/copyright' && \
+	  rm -f opencv-doc_*.deb || echo "opencv-doc not available: the real-photograph test will skip"; \
+	fi
+
 lint: $(VENV)/.test
 	$(VENV)/bin/ruff check drivers pipeline firmware_bridge hil_tests bench
 
 typecheck: $(VENV)/.test
 	$(VENV)/bin/mypy drivers pipeline firmware_bridge
 
-unit: $(VENV)/.test system-deps
+unit: $(VENV)/.test system-deps opencv-samples
 	$(VENV)/bin/pytest -q
 
 ## test: lint, type-check (strict on pipeline/ and drivers/) and the whole suite
