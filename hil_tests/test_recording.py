@@ -188,3 +188,25 @@ def test_frames_are_recorded_once_each(tmp_path: Path) -> None:
     rec = rc.read([FIXTURE])
     seqs = [m["rowpilot_seq"] for t, _, m in rec.messages if t == FRAME_TOPIC]
     assert len(seqs) == len(set(seqs)) > 10
+
+
+def test_the_daemon_records_where_its_machine_file_says(tmp_path: Path) -> None:
+    """``rowpilot run`` on mock devices with recording on: the file is written, closed
+    on exit, and replays bit for bit (the vision built from the camera's calibration)."""
+    m = tmp_path / "machine.yaml"
+    m.write_text(f"extends: {CONFIG / 'mock.yaml'}\n"
+                 f"recording: {{enabled: true, dir: {tmp_path / 'rec'}}}\n")
+    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "run", "--config", str(m),
+                        "--duration", "2"], capture_output=True, text=True, timeout=120,
+                       env={**os.environ, "PYTHONPATH": str(ROOT), "DEPTHAI_LEVEL": "error"},
+                       cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-2000:]
+    files = sorted((tmp_path / "rec").glob("rowpilot-*.mcap"))
+    assert len(files) == 1
+    rec = rc.read(files)
+    assert rec.truncated is None  # closed properly on exit
+    ticks = [msg for t, _, msg in rec.messages if t == rc.TICK_TOPIC]
+    assert 6 <= len(ticks) <= 12
+    assert json.loads(rec.meta["calibration"])["fx_px"] > 0
+    res = replay(files)
+    assert res.mismatch is None and res.ticks == len(ticks)
