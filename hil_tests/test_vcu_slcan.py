@@ -56,8 +56,8 @@ class VcuProcess:
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "pipeline.cli", "vcu-sim", "--interface", "slcan",
              "--channel", str(channel), "--config", str(TRACTOR), "--events", *extra],
-            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-            env={**os.environ, "DEPTHAI_LEVEL": "error"})
+            cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+            text=True, env={**os.environ, "DEPTHAI_LEVEL": "error"})
         self._t = threading.Thread(target=self._read, daemon=True)
         self._t.start()
         self.wait_for(lambda e: e["event"] == "started", 20)

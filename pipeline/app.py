@@ -18,6 +18,10 @@ def build_devices(machine: MachineConfig, clock: Clock,
                   context: DriverContext | None = None) -> Devices:
     """Build (not open) every device named in the machine file."""
     ctx = context or DriverContext()
+    # the VCU converts the sensor's counts itself: it is given the machine's calibration
+    cal = getattr(machine.wheel_angle, "calibration", None)
+    if cal is not None:
+        ctx.extras.setdefault("was_calibration", cal)
     vcu = cast(SteeringVCU, registry.create("vcu", machine.vcu, clock, ctx))
     ctx.vcu = vcu
     was = cast(WheelAngleSensor, registry.create("was", machine.wheel_angle, clock, ctx))

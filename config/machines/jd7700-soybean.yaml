@@ -54,7 +54,7 @@ vcu:
   node_id: 0x20
   rate_hz: 50
   max_age_s: 0.1
-  heartbeat_timeout_s: 0.08
+  heartbeat_timeout_s: 0.1     # 5 VCU heartbeats (20 ms); + one tick: lost within 300 ms
   host_heartbeat_ms: 50
   host_timeout_ms: 300
   status_period_ms: 20

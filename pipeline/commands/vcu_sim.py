@@ -23,6 +23,7 @@ import time
 from typing import Any
 
 NAME = "vcu-sim"
+SWITCH_HOLD_S = 0.5  # how long --fault switch@T holds the engage button
 HELP = "run the simulated steering VCU firmware on a CAN bus (real time)"
 
 
@@ -36,8 +37,12 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--events", action="store_true", help="JSON event lines on stdout")
     p.add_argument("--fault", action="append", default=[], metavar="KIND@SECONDS",
-                   help="inject was_open, was_stuck or torque at a time after start")
+                   help="inject was_open, was_stuck or torque at a time after start, or "
+                        "press the operator's engage switch (switch, held 0.5 s)")
     p.add_argument("--duration", type=float, help="stop after this many seconds")
+    p.add_argument("--stdin", action="store_true",
+                   help="read the same kinds, one per line, from stdin and apply them at once "
+                        "(a test driving the operator's switch)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -61,10 +66,13 @@ def run(args: argparse.Namespace) -> int:
     faults: list[tuple[float, str]] = []
     for spec in args.fault:
         kind, _, at = spec.partition("@")
-        if kind not in ("was_open", "was_stuck", "torque") or not at:
+        if kind not in ("was_open", "was_stuck", "torque", "switch", "release") or not at:
             print(f"rowpilot vcu-sim: bad --fault {spec!r}", file=sys.stderr)
             return 2
         faults.append((float(at), kind))
+        if kind == "switch":
+            faults.append((float(at) + SWITCH_HOLD_S, "release"))
+    faults.sort()
     clock = MonotonicClock()
     try:
         bus = open_bus(args.interface, args.channel, args.bitrate)
@@ -87,6 +95,17 @@ def run(args: argparse.Namespace) -> int:
     stop = {"now": False}
     signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
     signal.signal(signal.SIGINT, lambda *_: stop.update(now=True))
+    pending: list[str] = []
+    if args.stdin:
+        import threading
+
+        def read_stdin() -> None:
+            for line in sys.stdin:
+                kind = line.strip()
+                if kind in ("was_open", "was_stuck", "torque", "switch", "release"):
+                    pending.append(kind)
+
+        threading.Thread(target=read_stdin, daemon=True).start()
     rk = RateKeeper(INNER_LOOP_HZ, clock)
     t0 = time.monotonic()
     last_ns = clock.monotonic_ns()
@@ -97,12 +116,20 @@ def run(args: argparse.Namespace) -> int:
         el = time.monotonic() - t0
         if args.duration is not None and el > args.duration:
             break
+        while pending:  # from stdin: now, and a switch is released after SWITCH_HOLD_S
+            kind = pending.pop(0)
+            faults.insert(0, (el, kind))
+            if kind == "switch":
+                faults.append((el + SWITCH_HOLD_S, "release"))
+                faults.sort()
         while faults and faults[0][0] <= el:
             _, kind = faults.pop(0)
             if kind == "was_open":
                 plant.was_open = True
             elif kind == "was_stuck":
                 plant.freeze_sensor()
+            elif kind in ("switch", "release"):
+                plant.switch_pressed = kind == "switch"
             else:
                 plant.torque_nm = 5.0
             event("fault_injected", kind=kind)
