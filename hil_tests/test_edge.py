@@ -139,3 +139,24 @@ def test_bad_frame_is_refused_before_any_work() -> None:
     with pytest.raises(PerceptionInputError):
         detector().detect(DepthFrame(np.zeros((10, 10), np.uint16), DepthUnit.DISPARITY_SUBPX8,
                                      0, 0))
+
+
+@pytest.mark.parametrize("radius_m", [400.0, -400.0])
+def test_curved_edge_with_a_known_curvature(radius_m: float) -> None:
+    """A cut edge on a 400 m arc reads 8 cm off through a straight fit; with the
+    curvature known, within 3 cm (the density profile is smeared along the curve,
+    so the edge corrects less exactly than rows)."""
+    from drivers.sim.field import PathSpec
+    from pipeline.perception.observation import on_curve
+
+    m = machine(str(COMBINE))
+    fld = corn(path=PathSpec(kind="arc", radius_m=radius_m, start_straight_m=0.0))
+    x, y, h = fld.path.point(15.0)
+    obs = detector().detect(render(m, fld, y, math.degrees(h), x))
+    straight = detector().detect(render(m, corn(), 0.0, 0.0))
+    assert obs.found and straight.found and obs.line_offset_m is not None
+    assert straight.line_offset_m is not None
+    assert abs(obs.line_offset_m - straight.line_offset_m) > 0.06
+    y0, hd = on_curve(obs, 1.0 / radius_m)
+    assert abs(y0 - straight.line_offset_m) < 0.03
+    assert hd is not None and abs(hd) < math.radians(0.3)

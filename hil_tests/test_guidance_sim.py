@@ -34,7 +34,7 @@ def test_fused_through_a_20_s_rtk_outage() -> None:
     (react,) = r["reaction_times_s"]
     assert react["reaction"] == "mode_vision" and react["reaction_s"] <= 1.0
     # the rows are 4 cm right of the planter's recorded line: the filter learns it
-    assert r["learned_bias_m"] == pytest.approx(-0.04, abs=0.025)
+    assert r["learned_bias_m"] == pytest.approx(-0.04, abs=0.01)  # the curve taken out of vision
 
 
 def test_fused_through_a_15_m_gap_in_the_rows() -> None:

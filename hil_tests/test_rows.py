@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from drivers.samples import DepthFrame, DepthUnit
+from drivers.sim.field import PathSpec
 from pipeline.perception.kernels import HAVE_NUMBA, Kernels, backend
-from pipeline.perception.observation import PerceptionInputError
+from pipeline.perception.observation import PerceptionInputError, on_curve, slope_sensitivity_m
 from pipeline.perception.rows import RowDetector, crop_model, search_order
 
 from .scenes import TRACTOR, calibration, field, line_in_vehicle, machine, render
@@ -159,3 +160,29 @@ def test_jit_backend_choice() -> None:
     assert backend("numpy").name == "numpy"
     with pytest.raises(ValueError):
         backend("cuda")
+
+
+def test_slope_sensitivity_is_the_mean_for_evenly_spread_points() -> None:
+    assert slope_sensitivity_m([3.0, 4.0, 5.0, 6.0, 7.0]) == pytest.approx(5.0)
+    # a least-squares line through points of x^2 / 2 has exactly that slope
+    x = np.array([2.0, 2.5, 4.0, 7.5])
+    slope = np.polyfit(x, 0.5 * x * x, 1)[0]
+    assert slope_sensitivity_m(x) == pytest.approx(slope)
+
+
+@pytest.mark.parametrize("radius_m", [60.0, -60.0, 150.0])
+def test_curved_rows_with_a_known_curvature(radius_m: float) -> None:
+    """On an arc the straight fit reads the curve as an offset and a heading (about
+    20 cm and 4.7 deg at 60 m radius); with the line's curvature known (the RTK
+    line, in fused guidance) :func:`on_curve` takes it out."""
+    fld = field(path=PathSpec(kind="arc", radius_m=radius_m, start_straight_m=0.0))
+    x, y, h = fld.path.point(15.0)  # on the centre line, along it
+    obs = detector().detect(render(machine(str(TRACTOR)), fld, y, math.degrees(h), x))
+    assert obs.found and obs.line_offset_m is not None and obs.heading_rad is not None
+    k = 1.0 / radius_m
+    if abs(radius_m) < 100:
+        assert abs(obs.line_offset_m) > 0.15 and abs(obs.heading_rad) > math.radians(4)
+    y0, hd = on_curve(obs, k)
+    assert abs(y0) < NAV_TOL_M
+    assert hd is not None and abs(hd) < math.radians(0.2)
+    assert on_curve(obs, 0.0) == (obs.line_offset_m, obs.heading_rad)

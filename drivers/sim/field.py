@@ -81,8 +81,11 @@ class CentrePath:
             x, y = s.copy(), np.zeros_like(s)
         elif spec.kind == "sine":
             x = s.copy()
+            # the sine joins the straight lead-in at a trough, so the rows have no kink
+            # there (a planter cannot turn on the spot): y = A (1 - cos), the same
+            # amplitude and period about a centre A to the left
             ds = np.clip(s - spec.start_straight_m, 0, None)
-            y = spec.amplitude_m * np.sin(2 * np.pi * ds / spec.period_m)
+            y = spec.amplitude_m * (1.0 - np.cos(2 * np.pi * ds / spec.period_m))
         elif spec.kind == "arc":
             r = spec.radius_m
             a = np.clip(s - spec.start_straight_m, 0, None) / r

@@ -73,7 +73,9 @@ class SimGnss:
         self.bytes_written = 0
         self.sync: Callable[[int], None] | None = None
         self.fault = GnssFaultState()
-        self.walk = np.zeros(2)
+        # the slow error, one per fix quality: a receiver that regains its fix is
+        # back to centimetres at once, it does not carry the float's decimetres
+        self.walk: dict[int, np.ndarray] = {}
         self.epochs = 0
         self.t0_ns = clock.now_ns
         self.task = clock.every(1.0 / RATE_HZ, self._emit, "gnss", phase_s=0.004)
@@ -107,9 +109,10 @@ class SimGnss:
             return
         sigma = self.rtk_sigma_m if q == 4 else NOISE_M.get(q, 1.5)
         dt = 1.0 / RATE_HZ
-        self.walk += (-self.walk * dt / WALK_TAU_S
-                      + self.rng.standard_normal(2) * sigma * math.sqrt(2 * dt / WALK_TAU_S))
-        n = self.rng.standard_normal(2) * sigma * 0.7 + self.walk * 0.7
+        walk = self.walk.setdefault(q, np.zeros(2))
+        walk += (-walk * dt / WALK_TAU_S
+                 + self.rng.standard_normal(2) * sigma * math.sqrt(2 * dt / WALK_TAU_S))
+        n = self.rng.standard_normal(2) * sigma * 0.7 + walk * 0.7
         e = x + n[0] + f.jump_m
         nn = y + n[1]
         up = z + float(self.rng.standard_normal()) * sigma * 2

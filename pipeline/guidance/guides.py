@@ -22,7 +22,7 @@ from pipeline.guidance.lines import LocalFrame, Polyline, build_line
 from pipeline.guidance.rtk import RtkMemory, RtkReading, read_fix
 from pipeline.guidance.vision import VisionMemory, VisionReading, read_camera
 from pipeline.perception.detector import Detector
-from pipeline.perception.observation import Observation
+from pipeline.perception.observation import Observation, on_curve
 from pipeline.safety import Event, Severity
 
 if TYPE_CHECKING:
@@ -214,9 +214,10 @@ class FusedGuide(_RtkBase):
         o = vr.observation
         if (o is not None and o.found and o.line_offset_m is not None
                 and o.quality >= g.vision_min_quality):
-            f, ok = fusion.measure_vision(f, fc, -o.line_offset_m,
-                                          None if o.heading_rad is None else -o.heading_rad,
-                                          o.quality)
+            # the rows curve with the RTK line: take that curvature out of the
+            # straight fit, or the bias learns the curve
+            y0, hd = on_curve(o, curv)
+            f, ok = fusion.measure_vision(f, fc, -y0, None if hd is None else -hd, o.quality)
             if ok:
                 vis_good = now_ns
         hold_r = int(g.rtk.lost_after_s * 1e9)

@@ -33,7 +33,7 @@ from drivers.samples import CameraCalibration, DepthFrame
 from drivers.settings import Mount
 from pipeline.config.machine import EdgeConfig
 from pipeline.perception.kernels import OP_COUNT, OP_COUNT_RANGE2, Kernels, NumbaKernels, backend
-from pipeline.perception.observation import Observation
+from pipeline.perception.observation import Observation, slope_sensitivity_m
 from pipeline.perception.projection import Box, Projection, check_calibration, check_frame
 
 F64 = npt.NDArray[Any]  # float64 arrays (numpy typing cannot follow the dtype)
@@ -324,4 +324,7 @@ class EdgeDetector:
             bearing_rad=math.atan2(yl, xl) if found else None,
             heading_rad=math.atan(slope) if found else None,
             line_offset_m=line0 if found else None, quality=conf.ci, counts=counts,
-            t_capture_ns=frame.t_capture_ns, frame_seq=frame.seq, detail=detail)
+            t_capture_ns=frame.t_capture_ns, frame_seq=frame.seq, detail=detail,
+            fit_geometry=(x_ref, slope_sensitivity_m(
+                mount.x_m + cfg.forward_min_m + (rows + 0.5) * self.cell_x,
+                np.where(w > 0, w, 1e-6))))

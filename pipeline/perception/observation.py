@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
+
+import numpy as np
 
 
 @dataclass(frozen=True)
@@ -22,6 +25,11 @@ class Observation:
     :ivar quality: best correlation (rows) or confidence index CI (edge), 0..1.
     :ivar counts: points used, cells filled, sections tried and accepted ...
     :ivar t_capture_ns: capture time of the frame (host monotonic clock).
+    :ivar fit_geometry: ``(x_anchor_m, slope_x_m)``: the straight line was
+        drawn through a point at ``x_anchor_m`` with a slope fitted over points
+        whose curvature sensitivity is ``slope_x_m`` (a row of curvature k
+        reads a slope ``k * slope_x_m`` too steep). :func:`on_curve` uses it to
+        take a known curvature out of the offset and heading; None: unknown.
     """
 
     mode: str
@@ -35,6 +43,43 @@ class Observation:
     t_capture_ns: int | None = None
     frame_seq: int | None = None
     detail: Any = field(default=None, compare=False, repr=False)
+    fit_geometry: tuple[float, float] | None = None
+
+
+def slope_sensitivity_m(x_m: Any, weights: Any = None) -> float:
+    """The slope a (weighted) least-squares line fitted at forward positions
+    ``x_m`` reads from a parabola ``x**2 / 2`` (m): ``cov(x, x^2/2) / var(x)``,
+    which is the mean x for points spread evenly about it."""
+    x = np.asarray(x_m, np.float64)
+    w = np.ones_like(x) if weights is None else np.asarray(weights, np.float64)
+    sw = float(w.sum())
+    if x.size < 2 or sw <= 0:
+        return float(x.mean()) if x.size else 0.0
+    xm = float((w * x).sum() / sw)
+    var = float((w * (x - xm) ** 2).sum() / sw)
+    if var <= 0:
+        return xm
+    return float((w * (x - xm) * (0.5 * x * x)).sum() / sw / var)
+
+
+def on_curve(o: Observation, curvature_per_m: float) -> tuple[float, float | None]:
+    """The offset (m, at x = 0) and heading (rad) of a line of known curvature
+    (left turns positive) from an observation's straight-line fit.
+
+    A straight fit through a point at ``x_a`` with a slope fitted further out
+    reads a curved row ``y0 + s x + k x^2 / 2`` as offset
+    ``y0 + k (x_a^2 / 2 - s_x x_a)`` and slope ``s + k s_x``; this returns
+    ``y0`` and ``atan(s)``. Unchanged where the geometry is unknown.
+    """
+    assert o.line_offset_m is not None
+    if o.fit_geometry is None or curvature_per_m == 0.0:
+        return o.line_offset_m, o.heading_rad
+    xa, sx = o.fit_geometry
+    k = curvature_per_m
+    y0 = o.line_offset_m - k * (0.5 * xa * xa - sx * xa)
+    if o.heading_rad is None:
+        return y0, None
+    return y0, math.atan(math.tan(o.heading_rad) - k * sx)
 
 
 class PerceptionInputError(ValueError):

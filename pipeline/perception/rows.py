@@ -32,7 +32,7 @@ from drivers.samples import CameraCalibration, DepthFrame
 from drivers.settings import Mount
 from pipeline.config.machine import RowsConfig
 from pipeline.perception.kernels import EMPTY, OP_MAX, Kernels, backend
-from pipeline.perception.observation import Observation, PerceptionInputError
+from pipeline.perception.observation import Observation, PerceptionInputError, slope_sensitivity_m
 from pipeline.perception.projection import (
     Box,
     Projection,
@@ -267,4 +267,6 @@ class RowDetector:
         return Observation(
             mode="rows", found=True, nav_point_m=(xn, yn), bearing_rad=math.atan2(yn, xn),
             heading_rad=heading, line_offset_m=offset, quality=accepted.c, counts=counts,
-            t_capture_ns=frame.t_capture_ns, frame_seq=frame.seq, detail=detail)
+            t_capture_ns=frame.t_capture_ns, frame_seq=frame.seq, detail=detail,
+            fit_geometry=None if line is None else
+            (xn, slope_sensitivity_m([f.x_m for f in used])))
