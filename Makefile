@@ -62,8 +62,11 @@ replay-fixture: $(VENV)/.runtime
 	  --record hil_tests/data/replay-fused.mcap
 	$(VENV)/bin/rowpilot replay hil_tests/data/replay-fused.mcap --check
 
-bench: $(VENV)/.runtime
+## bench: the timed figures (loop jitter, perception against its baseline, daemon/VCU loss)
+bench: $(VENV)/.test system-deps
 	$(PY) bench/loop.py
+	$(PY) bench/perception.py
+	$(PY) bench/daemon_loss.py --runs 5
 
 clean:
 	rm -rf $(VENV) .mypy_cache .pytest_cache .ruff_cache

@@ -99,14 +99,14 @@ CASES: tuple[Case, ...] = (
     Case("NMEA stale or bad checksums", "gnss_silence", "rtk",
          (_f("gnss_silence", duration_s=2),), ("disengaged",), 0.4),
     # one jumped epoch: dropped by the tick that reads it (or never read: the tick takes
-    # the newest fix), and never steered on. Two in a row is RTK lost, whose deadline
-    # is 1 s: the second jumped epoch the tick reads comes a tick after the first
+    # the newest fix), and never steered on. Two in a row is RTK lost: the tick after
+    # the one that dropped the first (at most 2 ticks from the onset, 400 ms)
     Case("position jump", "one sample", "fused", (_f("position_jump", jump_m=1.0),),
          ("sample_dropped", "sample_never_read"), 0.4),
     Case("position jump", "two in a row, vision healthy", "fused",
-         (_f("position_jump", jump_m=1.0, duration_s=1),), ("mode_vision",), 1.0),
+         (_f("position_jump", jump_m=1.0, duration_s=1),), ("mode_vision",), 0.4),
     Case("position jump", "two in a row, RTK only", "rtk",
-         (_f("position_jump", jump_m=1.0, duration_s=1),), ("disengaged",), 1.0),
+         (_f("position_jump", jump_m=1.0, duration_s=1),), ("disengaged",), 0.4),
     Case("WAS out of range, stuck or implausible", "was_open", "fused", (_f("was_open"),),
          ("vcu_fault",), 0.05),
     Case("WAS out of range, stuck or implausible", "was_stuck", "fused", (_f("was_stuck"),),
