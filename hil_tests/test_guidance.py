@@ -231,6 +231,31 @@ def test_fusion_learns_the_row_to_line_bias_and_gates_outliers() -> None:
     assert math.isinf(fusion.vision_sigma(cfg, cfg.vision_quality_floor))
 
 
+def test_fusion_takes_vision_at_its_anchor_ahead() -> None:
+    """With a heading error, vision's line at 4.5 m ahead is off by psi * 4.5 m
+    more than at the axle; measured there, the bias is still the true one."""
+    cfg = FusionConfig()
+    s = fusion.initial(cfg)
+    bias, e_true, psi, xa = -0.04, 0.02, math.radians(1.0), 4.5
+    t = 0
+    for _ in range(200):
+        t += NS // 5
+        s = fusion.predict(s, cfg, t, 0.0, 0.0, 0.0)  # standing: the state stays
+        s, _ = fusion.measure_rtk(s, cfg, e_true, psi, 0.01)
+        s, ok = fusion.measure_vision(s, cfg, e_true - bias + psi * xa, psi, 0.95,
+                                      x_anchor_m=xa)
+        assert ok
+    assert s.bias_m == pytest.approx(bias, abs=1e-3)
+    # the same reading taken as if at the axle learns the heading into the bias
+    s0 = fusion.initial(cfg)
+    for _ in range(200):
+        t += NS // 5
+        s0 = fusion.predict(s0, cfg, t, 0.0, 0.0, 0.0)
+        s0, _ = fusion.measure_rtk(s0, cfg, e_true, psi, 0.01)
+        s0, _ = fusion.measure_vision(s0, cfg, e_true - bias + psi * xa, psi, 0.95)
+    assert abs(s0.bias_m - bias) > 0.06
+
+
 # --------------------------------------------------------------------- control
 
 

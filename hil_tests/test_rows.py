@@ -10,7 +10,12 @@ import pytest
 from drivers.samples import DepthFrame, DepthUnit
 from drivers.sim.field import PathSpec
 from pipeline.perception.kernels import HAVE_NUMBA, Kernels, backend
-from pipeline.perception.observation import PerceptionInputError, on_curve, slope_sensitivity_m
+from pipeline.perception.observation import (
+    PerceptionInputError,
+    anchor_on_curve,
+    on_curve,
+    slope_sensitivity_m,
+)
 from pipeline.perception.rows import RowDetector, crop_model, search_order
 
 from .scenes import TRACTOR, calibration, field, line_in_vehicle, machine, render
@@ -186,3 +191,22 @@ def test_curved_rows_with_a_known_curvature(radius_m: float) -> None:
     assert abs(y0) < NAV_TOL_M
     assert hd is not None and abs(hd) < math.radians(0.2)
     assert on_curve(obs, 0.0) == (obs.line_offset_m, obs.heading_rad)
+
+
+def test_the_anchored_line_keeps_the_heading_error_out_of_the_offset() -> None:
+    """The line extrapolated back to x = 0 carries the heading's error times the
+    anchor's distance (up to 3 cm for a 0.4 deg error at 4.5 m on these fields);
+    at its anchor it is within 6 mm on every field and pose."""
+    m = machine(str(TRACTOR))
+    det = detector()
+    worst_at0 = 0.0
+    for seed in (1, 2, 3):
+        for y, yaw_deg in ((0.0, 0.0), (0.1, 1.5), (-0.1, -2.0)):
+            obs = det.detect(render(m, field(seed=seed), y, yaw_deg))
+            assert obs.found and obs.line_offset_m is not None
+            xa, ya, _ = anchor_on_curve(obs, 0.0)
+            yaw = math.radians(yaw_deg)
+            assert xa > 3.0
+            assert ya == pytest.approx(line_in_vehicle(y, yaw, xa), abs=0.006)
+            worst_at0 = max(worst_at0, abs(obs.line_offset_m - line_in_vehicle(y, yaw, 0.0)))
+    assert worst_at0 > 0.015  # what the anchor avoids

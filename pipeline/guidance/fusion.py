@@ -4,7 +4,8 @@ State ``x = [e, psi, b]``: the control point's offset from the RTK line (m,
 left positive), the heading error against it (rad, left positive), and the
 offset of the crop rows (or edge line) from the RTK line (m): the bias
 between the line the planter was meant to follow and the rows it planted.
-Vision measures ``e - b`` and ``psi``, with noise that grows as its quality
+Vision measures ``e - b + psi x_a`` (its line, at the point ``x_a`` ahead
+where it was anchored) and ``psi``, with noise that grows as its quality
 (correlation or confidence index) falls; RTK measures ``e`` and, with a
 heading, ``psi``, with GST's noise. Each measurement is gated by its
 innovation (chi-square); a source rejected too often in a row is unhealthy.
@@ -104,18 +105,22 @@ def vision_sigma(cfg: FusionConfig, quality: float) -> float:
 
 
 def measure_vision(s: FilterState, cfg: FusionConfig, offset_m: float, heading_rad: float | None,
-                   quality: float) -> tuple[FilterState, bool]:
+                   quality: float, x_anchor_m: float = 0.0) -> tuple[FilterState, bool]:
+    """Vision's offset of the control point from the rows (m, left positive),
+    measured ``x_anchor_m`` ahead along the vehicle's axis (so it reads
+    ``e - b + psi * x_anchor_m``), and its heading error (rad)."""
     sig = vision_sigma(cfg, quality)
     if not math.isfinite(sig):
         return s, False
+    xa = x_anchor_m
     if heading_rad is None:
-        z, H = np.array([offset_m]), np.array([[1.0, 0.0, -1.0]])
+        z, H = np.array([offset_m]), np.array([[1.0, xa, -1.0]])
         R = np.array([[sig * sig]])
         gate = cfg.gate_chi2 / 2
     else:
         sh = math.radians(cfg.vision_heading_sigma_deg) * (sig / cfg.vision_sigma_m)
         z = np.array([offset_m, heading_rad])
-        H = np.array([[1.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+        H = np.array([[1.0, xa, -1.0], [0.0, 1.0, 0.0]])
         R = np.diag([sig * sig, sh * sh])
         gate = cfg.gate_chi2
     s2, ok, _ = update(s, z, H, R, gate)

@@ -22,7 +22,7 @@ from pipeline.guidance.lines import LocalFrame, Polyline, build_line
 from pipeline.guidance.rtk import RtkMemory, RtkReading, read_fix
 from pipeline.guidance.vision import VisionMemory, VisionReading, read_camera
 from pipeline.perception.detector import Detector
-from pipeline.perception.observation import Observation, on_curve
+from pipeline.perception.observation import Observation, anchor_on_curve
 from pipeline.safety import Event, Severity
 
 if TYPE_CHECKING:
@@ -215,9 +215,11 @@ class FusedGuide(_RtkBase):
         if (o is not None and o.found and o.line_offset_m is not None
                 and o.quality >= g.vision_min_quality):
             # the rows curve with the RTK line: take that curvature out of the
-            # straight fit, or the bias learns the curve
-            y0, hd = on_curve(o, curv)
-            f, ok = fusion.measure_vision(f, fc, -y0, None if hd is None else -hd, o.quality)
+            # straight fit, or the bias learns the curve; and filter the line where
+            # vision anchored it, so the heading's error is not extrapolated
+            xa, ya, hd = anchor_on_curve(o, curv)
+            f, ok = fusion.measure_vision(f, fc, -ya, None if hd is None else -hd, o.quality,
+                                          x_anchor_m=xa)
             if ok:
                 vis_good = now_ns
         hold_r = int(g.rtk.lost_after_s * 1e9)

@@ -82,5 +82,31 @@ def on_curve(o: Observation, curvature_per_m: float) -> tuple[float, float | Non
     return y0, math.atan(math.tan(o.heading_rad) - k * sx)
 
 
+def anchor_on_curve(o: Observation, curvature_per_m: float
+                    ) -> tuple[float, float, float | None]:
+    """What vision measured, for a filter: ``(x_a, y_a, heading)``.
+
+    ``x_a`` (m ahead) is where the line was anchored (the accepted section for
+    rows, the profile's reference row for an edge) and ``y_a`` the line's
+    lateral position there with the curve ``k x_a^2 / 2`` taken out: the
+    line's tangent at x = 0 evaluated at ``x_a``. Filtering ``y_a`` at
+    ``x_a`` (offset plus heading times ``x_a``) keeps the heading's error out
+    of the offset, where extrapolating back to x = 0 would multiply it by
+    ``x_a`` (0.3 deg is 2.4 cm at 4.5 m). Heading as in :func:`on_curve`.
+    """
+    assert o.line_offset_m is not None
+    y0, hd = on_curve(o, curvature_per_m)
+    if o.fit_geometry is not None:
+        xa = o.fit_geometry[0]
+    elif o.nav_point_m is not None and o.heading_rad is None:
+        # no heading: the offset is the navigation point's own lateral position
+        xa = o.nav_point_m[0]
+        return xa, o.line_offset_m - 0.5 * curvature_per_m * xa * xa, None
+    else:
+        return 0.0, y0, hd
+    slope = math.tan(hd) if hd is not None else 0.0
+    return xa, y0 + slope * xa, hd
+
+
 class PerceptionInputError(ValueError):
     """A frame or calibration that perception cannot use (raised before any work)."""
