@@ -39,7 +39,7 @@ SDO_VALUE_TOO_LOW = 0x06090032
 SDO_STATE_REFUSED = 0x08000022  # data cannot be stored in the present device state
 STUCK_MIN_COUNTS = 2  # a driven wheel must move the sensor at least this much
 STUCK_DRIVE_FACTOR = 2.0  # "driving hard": this many times the minimum duty
-STUCK_TRAVEL_DEG = 0.4  # the valve model says the wheel moved this far: the sensor must show it
+STUCK_TRAVEL_DEG = 0.3  # the valve model says the wheel moved this far: the sensor must show it
 STUCK_MODEL_DEAD_TIME_S = 0.05  # the model's flow starts this late (above the valve's dead time)
 OVERRIDE_HOLD_S = 1.0  # the override bit stays set this long after the operator lets go
 RATE_NOISE_DEG_S = 20.0  # sensor noise between two samples, allowed above the steering's rate
@@ -400,8 +400,9 @@ class VcuFirmware:
 
     def _check_stuck(self, c: int, dt: float) -> None:
         """A sensor that does not follow the valve: either the valve drove hard for
-        ``stuck_time_s``, or the valve model says the wheel went STUCK_TRAVEL_DEG
-        (slow drift), and the sensor moved less than STUCK_MIN_COUNTS meanwhile."""
+        ``stuck_time_s`` one way (counted once the model's dead-time window is all
+        hard), or the valve model says the wheel went STUCK_TRAVEL_DEG net (slow
+        drift), and the sensor moved less than STUCK_MIN_COUNTS meanwhile."""
         p = self.p
         self.pwm_history.append(self.pwm)
         delayed = self.pwm_history.popleft()
@@ -410,12 +411,23 @@ class VcuFirmware:
             self.stuck_drive_s = 0.0
             self.stuck_travel_deg = 0.0
             return
-        self.stuck_travel_deg += abs(self.model_rate_deg_s(delayed)) * dt
-        if abs(self.pwm) >= STUCK_DRIVE_FACTOR * p.min_pwm:
-            self.stuck_drive_s += dt
+        # the model moves the wheel only while the valve has driven one way over the
+        # whole dead-time window, at the window's slowest rate: a valve that stops or
+        # reverses stops the wheel in less than the model's dead time, and a wheel that
+        # is turning round stands still for a moment (counting the delayed flow there
+        # faulted a healthy sensor on a hard reversal)
+        window = (*self.pwm_history, delayed)
+        if all(w > 0 for w in window) or all(w < 0 for w in window):
+            slowest = min(window, key=abs)
+            self.stuck_travel_deg += self.model_rate_deg_s(slowest) * dt
+        hard = STUCK_DRIVE_FACTOR * p.min_pwm
+        if all(abs(w) >= hard for w in window) and (all(w > 0 for w in window)
+                                                      or all(w < 0 for w in window)):
+            self.stuck_drive_s += dt  # driving hard one way, for longer than the dead time
         else:
             self.stuck_drive_s = 0.0
-        if self.stuck_drive_s >= p.stuck_time_s or self.stuck_travel_deg >= STUCK_TRAVEL_DEG:
+        if (self.stuck_drive_s >= p.stuck_time_s
+                or abs(self.stuck_travel_deg) >= STUCK_TRAVEL_DEG):
             self._enter_fault(C.Fault.WAS_STUCK)
 
     def _reset_stuck(self) -> None:

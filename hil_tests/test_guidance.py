@@ -344,3 +344,32 @@ def test_limits_clamp_angle_and_rate() -> None:
     assert control.limit(50.0, 0.0, 35.0, 30.0, 0.2) == pytest.approx(6.0)
     assert control.limit(50.0, 33.0, 35.0, 30.0, 0.2) == pytest.approx(35.0)
     assert control.limit(-3.0, 0.0, 35.0, 30.0, 0.2) == pytest.approx(-3.0)
+
+
+# --------------------------------------------------------------------- supervisor
+
+
+def test_off_the_line_disengages_at_once_and_blocks_engaging() -> None:
+    """The step reports the vehicle more than ``safety.max_offset_m`` off the line
+    (or ``max_heading_error_deg`` across it) as ``off_line``: a wrong or broken line
+    is not steered to."""
+    from drivers.samples import VcuState
+    from pipeline.safety import Conditions, Severity, SupervisorMemory, SupervisorState, supervise
+
+    def cond(off_line: str = "", engage: bool = False) -> Conditions:
+        return Conditions(
+            vcu_alive=True, vcu_state=VcuState.ENGAGED, vcu_fault_code=0, vcu_override=False,
+            was_ok=True, speed_mps=2.0, min_speed_mps=0.5, max_speed_mps=4.0,
+            stop_speed_mps=0.2, guidance_ok=True, guidance_reason="ok", overruns=0,
+            max_overruns=2, operator_engage=engage, operator_disengage=False,
+            off_line=off_line)
+
+    engaged = SupervisorMemory(state=SupervisorState.ENGAGED, vcu_was_engaged=True)
+    mem, d = supervise(engaged, cond(), 0)
+    assert d.engage
+    mem, d = supervise(engaged, cond("+1.52 m off the line"), 1)
+    assert not d.engage and mem.state is SupervisorState.FAULT and mem.fault_code == "off_line"
+    assert any(e.code == "off_line" and e.severity is Severity.IMMEDIATE_DISABLE
+               for e in d.events)
+    mem, d = supervise(SupervisorMemory(), cond("+1.52 m off the line", engage=True), 2)
+    assert not d.engage and "off_line" in d.blockers

@@ -96,3 +96,38 @@ def test_record_a_pass_then_follow_it_on_rtk(tmp_path: Path) -> None:
     assert follow["mode_share"] == {"rtk": 1.0} and follow["disengagements"] == 0
     # the recorded track is pass 1's (within its error) plus RTK noise on both passes
     assert follow["rms_vs_rows_m"] <= first["rms_m"] + 0.02
+
+
+def test_a_line_that_goes_back_on_itself_is_refused(tmp_path: Path) -> None:
+    """Two passes recorded into one file join with a U-turn in one point; following
+    it would turn the machine round over the crop. It is refused by name, exit 1."""
+    import subprocess
+    import sys
+
+    from pipeline.config.machine import LineConfig
+    from pipeline.guidance.lines import LineError, build_line, write_path_csv
+
+    one = [(41.5749, -93.7506 + 6e-6 * k) for k in range(100)]
+    f = tmp_path / "two-passes.csv"
+    write_path_csv(f, one + one)
+    with pytest.raises(LineError, match="goes back on itself"):
+        build_line(LineConfig(kind="path", file=f), "tangent")
+    write_path_csv(tmp_path / "one.csv", one)
+    build_line(LineConfig(kind="path", file=tmp_path / "one.csv"), "tangent")
+    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "sim", "--scenario",
+                        str(SCEN / "rtk-ab.yaml"), "--set", "guidance.rtk_line=machine",
+                        "--set", f"machine.guidance.rtk.line={{kind: path, file: {f}}}"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1 and "goes back on itself" in r.stderr, r.stderr[-500:]
+
+
+def test_far_off_the_line_it_neither_engages_nor_stays_engaged() -> None:
+    """1.5 m off the line (more than safety.max_offset_m): engaging is refused, with
+    the reason (the disengaging half: test_guidance.py)."""
+    from pipeline.simrun import SimRun, load_scenario
+
+    run = SimRun(load_scenario(SCEN / "rtk-ab.yaml",
+                               ["drive.distance_m=20", "drive.start_offset_m=1.5"]))
+    run.run()
+    assert "ENGAGED" not in run.ticks.state
+    assert any(code == "off_line" and sev == "no_entry" for _, code, sev in run.ticks.events)

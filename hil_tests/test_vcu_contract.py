@@ -174,6 +174,17 @@ def test_starting_to_steer_is_not_a_stuck_sensor() -> None:
         assert rig.fw.state is C.State.ENGAGED
 
 
+def test_hard_reversals_are_not_a_stuck_sensor() -> None:
+    """The wheel stands still for a moment as the valve reverses from full flow;
+    the valve model's delayed flow must not count that as travel unseen."""
+    for seed in range(3):
+        rig = engaged(make_rig(seed), 0.0)
+        for k in range(12):
+            rig.target_deg = 15.0 if k % 2 == 0 else -15.0
+            rig.run(0.3 + 0.05 * seed)
+            assert rig.fw.state is C.State.ENGAGED, (seed, k, rig.fw.fault)
+
+
 def test_was_implausible_rate() -> None:
     rig = engaged(make_rig(), 3.0)
 

@@ -109,8 +109,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from pipeline.guidance.lines import LineError
+
     try:
         return _COMMANDS[args.command](args)
+    except LineError as exc:  # the guidance line's file: named, before any device steers
+        print(f"rowpilot: {exc}", file=sys.stderr)
+        return EXIT_PROBLEM
     except KeyboardInterrupt:
         return 130
 

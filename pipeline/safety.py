@@ -66,6 +66,7 @@ class Conditions:
     operator_disengage: bool
     command_ok: bool = True
     extra: tuple[Event, ...] = ()
+    off_line: str = ""  # why the vehicle is not where the line is (offset or heading)
 
 
 @dataclass(frozen=True)
@@ -106,6 +107,8 @@ def _entry_blockers(c: Conditions) -> list[tuple[str, str]]:
         out.append(("speed_out_of_range", f"speed {c.speed_mps:.2f} m/s"))
     if not c.guidance_ok:
         out.append(("no_guidance", c.guidance_reason or "no healthy guidance source"))
+    elif c.off_line:
+        out.append(("off_line", c.off_line))
     return out
 
 
@@ -140,6 +143,8 @@ def _disable_events(c: Conditions, mem: SupervisorMemory, t_ns: int) -> list[Eve
         ev.append(Event(t_ns, "overspeed", imm, f"speed {c.speed_mps:.2f} m/s"))
     if not c.guidance_ok:
         ev.append(Event(t_ns, "no_guidance", imm, c.guidance_reason or "no healthy source"))
+    elif c.off_line:  # a wrong or broken line, or a vehicle far off it: do not steer there
+        ev.append(Event(t_ns, "off_line", imm, c.off_line))
     if not c.command_ok:
         ev.append(Event(t_ns, "bad_command", imm, "the control law produced no valid angle"))
     if c.operator_disengage:

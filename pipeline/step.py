@@ -175,6 +175,15 @@ class Pipeline:
 
         target = est.target_angle_deg
         command_ok = target is not None and math.isfinite(target)
+        off_line = ""
+        if est.ok and est.lateral_offset_m is not None \
+                and abs(est.lateral_offset_m) > sf.max_offset_m:
+            off_line = (f"{est.lateral_offset_m:+.2f} m off the line "
+                        f"(safety.max_offset_m {sf.max_offset_m:g})")
+        elif est.ok and est.heading_error_rad is not None \
+                and abs(math.degrees(est.heading_error_rad)) > sf.max_heading_error_deg:
+            off_line = (f"{math.degrees(est.heading_error_rad):+.1f} deg across the line "
+                        f"(safety.max_heading_error_deg {sf.max_heading_error_deg:g})")
         cond = Conditions(
             vcu_alive=vcu_alive,
             vcu_state=vcu.state if vcu is not None else None,
@@ -193,6 +202,7 @@ class Pipeline:
             operator_disengage=inp.operator_disengage,
             command_ok=command_ok or not est.ok,
             extra=est.events,
+            off_line=off_line,
         )
         smem, decision = supervise(state.supervisor, cond, now_ns)
 

@@ -235,6 +235,10 @@ class SafetyConfig:
                                   doc="below: the direction of travel is unknown, disengage")
     max_accel_mps2: float = param(3.0, gt=0, le=20,
                                   doc="speed extrapolated to the tick with at most this")
+    max_offset_m: float = param(1.0, gt=0, le=10,
+                                doc="farther off the line: the wrong line; no engage, disengage")
+    max_heading_error_deg: float = param(30.0, gt=0, le=90,
+                                         doc="more across the line: no engage, disengage")
 
 
 @dataclass(frozen=True, kw_only=True)

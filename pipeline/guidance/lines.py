@@ -24,6 +24,11 @@ from pipeline.config.machine import LineConfig
 
 EXTEND_M = 5000.0  # an AB line continues this far beyond A and B
 SEARCH_SEGMENTS = 200  # the nearest segment is looked for this far around the last one
+MAX_POINT_TURN_DEG = 90.0  # a recorded path that turns more at one point turns back on itself
+
+
+class LineError(ValueError):
+    """A guidance line that cannot be followed (its file, and why)."""
 
 
 class LocalFrame:
@@ -137,11 +142,22 @@ def build_line(cfg: LineConfig, projection: str) -> tuple[LocalFrame, Polyline]:
     """The frame (anchored at point A, or the path's first point) and the line."""
     if cfg.kind == "path":
         assert cfg.file is not None
-        pts = read_path_csv(cfg.file)
+        try:
+            pts = read_path_csv(cfg.file)
+        except (OSError, ValueError, IndexError) as exc:
+            raise LineError(f"{cfg.file}: cannot read the path: {exc}") from exc
         if len(pts) < 2:
-            raise ValueError(f"{cfg.file}: a recorded path needs two points")
+            raise LineError(f"{cfg.file}: a recorded path needs two points")
         frame = LocalFrame(pts[0][0], pts[0][1], projection)
-        return frame, Polyline(np.array([frame.to_local(la, lo) for la, lo in pts]))
+        line = Polyline(np.array([frame.to_local(la, lo) for la, lo in pts]))
+        turn = np.degrees(np.abs(np.angle(np.exp(1j * np.diff(line.heading)))))
+        if turn.size and float(turn.max()) > MAX_POINT_TURN_DEG:
+            k = int(np.argmax(turn))
+            raise LineError(
+                f"{cfg.file}: the path turns {turn[k]:.0f} deg at point {k + 2} "
+                f"(more than {MAX_POINT_TURN_DEG:g}): it goes back on itself; two "
+                "recordings in one file? Follow one pass per file")
+        return frame, line
     assert cfg.a is not None
     frame = LocalFrame(cfg.a.lat_deg, cfg.a.lon_deg, projection)
     if cfg.kind == "ab":
