@@ -100,6 +100,20 @@ def test_recorded_path_followed_later(tmp_path: Path) -> None:
         -0.1 / 20 * math.sin(5.0) / (1 + (0.1 * math.cos(5.0)) ** 2) ** 1.5, abs=2e-3)
 
 
+
+def test_a_recording_continues_a_file_only_from_its_end_going_on(tmp_path: Path) -> None:
+    from pipeline.guidance.record import PathRecorder
+
+    frame = LocalFrame(A.lat_deg, A.lon_deg)
+    f = tmp_path / "pass1.csv"
+    write_path_csv(f, [frame.to_geodetic(x, 0.0) for x in np.arange(0.0, 50.0, 0.5)])
+    go_on = frame.to_geodetic(51.0, 0.2)
+    assert PathRecorder._continues(f, *go_on, 0.0)  # 1.5 m past the end, going east
+    assert not PathRecorder._continues(f, *go_on, math.pi)  # the same place, coming back
+    assert not PathRecorder._continues(f, *frame.to_geodetic(70.0, 0.0), 0.0)  # 20 m on
+    assert PathRecorder._continues(tmp_path / "absent.csv", *go_on, 0.0)
+
+
 # --------------------------------------------------------------------- RTK
 
 

@@ -131,3 +131,15 @@ def test_far_off_the_line_it_neither_engages_nor_stays_engaged() -> None:
     run.run()
     assert "ENGAGED" not in run.ticks.state
     assert any(code == "off_line" and sev == "no_entry" for _, code, sev in run.ticks.events)
+
+
+def test_a_second_pass_is_recorded_beside_the_first_not_into_it(tmp_path: Path) -> None:
+    rec = tmp_path / "pass.csv"
+    over = ["drive.distance_m=30", f"machine.guidance.rtk.record_path={rec}"]
+    run_scenario(SCEN / "path-c.yaml", over)
+    first = rec.read_text()
+    run_scenario(SCEN / "path-c.yaml", over)  # from the same start: 30 m from the end
+    assert rec.read_text() == first
+    second = tmp_path / "pass.1.csv"
+    assert second.read_text().splitlines()[0] == "lat_deg,lon_deg"
+    assert len(second.read_text().splitlines()) > 40

@@ -5,8 +5,10 @@ fixed fix becomes the control point (antenna lever arm and roll removed, as
 :func:`pipeline.guidance.rtk.read_fix` does), and a point is appended to the
 CSV (``lat_deg,lon_deg``) each ``record_spacing_m``. Each row is flushed, and
 synced to disk every FSYNC_EVERY_S, so a crash or a power cut loses at most
-the last seconds. An existing file is continued (a pass may be driven in
-parts).
+the last seconds. An existing file is continued where the new part starts
+within CONTINUE_MAX_M of its last point, going on from it (a pass driven in
+parts); otherwise the recording goes to the first free ``NAME.N.csv`` beside
+it, so that two passes never share a file (followed, their join is a U-turn).
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
 from pipeline.config.machine import MachineConfig
-from pipeline.guidance.lines import LocalFrame
+from pipeline.guidance.lines import LocalFrame, read_path_csv
 from pipeline.guidance.rtk import QUALITY_RTK_FIXED, control_point, roll_rad
 
 if TYPE_CHECKING:
@@ -27,6 +29,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("rowpilot.record")
 FSYNC_EVERY_S = 2.0
+CONTINUE_MAX_M = 5.0  # a recording continues an existing file only from this near its end
 
 
 class PathRecorder:
@@ -44,14 +47,41 @@ class PathRecorder:
         self.errors = 0
         self._f: IO[str] | None = None
 
-    def _open(self) -> IO[str]:
+    def _open(self, lat: float, lon: float, yaw: float) -> IO[str]:
         if self._f is None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
+            if not self._continues(self.path, lat, lon, yaw):
+                n = 1
+                while (alt := self.path.with_suffix(f".{n}{self.path.suffix}")).exists():
+                    n += 1
+                log.warning("%s holds another pass: recording this one to %s", self.path, alt)
+                self.path = alt
             new = not self.path.exists() or self.path.stat().st_size == 0
             self._f = open(self.path, "a", encoding="ascii", newline="")  # noqa: SIM115
             if new:
                 self._f.write("lat_deg,lon_deg\n")
         return self._f
+
+    @staticmethod
+    def _continues(path: Path, lat: float, lon: float, yaw: float) -> bool:
+        """An empty or absent file, or one whose last point is within CONTINUE_MAX_M
+        and not ahead of the machine going the other way (yaw: the travel's, rad)."""
+        try:
+            rows = read_path_csv(path) if path.exists() and path.stat().st_size else []
+        except (OSError, ValueError, IndexError):
+            return False  # unreadable: never append to it
+        if not rows:
+            return True
+        frame = LocalFrame(lat, lon)
+        x, y = frame.to_local(*rows[-1])  # the file's last point, from the machine
+        if math.hypot(x, y) > CONTINUE_MAX_M:
+            return False
+        if len(rows) >= 2:  # the file's direction of travel against the machine's
+            x0, y0 = frame.to_local(*rows[-2])
+            along = math.cos(yaw) * (x - x0) + math.sin(yaw) * (y - y0)
+            if along < 0:
+                return False
+        return True
 
     def __call__(self, service: Any, inputs: Inputs, out: Outputs) -> None:
         fix = inputs.fix
@@ -78,7 +108,7 @@ class PathRecorder:
         self.last_xy = (x, y)
         lat, lon = self.frame.to_geodetic(x, y)
         try:
-            f = self._open()
+            f = self._open(lat, lon, yaw)
             f.write(f"{lat:.9f},{lon:.9f}\n")
             f.flush()
             self.rows += 1
