@@ -417,12 +417,11 @@ class VcuFirmware:
         # is turning round stands still for a moment (counting the delayed flow there
         # faulted a healthy sensor on a hard reversal)
         window = (*self.pwm_history, delayed)
-        if all(w > 0 for w in window) or all(w < 0 for w in window):
-            slowest = min(window, key=abs)
+        slowest = min(window, key=abs)
+        one_way = all(w > 0 for w in window) or all(w < 0 for w in window)
+        if one_way:
             self.stuck_travel_deg += self.model_rate_deg_s(slowest) * dt
-        hard = STUCK_DRIVE_FACTOR * p.min_pwm
-        if all(abs(w) >= hard for w in window) and (all(w > 0 for w in window)
-                                                      or all(w < 0 for w in window)):
+        if one_way and abs(slowest) >= STUCK_DRIVE_FACTOR * p.min_pwm:
             self.stuck_drive_s += dt  # driving hard one way, for longer than the dead time
         else:
             self.stuck_drive_s = 0.0

@@ -19,9 +19,7 @@ def build_devices(machine: MachineConfig, clock: Clock,
     """Build (not open) every device named in the machine file."""
     ctx = context or DriverContext()
     # the VCU converts the sensor's counts itself: it is given the machine's calibration
-    cal = getattr(machine.wheel_angle, "calibration", None)
-    if cal is not None:
-        ctx.extras.setdefault("was_calibration", cal)
+    ctx.extras.setdefault("was_calibration", machine.wheel_angle.calibration)
     vcu = cast(SteeringVCU, registry.create("vcu", machine.vcu, clock, ctx))
     ctx.vcu = vcu
     was = cast(WheelAngleSensor, registry.create("was", machine.wheel_angle, clock, ctx))

@@ -351,7 +351,15 @@ def plot(ev: Evaluation, track: Track, line: Line | None, prefix: Path) -> list[
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    out = []
+    out: list[Path] = []
+
+    def save(fig: Any, name: str) -> None:
+        p = prefix.with_name(f"{prefix.name}-{name}.png")
+        fig.tight_layout()
+        fig.savefig(p, dpi=90)
+        plt.close(fig)
+        out.append(p)
+
     used = ev.pass_id >= 0
     fig, ax = plt.subplots(figsize=(9, 6))
     ax.plot(track.x_m, track.y_m, "-", color="0.7", lw=0.8, label="track")
@@ -366,11 +374,7 @@ def plot(ev: Evaluation, track: Track, line: Line | None, prefix: Path) -> list[
     ax.set_aspect("equal", adjustable="datalim")
     ax.legend(fontsize=8)
     ax.set_title("trajectory")
-    p = prefix.with_name(prefix.name + "-trajectory.png")
-    fig.tight_layout()
-    fig.savefig(p, dpi=90)
-    plt.close(fig)
-    out.append(p)
+    save(fig, "trajectory")
 
     fig, ax = plt.subplots(figsize=(10, 4))
     for k in range(int(ev.pass_id.max()) + 1 if used.any() else 0):
@@ -383,11 +387,7 @@ def plot(ev: Evaluation, track: Track, line: Line | None, prefix: Path) -> list[
     ax.grid(alpha=0.3)
     if used.any() and int(ev.pass_id.max()) < 12:
         ax.legend(fontsize=7)
-    p = prefix.with_name(prefix.name + "-error.png")
-    fig.tight_layout()
-    fig.savefig(p, dpi=90)
-    plt.close(fig)
-    out.append(p)
+    save(fig, "error")
 
     fig, ax = plt.subplots(figsize=(6, 4))
     a = np.sort(np.abs(ev.error_m[used])) * 100
@@ -399,9 +399,5 @@ def plot(ev: Evaluation, track: Track, line: Line | None, prefix: Path) -> list[
     ax.set_ylabel("samples (%)")
     ax.set_title("cumulative distribution")
     ax.grid(alpha=0.3)
-    p = prefix.with_name(prefix.name + "-cdf.png")
-    fig.tight_layout()
-    fig.savefig(p, dpi=90)
-    plt.close(fig)
-    out.append(p)
+    save(fig, "cdf")
     return out

@@ -167,8 +167,7 @@ class SimRun:
                 m.guidance, rtk=dataclasses.replace(m.guidance.rtk, line=line)))
         self.machine = sim_machine(m, self.world, scen)
         ctx = DriverContext(world=self.world, network_factory=self.world.vcu.network_factory,
-                            extras={"was_calibration": m.wheel_angle.calibration,
-                                    "field_plane": self.world.plane})
+                            extras={"field_plane": self.world.plane})
         self.devices = build_devices(self.machine, self.clock, ctx)
         self.world.attach_gnss_driver(self.devices.gnss)
         guide = build_guide(self.machine, self.cal, kernels)

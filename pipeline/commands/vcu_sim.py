@@ -16,6 +16,7 @@ valid host frame, which is how tests measure its reactions.
 from __future__ import annotations
 
 import argparse
+import bisect
 import json
 import signal
 import sys
@@ -24,6 +25,7 @@ from typing import Any
 
 NAME = "vcu-sim"
 SWITCH_HOLD_S = 0.5  # how long --fault switch@T holds the engage button
+KINDS = ("was_open", "was_stuck", "torque", "switch", "release")
 HELP = "run the simulated steering VCU firmware on a CAN bus (real time)"
 
 
@@ -64,15 +66,19 @@ def run(args: argparse.Namespace) -> int:
         max_angle, max_rate = m.vehicle.max_wheel_angle_deg, m.vehicle.max_wheel_rate_deg_s
         was = m.wheel_angle.calibration
     faults: list[tuple[float, str]] = []
+
+    def schedule(at_s: float, kind: str) -> None:
+        """In time order; a switch press is released SWITCH_HOLD_S later."""
+        bisect.insort(faults, (at_s, kind))
+        if kind == "switch":
+            bisect.insort(faults, (at_s + SWITCH_HOLD_S, "release"))
+
     for spec in args.fault:
         kind, _, at = spec.partition("@")
-        if kind not in ("was_open", "was_stuck", "torque", "switch", "release") or not at:
+        if kind not in KINDS or not at:
             print(f"rowpilot vcu-sim: bad --fault {spec!r}", file=sys.stderr)
             return 2
-        faults.append((float(at), kind))
-        if kind == "switch":
-            faults.append((float(at) + SWITCH_HOLD_S, "release"))
-    faults.sort()
+        schedule(float(at), kind)
     clock = MonotonicClock()
     try:
         bus = open_bus(args.interface, args.channel, args.bitrate)
@@ -102,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
         def read_stdin() -> None:
             for line in sys.stdin:
                 kind = line.strip()
-                if kind in ("was_open", "was_stuck", "torque", "switch", "release"):
+                if kind in KINDS:
                     pending.append(kind)
 
         threading.Thread(target=read_stdin, daemon=True).start()
@@ -116,12 +122,8 @@ def run(args: argparse.Namespace) -> int:
         el = time.monotonic() - t0
         if args.duration is not None and el > args.duration:
             break
-        while pending:  # from stdin: now, and a switch is released after SWITCH_HOLD_S
-            kind = pending.pop(0)
-            faults.insert(0, (el, kind))
-            if kind == "switch":
-                faults.append((el + SWITCH_HOLD_S, "release"))
-                faults.sort()
+        while pending:  # from stdin: now
+            schedule(el, pending.pop(0))
         while faults and faults[0][0] <= el:
             _, kind = faults.pop(0)
             if kind == "was_open":

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.config.machine import FusionConfig
+from pipeline.guidance.rtk import wrap
 
 N = 3
 BIG = 1e6
@@ -80,7 +81,7 @@ def update(s: FilterState, z: np.ndarray, H: np.ndarray, R: np.ndarray, gate: fl
     P = s.P
     nu = z - H @ x
     if H.shape[0] >= 2 and abs(H[1, 1]) > 0:
-        nu[1] = math.atan2(math.sin(nu[1]), math.cos(nu[1]))
+        nu[1] = wrap(float(nu[1]))
     S = H @ P @ H.T + R
     try:
         Si = np.linalg.inv(S)

@@ -90,6 +90,7 @@ class Polyline:
         # curvature per segment from the heading change to the next one
         dh = np.angle(np.exp(1j * np.diff(self.heading))) if len(self.heading) > 1 \
             else np.zeros(0)
+        self.turn_rad = dh  # heading change from each segment to the next
         k = np.zeros(len(self.heading))
         if len(dh):
             k[:-1] = dh / np.maximum(self.seg_len[:-1], 1e-6)
@@ -150,7 +151,7 @@ def build_line(cfg: LineConfig, projection: str) -> tuple[LocalFrame, Polyline]:
             raise LineError(f"{cfg.file}: a recorded path needs two points")
         frame = LocalFrame(pts[0][0], pts[0][1], projection)
         line = Polyline(np.array([frame.to_local(la, lo) for la, lo in pts]))
-        turn = np.degrees(np.abs(np.angle(np.exp(1j * np.diff(line.heading)))))
+        turn = np.degrees(np.abs(line.turn_rad))
         if turn.size and float(turn.max()) > MAX_POINT_TURN_DEG:
             k = int(np.argmax(turn))
             raise LineError(

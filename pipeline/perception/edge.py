@@ -287,7 +287,8 @@ class EdgeDetector:
         c_edge = peaks[ok]
         inside = np.clip(np.ceil(c_edge).astype(np.int64), 0, nc - 1)
         w = dens[ok.nonzero()[0], inside]
-        a, b, c = fit_line(c_edge, rows, np.where(w > 0, w, 1e-6))
+        w_fit = np.where(w > 0, w, 1e-6)
+        a, b, c = fit_line(c_edge, rows, w_fit)
         dist = np.abs(a * c_edge + b * rows + c) / math.hypot(a, b)
         conf = confidence_index(dist, w)
         if abs(a) < 1e-9:  # a line along the grid rows is no edge
@@ -326,5 +327,4 @@ class EdgeDetector:
             line_offset_m=line0 if found else None, quality=conf.ci, counts=counts,
             t_capture_ns=frame.t_capture_ns, frame_seq=frame.seq, detail=detail,
             fit_geometry=(x_ref, slope_sensitivity_m(
-                mount.x_m + cfg.forward_min_m + (rows + 0.5) * self.cell_x,
-                np.where(w > 0, w, 1e-6))))
+                mount.x_m + cfg.forward_min_m + (rows + 0.5) * self.cell_x, w_fit)))
