@@ -32,6 +32,8 @@ import json
 import logging
 import math
 import os
+import queue
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -180,17 +182,33 @@ class RecorderStats:
     bytes: int = 0
     deleted: list[Path] = field(default_factory=list)
     error: str | None = None
+    dropped_ticks: int = 0  # the writer was QUEUE_TICKS behind: ticks not recorded
+
+
+#: ticks the writer thread may fall behind the loop before ticks are dropped (10 s at 5 Hz)
+QUEUE_TICKS = 50
 
 
 class Recorder:
-    """The service's recorder: ``write_tick(inputs, outputs)`` and ``close()``."""
+    """The service's recorder: ``write_tick(inputs, outputs)`` and ``close()``.
+
+    The loop only queues the tick; a writer thread encodes it (JSON, the depth
+    image), compresses chunks, rotates files and syncs them to disk, so a slow
+    disk never delays a steering command. A writer QUEUE_TICKS behind drops
+    ticks (counted in ``stats.dropped_ticks``), or with ``block_when_full``
+    (the simulator, whose clock waits for nobody) makes the loop wait.
+    """
 
     def __init__(self, cfg: RecordingConfig, machine: MachineConfig,
                  calibration: CameraCalibration | None, file: Path | None = None,
-                 extra_meta: dict[str, str] | None = None) -> None:
+                 extra_meta: dict[str, str] | None = None, block_when_full: bool = False
+                 ) -> None:
         """``file``: record to this file (rotations beside it as ``STEM-001.mcap``...),
         else to ``rowpilot-SESSION-NNN.mcap`` files in ``cfg.dir``."""
         self.cfg = cfg
+        self.block_when_full = block_when_full
+        self._queue: queue.Queue[tuple[Any, Any] | None] = queue.Queue(QUEUE_TICKS)
+        self._thread: threading.Thread | None = None
         self.file = file
         self.folder = file.parent if file is not None else (cfg.dir or default_dir())
         self.meta = {"format": str(FORMAT_VERSION), "machine": json.dumps(to_plain(machine)),
@@ -279,16 +297,34 @@ class Recorder:
                                  publish_time=t_ns)
 
     def write_tick(self, inputs: Any, outputs: Any) -> None:
+        """Queue one tick for the writer thread (from the loop: never blocks it,
+        unless ``block_when_full``)."""
         if self.failed:
             return
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._drain, name="rowpilot-recorder",
+                                            daemon=True)
+            self._thread.start()
         try:
-            self._write_tick(inputs, outputs)
-        except (OSError, ValueError) as exc:  # a full disk, a closed file
-            self.failed = True
-            self.stats.error = f"{type(exc).__name__}: {exc}"
-            log.error("recording stopped (steering goes on): %s", exc)
-            with contextlib.suppress(Exception):
-                self._close_file()
+            self._queue.put((inputs, outputs), block=self.block_when_full)
+        except queue.Full:
+            self.stats.dropped_ticks += 1
+            if self.stats.dropped_ticks == 1:
+                log.warning("recording %d ticks behind: dropping ticks", QUEUE_TICKS)
+
+    def _drain(self) -> None:
+        """The writer thread: ticks until ``close`` sends None."""
+        while (item := self._queue.get()) is not None:
+            if self.failed:
+                continue
+            try:
+                self._write_tick(*item)
+            except (OSError, ValueError) as exc:  # a full disk, a closed file
+                self.failed = True
+                self.stats.error = f"{type(exc).__name__}: {exc}"
+                log.error("recording stopped (steering goes on): %s", exc)
+                with contextlib.suppress(Exception):
+                    self._close_file()
 
     def _write_tick(self, inputs: Any, outputs: Any) -> None:
         if self._writer is None:
@@ -334,6 +370,11 @@ class Recorder:
             self._open_next()
 
     def close(self) -> None:
+        """Write what is queued, then finish and sync the file."""
+        if self._thread is not None:
+            self._queue.put(None)
+            self._thread.join()
+            self._thread = None
         if self._stream is not None:
             self.stats.bytes += self._stream.tell()
         try:

@@ -176,7 +176,8 @@ class SimRun:
         if record is not None:
             self.recorder = Recorder(RecordingConfig(enabled=True), self.machine, self.cal,
                                      file=record, extra_meta={
-                                         "scenario": str(scen.path), "kernels": kernels})
+                                         "scenario": str(scen.path), "kernels": kernels},
+                                     block_when_full=True)
         self.service = Service(self.pipeline, self.devices, self.clock, Notifier(""),
                                recorder=self.recorder)
         self.ticks = TickLog()
