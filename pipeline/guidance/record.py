@@ -17,6 +17,7 @@ import contextlib
 import logging
 import math
 import os
+import threading
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
@@ -46,6 +47,7 @@ class PathRecorder:
         self.rows = 0
         self.errors = 0
         self._f: IO[str] | None = None
+        self._sync: threading.Thread | None = None
 
     def _open(self, lat: float, lon: float, yaw: float) -> IO[str]:
         if self._f is None:
@@ -112,8 +114,13 @@ class PathRecorder:
             f.write(f"{lat:.9f},{lon:.9f}\n")
             f.flush()
             self.rows += 1
-            if inputs.t_ns - self.last_sync_ns >= FSYNC_EVERY_S * 1e9:
-                os.fsync(f.fileno())
+            if (inputs.t_ns - self.last_sync_ns >= FSYNC_EVERY_S * 1e9
+                    and (self._sync is None or not self._sync.is_alive())):
+                # to disk from a helper thread: an fsync on a slow card can take longer
+                # than a tick, and this runs in the loop
+                self._sync = threading.Thread(target=_fsync_and_close, args=(os.dup(f.fileno()),),
+                                              name="rowpilot-path-sync", daemon=True)
+                self._sync.start()
                 self.last_sync_ns = inputs.t_ns
         except OSError as exc:  # a full disk must not stop the steering
             self.errors += 1
@@ -121,9 +128,17 @@ class PathRecorder:
                 log.error("recording the path to %s failed: %s", self.path, exc)
 
     def close(self) -> None:
+        if self._sync is not None:
+            self._sync.join()
         if self._f is not None:
             with contextlib.suppress(OSError):
                 self._f.flush()
                 os.fsync(self._f.fileno())
             self._f.close()
             self._f = None
+
+
+def _fsync_and_close(fd: int) -> None:
+    with contextlib.suppress(OSError):
+        os.fsync(fd)
+    os.close(fd)
