@@ -165,8 +165,10 @@ def test_vcu_process_killed_is_seen_offline(link: Link) -> None:
     v = host(link)
     loop = HostLoop(v)
     try:
-        time.sleep(0.4)
-        assert v.status().state is VcuState.READY  # type: ignore[union-attr]
+        t0 = time.monotonic()  # READY first (a loaded machine may take a moment)
+        while v.status().state is not VcuState.READY:  # type: ignore[union-attr]
+            assert time.monotonic() - t0 < 3, v.status()
+            time.sleep(0.01)
         vcu_proc.kill()
         t_kill = time.monotonic()
         while v.status().state is not VcuState.OFFLINE:  # type: ignore[union-attr]
