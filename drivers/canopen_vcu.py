@@ -8,7 +8,9 @@ Each tick the loop calls :meth:`send` (the command RPDO) and
 so a hung host goes silent and the VCU neutralises the valve. The VCU's own
 heartbeat is monitored here (canopen has no consumer) and its EMCY frames
 are decoded into named faults. A VCU that reboots (boot-up heartbeat) is
-configured again before it is reported ready.
+configured again before it is reported ready; on a real bus that runs on a
+helper thread (SDO round trips take milliseconds to seconds), so the loop
+only ever does bounded work: until it is done the VCU reads as BOOT.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ import canopen
 from drivers.base import SteeringVCU
 from drivers.clock import Clock
 from drivers.errors import DriverConnectError, DriverProtocolError, DriverTimeoutError
-from drivers.samples import SteeringCommand, VcuState, VcuStatus
+from drivers.samples import Direction, SteeringCommand, VcuState, VcuStatus
 from drivers.settings import CanopenVcuSettings, WasCalibration
 from firmware_bridge import contract as C
 from firmware_bridge.transport import SyncNetwork, open_bus, threaded_network
@@ -94,12 +96,13 @@ class CanopenVcu(SteeringVCU):
         self._hb_ns: int | None = None
         self._hb_state: int | None = None
         self._tpdo1: tuple[int, int, int, int] | None = None  # status, angle, pwm, fault
-        self._tpdo2: tuple[int, int, int] | None = None  # counts, torque, cmd age
+        self._tpdo2: tuple[int, int, int, int] | None = None  # counts, torque, age, inputs
         self._tpdo_ns: int | None = None
         self._seq = 0
         self.emcy: list[Emcy] = []
         self.bootups = 0
         self._needs_config = False
+        self._config_thread: threading.Thread | None = None
         self.configured_values: dict[tuple[int, int], int] = {}
 
     # ----------------------------------------------------------------- bring-up
@@ -241,9 +244,9 @@ class CanopenVcu(SteeringVCU):
         if len(data) != C.TPDO2.size:
             self.counters["rejected:tpdo_length"] += 1
             return
-        counts, torque, age, _ = C.TPDO2.unpack(data)
+        counts, torque, age, inputs = C.TPDO2.unpack(data)
         with self._lock:
-            self._tpdo2 = (counts, torque, age)
+            self._tpdo2 = (counts, torque, age, inputs)
 
     # ----------------------------------------------------------------- the loop
 
@@ -252,7 +255,7 @@ class CanopenVcu(SteeringVCU):
         assert node is not None
         assert self.network is not None
         data = C.RPDO1.pack(round(cmd.target_angle_deg * C.CENTI),
-                            C.control_word(cmd.engage, cmd.seq))
+                            C.control_word(cmd.engage, cmd.seq, cmd.fault_reset))
         self.network.send_message(node.rpdo[1].cob_id, data)
 
     def _send_heartbeat(self) -> None:
@@ -260,17 +263,35 @@ class CanopenVcu(SteeringVCU):
         self.network.send_message(C.HEARTBEAT_BASE + C.HOST_NODE_ID,
                                   bytes([C.NMT_OPERATIONAL]))
 
+    def _reconfigure(self) -> None:
+        """Configure a rebooted VCU again: inline on the simulator's synchronous hub
+        (no latency, so bounded and deterministic), else on a helper thread."""
+        if isinstance(self.network, SyncNetwork):
+            self._configure_logged()
+            return
+        t = self._config_thread
+        if t is not None and t.is_alive():
+            return
+        self._config_thread = threading.Thread(target=self._configure_logged,
+                                               name="vcu-reconfigure", daemon=True)
+        self._config_thread.start()
+
+    def _configure_logged(self) -> None:
+        try:
+            self.configure()
+        except Exception as exc:  # retried at the next status read
+            self.counters["reconfigure_failed"] += 1
+            log.warning("vcu: reconfiguration after a reboot failed: %s", exc)
+
     def _status(self) -> VcuStatus | None:
         if self._needs_config:
-            try:
-                self.configure()
-            except (DriverProtocolError, DriverTimeoutError) as exc:
-                log.warning("vcu: reconfiguration after a reboot failed: %s", exc)
+            self._reconfigure()
         now = self.clock.monotonic_ns()
         with self._lock:
             hb, t1, t2, t_rx = self._hb_ns, self._tpdo1, self._tpdo2, self._tpdo_ns
             last_emcy = self.emcy[-1].code if self.emcy else 0
             hb_state = self._hb_state
+            configuring = self._needs_config
         if hb is None:
             return None
         age = (now - hb) / 1e9
@@ -280,18 +301,25 @@ class CanopenVcu(SteeringVCU):
                              fault_code=0, heartbeat_age_s=age, valve_ready=False,
                              emcy_code=last_emcy)
         word, angle, pwm, fault = t1
-        state, bits, _ = C.decode_status(word)
+        state, bits, echo = C.decode_status(word)
         vstate = VcuState(int(state))
-        if age > self.settings.heartbeat_timeout_s or hb_state == C.NMT_BOOTUP:
-            vstate = VcuState.OFFLINE if age > self.settings.heartbeat_timeout_s \
-                else VcuState.BOOT
+        if age > self.settings.heartbeat_timeout_s:
+            vstate = VcuState.OFFLINE
+        elif (hb_state == C.NMT_BOOTUP or configuring) and vstate is not VcuState.FAULT:
+            vstate = VcuState.BOOT
         counts = t2[0] if t2 is not None else 0
+        inputs = C.Input(t2[3] & 0x3) if t2 is not None else C.Input(0)
+        fwd, rev = bool(inputs & C.Input.FORWARD), bool(inputs & C.Input.REVERSE)
+        direction = (Direction.FORWARD if fwd and not rev else
+                     Direction.REVERSE if rev and not fwd else Direction.UNKNOWN)
         return VcuStatus(
             t_rx_ns=t_rx, seq=self._seq, state=vstate, actual_angle_deg=angle / C.CENTI,
             was_raw_counts=counts, pwm_duty_pct=pwm / C.CENTI, fault_code=fault,
             heartbeat_age_s=age, valve_ready=bool(bits & C.StatusBit.VALVE_READY),
             override=bool(bits & C.StatusBit.OVERRIDE),
-            engage_switch=bool(bits & C.StatusBit.ENGAGE_SWITCH), emcy_code=last_emcy)
+            engage_switch=bool(bits & C.StatusBit.ENGAGE_SWITCH), emcy_code=last_emcy,
+            echo_seq=echo, host_alive=bool(bits & C.StatusBit.HOST_ALIVE),
+            direction=direction)
 
     def was_valid(self) -> bool:
         """The VCU's own verdict on its wheel-angle sensor (status bit 6)."""

@@ -25,6 +25,7 @@ from drivers.samples import (
     CameraCalibration,
     DepthFrame,
     DepthUnit,
+    Direction,
     GnssFix,
     SteeringCommand,
     VcuState,
@@ -170,9 +171,11 @@ class MockVcu(SteeringVCU):
     """A VCU that follows the commanded angle with a first-order lag.
 
     State machine as the real contract: READY after open; ENGAGED on an
-    engage command while not faulted; any disengage command returns to
-    READY; a fault (``inject_fault``) latches FAULT until a new engage
-    request edge after the fault is cleared. ``dead`` stops the heartbeat.
+    engage edge while not faulted and not overridden; any disengage command
+    returns to READY; a fault (``inject_fault``) latches FAULT until a fault
+    reset edge after the fault is cleared (to READY). It echoes the counter of
+    the last command and reports the host alive once commands and heartbeats
+    arrive. ``dead`` stops the heartbeat; ``direction`` is the selector it reads.
     """
 
     settings: MockVcuSettings
@@ -193,7 +196,10 @@ class MockVcu(SteeringVCU):
         self._t_ns = 0
         self._last_hb_ns = 0
         self._was_engage = False
+        self._was_reset = False
         self._seq = itertools.count()
+        self.echo_seq: int | None = None
+        self.direction = Direction.FORWARD
 
     def _open(self) -> None:
         self._t_ns = self.clock.monotonic_ns()
@@ -223,11 +229,13 @@ class MockVcu(SteeringVCU):
         self._advance()
         self.sent.append(cmd)
         rising = cmd.engage and not self._was_engage
-        self._was_engage = cmd.engage
+        reset = cmd.fault_reset and not self._was_reset
+        self._was_engage, self._was_reset = cmd.engage, cmd.fault_reset
+        self.echo_seq = cmd.seq
         if self.state is VcuState.FAULT:
-            if rising and not self.fault_active:
-                self.state, self.fault_code = VcuState.ENGAGED, 0
-        elif cmd.engage and self.state is VcuState.READY and rising:
+            if reset and not self.fault_active:
+                self.state, self.fault_code = VcuState.READY, 0
+        elif cmd.engage and self.state is VcuState.READY and rising and not self.override:
             self.state = VcuState.ENGAGED
         elif not cmd.engage and self.state is VcuState.ENGAGED:
             self.state = VcuState.READY
@@ -247,6 +255,8 @@ class MockVcu(SteeringVCU):
             actual_angle_deg=self.angle_deg, was_raw_counts=int(2048 + 20 * self.angle_deg),
             pwm_duty_pct=0.0, fault_code=self.fault_code, heartbeat_age_s=age,
             override=self.override, engage_switch=self.engage_switch,
+            echo_seq=self.echo_seq, host_alive=self.echo_seq is not None and self.heartbeats > 0,
+            direction=self.direction,
         )
 
 

@@ -156,6 +156,14 @@ class VcuState(enum.IntEnum):
     OFFLINE = 4  # host-side: no heartbeat
 
 
+class Direction(enum.IntEnum):
+    """The direction of travel the machine's own selector reports (shuttle lever)."""
+
+    UNKNOWN = 0
+    FORWARD = 1
+    REVERSE = -1
+
+
 @dataclass(frozen=True)
 class VcuStatus:
     """What the VCU reports, plus the host's view of its liveness.
@@ -164,7 +172,13 @@ class VcuStatus:
     :ivar pwm_duty_pct: signed valve duty, positive steers left.
     :ivar heartbeat_age_s: time since the VCU's last heartbeat when read.
     :ivar override: the operator is steering (torque or angle disagreement).
-    :ivar engage_switch: the operator's engage button is pressed.
+    :ivar engage_switch: the operator's engage button is pressed (None: not known,
+        e.g. before the VCU's first status report).
+    :ivar echo_seq: the last command counter the VCU accepted (None: none yet,
+        or a VCU that does not report it).
+    :ivar host_alive: the VCU's own verdict on this host (heartbeat and commands
+        within its timeouts).
+    :ivar direction: the direction selector the VCU reads.
     """
 
     t_rx_ns: int
@@ -177,8 +191,11 @@ class VcuStatus:
     heartbeat_age_s: float
     valve_ready: bool = True
     override: bool = False
-    engage_switch: bool = False
+    engage_switch: bool | None = None
     emcy_code: int = 0
+    echo_seq: int | None = None
+    host_alive: bool = False
+    direction: Direction = Direction.UNKNOWN
 
 
 @dataclass(frozen=True)
@@ -200,8 +217,10 @@ class SteeringCommand:
     :ivar target_angle_deg: wheel angle, left positive.
     :ivar seq: rolling counter 0-255, one step per tick; a frozen counter
         means a hung host.
+    :ivar fault_reset: the operator acknowledged a fault: the VCU may leave FAULT.
     """
 
     engage: bool
     target_angle_deg: float
     seq: int
+    fault_reset: bool = False

@@ -14,6 +14,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+from firmware_bridge.contract import HOST_TIMEOUT_MAX_MS, HOST_TIMEOUT_MIN_MS
+
 
 def param(
     default: Any = dataclasses.MISSING,
@@ -224,7 +226,8 @@ class CanopenVcuSettings(VcuCommon):
     bus: CanBus
     node_id: int = param(0x20, ge=1, le=127)
     host_heartbeat_ms: int = param(50, ge=10, le=1000, doc="expected host heartbeat period")
-    host_timeout_ms: int = param(300, ge=20, le=5000, doc="VCU neutralises after this silence")
+    host_timeout_ms: int = param(300, ge=HOST_TIMEOUT_MIN_MS, le=HOST_TIMEOUT_MAX_MS,
+                                 doc="VCU neutralises after this silence")
     status_period_ms: int = param(20, ge=5, le=1000, doc="VCU status TPDO period")
     sdo_timeout_s: float = param(0.5, gt=0, le=10)
 

@@ -15,8 +15,10 @@ import enum
 import struct
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import canopen
+if TYPE_CHECKING:  # canopen only where the dictionary is loaded: the host's step and the
+    import canopen  # mock backends import this module for its constants alone
 
 HERE = Path(__file__).resolve().parent
 EDS_PATH = HERE / "rowpilot_vcu.eds"
@@ -39,7 +41,15 @@ ACKERMANN_SCALE = 1e5  # 0x2400:3 holds gain * 1e5 (per degree)
 # the static PDO mapping (0x1600, 0x1A00, 0x1A01), packed without a lookup per field
 RPDO1 = struct.Struct("<hH")  # target angle, control word
 TPDO1 = struct.Struct("<HhhH")  # status word, actual angle, PWM duty, fault code
-TPDO2 = struct.Struct("<HhHH")  # WAS counts, torque, host command age, reserved
+TPDO2 = struct.Struct("<HhHH")  # WAS counts, torque, host command age, digital inputs
+
+# the VCU accepts a consumer heartbeat (0x1016:1) only for this host, within these bounds
+HOST_TIMEOUT_MIN_MS = 50  # shorter: a single late host tick would fault a healthy host
+HOST_TIMEOUT_MAX_MS = 1000  # longer: a dead host would steer the tractor blind for too long
+
+#: host ticks after the engage edge within which the VCU's status must say ENGAGED with the
+#: host's own counter echoed (status word bits 8-15); else the host takes the engage as failed
+ENGAGE_CONFIRM_TICKS = 2
 
 # COB-ID bases (CiA 301 predefined connection set)
 EMCY_BASE, TPDO1_BASE, RPDO1_BASE, TPDO2_BASE, HEARTBEAT_BASE = 0x80, 0x180, 0x200, 0x280, 0x700
@@ -66,6 +76,15 @@ class StatusBit(enum.IntFlag):
 
 
 ENGAGE_BIT = 0x0001  # control word bit 0; bits 8-15: sequence counter
+FAULT_RESET_BIT = 0x0002  # control word bit 1: a rising edge leaves FAULT (to READY)
+
+
+class Input(enum.IntFlag):
+    """Digital inputs (TPDO2 word 4, object 0x2107): the tractor's direction selector.
+    Both or neither set: direction unknown."""
+
+    FORWARD = 1
+    REVERSE = 2
 
 
 class Fault(enum.IntEnum):
@@ -73,8 +92,9 @@ class Fault(enum.IntEnum):
 
     NONE = 0x0000
     HOST_HEARTBEAT_LOST = 0x8130  # CiA 301: life guard or heartbeat error
-    COMMAND_TIMEOUT = 0xFF01  # no valid command (advancing counter) within the timeout
+    COMMAND_TIMEOUT = 0xFF01  # no valid command (counter +1) within the timeout
     COMMAND_OUT_OF_LIMITS = 0xFF02  # a command beyond the limits, not applied
+    SEQUENCE_ERROR = 0xFF03  # while engaged, an engage command whose counter is not +1
     WAS_OUT_OF_RANGE = 0xFF10
     WAS_STUCK = 0xFF11
     WAS_IMPLAUSIBLE_RATE = 0xFF12
@@ -85,8 +105,10 @@ class Fault(enum.IntEnum):
 FAULT_TEXT = {
     Fault.NONE: "no fault",
     Fault.HOST_HEARTBEAT_LOST: "host heartbeat lost",
-    Fault.COMMAND_TIMEOUT: "no valid host command (missing, frozen or repeated counter)",
+    Fault.COMMAND_TIMEOUT: "no valid host command (counter +1) within the command timeout",
     Fault.COMMAND_OUT_OF_LIMITS: "host command beyond the configured limits",
+    Fault.SEQUENCE_ERROR: "engage command whose counter is not the last one + 1 (a repeated, "
+                          "skipped or foreign counter) while engaged",
     Fault.WAS_OUT_OF_RANGE: "wheel-angle sensor out of its calibrated range",
     Fault.WAS_STUCK: "wheel-angle sensor stuck while the valve drives",
     Fault.WAS_IMPLAUSIBLE_RATE: "wheel-angle sensor changes faster than the steering can",
@@ -95,8 +117,8 @@ FAULT_TEXT = {
 }
 
 #: faults that latch the FAULT state (override and refused commands do not)
-LATCHING = frozenset({Fault.HOST_HEARTBEAT_LOST, Fault.COMMAND_TIMEOUT, Fault.WAS_OUT_OF_RANGE,
-                      Fault.WAS_STUCK, Fault.WAS_IMPLAUSIBLE_RATE})
+LATCHING = frozenset({Fault.HOST_HEARTBEAT_LOST, Fault.COMMAND_TIMEOUT, Fault.SEQUENCE_ERROR,
+                      Fault.WAS_OUT_OF_RANGE, Fault.WAS_STUCK, Fault.WAS_IMPLAUSIBLE_RATE})
 
 
 def fault_name(code: int) -> str:
@@ -159,7 +181,9 @@ def objects(node_id: int = DEFAULT_NODE_ID) -> tuple[Obj, ...]:
         Obj(0x1014, "COB-ID EMCY", Var("COB-ID EMCY", UNSIGNED32, "ro", _id(node_id, EMCY_BASE))),
         Obj(0x1016, "Consumer heartbeat time", subs=(
             Var("Consumer heartbeat time 1", UNSIGNED32, r, (HOST_NODE_ID << 16) | 300,
-                doc="host node id << 16 | host heartbeat timeout in ms"),), array=True),
+                doc=f"host node id << 16 | host heartbeat timeout in ms; only node "
+                    f"{HOST_NODE_ID:#04x} and {HOST_TIMEOUT_MIN_MS}..{HOST_TIMEOUT_MAX_MS} ms "
+                    "are accepted"),), array=True),
         Obj(0x1017, "Producer heartbeat time",
             Var("Producer heartbeat time", UNSIGNED16, r, 20, "ms",
                 doc="sent from the VCU's own loop")),
@@ -201,7 +225,8 @@ def objects(node_id: int = DEFAULT_NODE_ID) -> tuple[Obj, ...]:
             doc="left positive; beyond the limit: refused (fault 0xFF02, not latched)")),
         Obj(0x2001, "Control word", Var(
             "Control word", UNSIGNED16, r, 0, pdo=True,
-            doc="bit 0 engage request; bits 8-15 sequence counter, +1 every command")),
+            doc="bit 0 engage request; bit 1 fault reset; bits 8-15 sequence counter, +1 "
+                "every command")),
         Obj(0x2100, "Status word", Var(
             "Status word", UNSIGNED16, "ro", 0, pdo=True,
             doc="bits 0-1 state (0 boot, 1 ready, 2 engaged, 3 fault); 2 override; 3 valve "
@@ -219,7 +244,9 @@ def objects(node_id: int = DEFAULT_NODE_ID) -> tuple[Obj, ...]:
                                                  "0.01 N m", pdo=True)),
         Obj(0x2106, "Host command age", Var("Host command age", UNSIGNED16, "ro", 0, "ms",
                                             pdo=True, doc="since the last valid command")),
-        Obj(0x2107, "Reserved", Var("Reserved", UNSIGNED16, "ro", 0, pdo=True)),
+        Obj(0x2107, "Digital inputs", Var(
+            "Digital inputs", UNSIGNED16, "ro", 0, pdo=True,
+            doc="direction selector: bit 0 forward, bit 1 reverse (both or neither: unknown)")),
         Obj(0x2200, "Limits", subs=(
             Var("Max wheel angle", UNSIGNED16, r, 3500, "0.01 deg", low=100, high=6000),
             Var("Max wheel angle rate", UNSIGNED16, r, 3000, "0.01 deg/s", low=100,
@@ -333,24 +360,62 @@ def doc_text() -> str:
            f"| 0x{TPDO1_BASE:03X} + id | VCU to host | TPDO1: status word, actual angle "
            "(0.01 deg), PWM duty (0.01 %), fault code | 0x1800:5 (20 ms) |",
            f"| 0x{TPDO2_BASE:03X} + id | VCU to host | TPDO2: WAS raw counts, steering "
-           "torque (0.01 N m), host command age (ms), reserved | 0x1801:5 (20 ms) |",
-           f"| 0x{HEARTBEAT_BASE:03X} + {HOST_NODE_ID} | host to VCU | host heartbeat (NMT "
-           "state 0x05), sent from the host's loop | every tick |",
+           "torque (0.01 N m), host command age (ms), digital inputs | 0x1801:5 (20 ms) |",
+           f"| 0x{HEARTBEAT_BASE:03X} + {HOST_NODE_ID} | host to VCU | host heartbeat (one "
+           f"byte, 0x{NMT_OPERATIONAL:02X}), sent from the host's loop | every tick |",
            f"| 0x{HEARTBEAT_BASE:03X} + id | VCU to host | VCU heartbeat (0x00 boot-up, 0x7F "
            "pre-operational, 0x05 operational) | 0x1017 (20 ms) |",
            f"| 0x{EMCY_BASE:03X} + id | VCU to host | EMCY: fault code, error register | on "
            "every fault and when faults clear (0x0000) |", "",
            "## States", "",
            "BOOT (not operational, or not configured, or the wheel-angle sensor invalid) -> "
-           "READY -> ENGAGED on a rising edge of the engage bit with a valid command, a live "
-           "host and a valid sensor. ENGAGED -> READY when the engage bit falls or the "
-           "operator overrides (EMCY 0xFF20). Any latching fault -> FAULT with the valve "
-           "neutral; FAULT is left only by a new rising edge of the engage bit once the "
-           "cause is gone. Outside ENGAGED the valve is always neutral.", "",
-           "A valid command is an RPDO1 whose sequence counter (control word bits 8-15) "
-           "differs from the previous one; a frozen or repeated counter counts as no frame. "
-           "No valid command for 0x2500:1 ms, or no host heartbeat for the consumer time "
-           "in 0x1016:1, while engaged: valve neutral, EMCY, FAULT.", "",
+           "READY -> ENGAGED on a rising edge of the engage bit between two consecutive valid "
+           "commands (the previous valid command had the engage bit clear), with a live host, "
+           "a valid sensor, the parameters configured and no operator torque or override. "
+           "The VCU stays ENGAGED only while the host keeps sending valid commands with the "
+           "engage bit set. ENGAGED -> READY when the operator overrides (EMCY 0xFF20) or on "
+           "any command with the engage bit clear (and the right length), whatever its "
+           "counter: disengaging is always accepted. Any latching fault -> FAULT with the "
+           "valve neutral. Outside ENGAGED the valve is always neutral.", "",
+           "FAULT is left only on a rising edge of the fault reset bit (control word bit 1) "
+           "in a valid command, once the cause is gone (host alive, wheel-angle sensor valid "
+           "and in range, configured), and always to READY, never straight to ENGAGED (a new "
+           "engage edge is needed); the VCU sends EMCY 0x0000 (error reset). An engage edge "
+           "does not leave FAULT. FAULT survives NMT state changes (pre-operational at the "
+           "host's bring-up, stopped): only a reset node or a power cycle clears it. READY "
+           "and ENGAGED drop to BOOT when the VCU is not operational (the valve neutral).", "",
+           "## Commands and the sequence counter", "",
+           "A valid command is an RPDO1 of 4 bytes, received while operational, whose "
+           "sequence counter (control word bits 8-15) is the previous frame's + 1 (mod 256), "
+           "or the first frame since boot, with a target within the limits. While ENGAGED, a "
+           "command with the engage bit set whose counter is not + 1 (repeated, skipped, or a "
+           "stranger's) is a sequence error: valve neutral, EMCY 0xFF03, FAULT. Outside "
+           "ENGAGED such a frame is not valid (it gives no engage or reset edge) but "
+           "resynchronises: the next frame with its counter + 1 is valid again (a restarted "
+           "host may count from anywhere); the edges then need two new valid frames. The "
+           "status word's bits 8-15 echo the counter of the last valid command. No valid "
+           "command for 0x2500:1 ms, or no live host heartbeat for the consumer time in "
+           "0x1016:1, while engaged: valve neutral, EMCY, FAULT. Frames the VCU rejects are "
+           "counted (firmware `rejected`).", "",
+           f"The host takes an engage as confirmed only when, within {ENGAGE_CONFIRM_TICKS} "
+           "host ticks of sending the engage edge, the VCU's status says ENGAGED and echoes "
+           "the host's own counter (status word bits 8-15); otherwise it treats the engage as "
+           "failed.", "",
+           "## The VCU's guard on its host", "",
+           f"Host heartbeat: only a frame of exactly one byte 0x{NMT_OPERATIONAL:02X} "
+           "(operational) is a live host. Any other payload (0x04 stopped, 0x7F "
+           "pre-operational, 0x00 boot-up, empty, longer) means the host is not live, at "
+           "once: while engaged that is a host heartbeat fault (EMCY 0x8130).", "",
+           "SDO writes: while ENGAGED every write to supervision or communication objects "
+           "(0x1016, 0x1017, 0x1400-0x1A01, 0x2200, 0x2300, 0x2400, 0x2500) is refused with "
+           "abort 0x08000022. The consumer heartbeat 0x1016:1 is always bounded: the host "
+           f"node id must be {HOST_NODE_ID:#04x} (else abort 0x06090030) and the timeout "
+           f"{HOST_TIMEOUT_MIN_MS}..{HOST_TIMEOUT_MAX_MS} ms (else 0x06090032 too low or "
+           "0x06090031 too high).", "",
+           "## Digital inputs", "",
+           "TPDO2's fourth word (object 0x2107) carries the tractor's direction selector "
+           f"(forward/reverse shuttle): bit 0 ({int(Input.FORWARD)}) forward selected, bit 1 "
+           f"({int(Input.REVERSE)}) reverse selected; both or neither: unknown.", "",
            "## Faults (EMCY codes)", "", "| code | name | latches | meaning |",
            "|---|---|---|---|"]
     for f in Fault:
@@ -375,12 +440,18 @@ def doc_text() -> str:
             "3 FAULT |"]
     for b in StatusBit:
         out.append(f"| {b.value.bit_length() - 1} | {b.name} |")
-    out += ["| 8-15 | last accepted sequence counter |", ""]
+    out += ["| 8-15 | counter of the last valid command |", "",
+            "## Control word", "", "| bits | meaning |", "|---|---|",
+            f"| 0 | engage request (0x{ENGAGE_BIT:04X}) |",
+            f"| 1 | fault reset (0x{FAULT_RESET_BIT:04X}): a rising edge leaves FAULT to READY |",
+            "| 8-15 | sequence counter, + 1 every command |", ""]
     return "\n".join(out)
 
 
 def load_od(node_id: int = DEFAULT_NODE_ID) -> canopen.ObjectDictionary:
     """The object dictionary from the shipped EDS."""
+    import canopen
+
     return canopen.import_od(str(EDS_PATH), node_id)
 
 
@@ -392,12 +463,14 @@ def decode_status(word: int) -> tuple[State, StatusBit, int]:
     return State(word & 0x3), StatusBit(word & 0xFC), (word >> 8) & 0xFF
 
 
-def control_word(engage: bool, seq: int) -> int:
-    return (ENGAGE_BIT if engage else 0) | ((seq & 0xFF) << 8)
+def control_word(engage: bool, seq: int, fault_reset: bool = False) -> int:
+    return ((ENGAGE_BIT if engage else 0) | (FAULT_RESET_BIT if fault_reset else 0)
+            | ((seq & 0xFF) << 8))
 
 
-def decode_control(word: int) -> tuple[bool, int]:
-    return bool(word & ENGAGE_BIT), (word >> 8) & 0xFF
+def decode_control(word: int) -> tuple[bool, int, bool]:
+    """(engage, sequence counter, fault reset) of a control word."""
+    return bool(word & ENGAGE_BIT), (word >> 8) & 0xFF, bool(word & FAULT_RESET_BIT)
 
 
 def main() -> None:

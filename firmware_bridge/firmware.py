@@ -10,9 +10,16 @@ would.
 The inner loop, run at ``INNER_LOOP_HZ`` by :meth:`VcuFirmware.step`, closes
 the wheel-angle loop: a rate-limited target, P + I on the angle error, a
 minimum duty that breaks the valve's deadband, a duty ceiling; and supervises
-the host (heartbeat consumer, command timeout, frozen sequence counter), the
+the host (heartbeat consumer, command timeout, sequence counter +1), the
 wheel-angle sensor (range, stuck while driven, impossible rate) and the
 operator (steering-wheel torque, or the wheel leaving the target).
+
+The rules against the host (docs/vcu-contract.md): a command is valid only
+with its counter +1 (or the first since boot); engage and fault reset act
+only on a rising edge between two consecutive valid commands; a disengage is
+always accepted; FAULT is left only by a fault reset, to READY, and survives
+NMT changes; only a one-byte operational heartbeat is a live host; while
+engaged no SDO write may change supervision or communication.
 """
 
 from __future__ import annotations
@@ -36,6 +43,7 @@ log = logging.getLogger("rowpilot.vcu_firmware")
 INNER_LOOP_HZ = 100
 SDO_VALUE_TOO_HIGH = 0x06090031
 SDO_VALUE_TOO_LOW = 0x06090032
+SDO_VALUE_RANGE = 0x06090030  # value range of parameter exceeded (a wrong host node id)
 SDO_STATE_REFUSED = 0x08000022  # data cannot be stored in the present device state
 STUCK_MIN_COUNTS = 2  # a driven wheel must move the sensor at least this much
 STUCK_DRIVE_FACTOR = 2.0  # "driving hard": this many times the minimum duty
@@ -57,6 +65,15 @@ class SteeringIO(Protocol):
     def set_pwm(self, duty_pct: float) -> None: ...
 
     def engage_switch(self) -> bool: ...
+
+    def direction_input(self) -> int:
+        """The direction selector as :class:`contract.Input` bits."""
+        ...
+
+
+#: objects no SDO may change while ENGAGED (supervision and communication)
+GUARDED_WHILE_ENGAGED = (frozenset({0x1016, 0x1017, 0x2200, 0x2300, 0x2400, 0x2500})
+                         | frozenset(range(0x1400, 0x1A02)))
 
 
 @dataclass
@@ -141,6 +158,8 @@ class VcuFirmware:
         self.node.tpdo.read(from_od=True)
         network.subscribe(C.HEARTBEAT_BASE + C.HOST_NODE_ID, self._on_host_heartbeat)
         self.emcy_sent: list[int] = []
+        #: frames the firmware refused, by reason (kept across boots)
+        self.rejected: collections.Counter[str] = collections.Counter()
         self.on_emcy: Callable[[int], None] | None = None
         self.powered = True
         self.boot()
@@ -159,9 +178,14 @@ class VcuFirmware:
             self.target_deg = 0.0
             self.target_rl_deg = 0.0
             self.engage_req = False
-            self.prev_engage_req = False
+            # the engage and fault reset bits of the previous valid command; None: no valid
+            # command since boot or since the sequence broke (an edge needs two valid ones)
+            self.prev_engage_req: bool | None = None
+            self.prev_fault_reset: bool | None = None
             self.rising_edge = False
-            self.last_seq: int | None = None
+            self.reset_edge = False
+            self.last_seq: int | None = None  # of the last frame, valid or resynchronising
+            self.accepted_seq: int | None = None  # of the last valid command (status echo)
             self.last_valid_cmd_ns: int | None = None
             self.last_host_hb_ns: int | None = None
             self.angle_deg = 0.0
@@ -198,7 +222,10 @@ class VcuFirmware:
             self.io.set_pwm(0.0)
 
     def _set_heartbeat_period(self, period_ms: int) -> None:
-        self.p.heartbeat_period_s = period_ms / C.MILLI
+        # the library calls this from its own 0x1017 write handler, which runs before
+        # ours: while ENGAGED ours refuses every 0x1017 write, so nothing may change here
+        if self.state is not C.State.ENGAGED:
+            self.p.heartbeat_period_s = period_ms / C.MILLI
 
     # ----------------------------------------------------------------- SDO
 
@@ -209,8 +236,11 @@ class VcuFirmware:
                 raise SdoAbortedError(SDO_VALUE_TOO_LOW)
             if od.max is not None and isinstance(value, int) and value > od.max:
                 raise SdoAbortedError(SDO_VALUE_TOO_HIGH)
-            if index in (0x2200, 0x2300, 0x2400, 0x2500) and self.state is C.State.ENGAGED:
+            if index in GUARDED_WHILE_ENGAGED and self.state is C.State.ENGAGED:
+                self.rejected["sdo_while_engaged"] += 1
                 raise SdoAbortedError(SDO_STATE_REFUSED)
+            if (index, subindex) == (0x1016, 1):
+                self._check_consumer_heartbeat(int(value))
             p = self.p
             scale = {
                 (0x2200, 1): ("max_angle_deg", C.CENTI), (0x2200, 2): ("max_rate_deg_s", C.CENTI),
@@ -239,11 +269,25 @@ class VcuFirmware:
             if index in (0x2200, 0x2300, 0x2400):
                 self.configured.add(index)
 
+    def _check_consumer_heartbeat(self, value: int) -> None:
+        """0x1016:1 is this host only, with a timeout within the contract's bounds."""
+        node, ms = value >> 16, value & 0xFFFF
+        if node != C.HOST_NODE_ID:
+            self.rejected["sdo_consumer_node"] += 1
+            raise SdoAbortedError(SDO_VALUE_RANGE)
+        if ms < C.HOST_TIMEOUT_MIN_MS:
+            self.rejected["sdo_consumer_timeout"] += 1
+            raise SdoAbortedError(SDO_VALUE_TOO_LOW)
+        if ms > C.HOST_TIMEOUT_MAX_MS:
+            self.rejected["sdo_consumer_timeout"] += 1
+            raise SdoAbortedError(SDO_VALUE_TOO_HIGH)
+
     def _on_read(self, index: int, subindex: int, od: Any) -> int | None:
         live = {0x2100: self._status_word, 0x2101: lambda: round(self.angle_deg * C.CENTI),
                 0x2102: lambda: self.counts, 0x2103: lambda: round(self.pwm * C.CENTI),
                 0x2104: lambda: int(self.last_fault), 0x1001: self._error_register,
-                0x2105: lambda: round(self.torque_nm * C.CENTI), 0x2106: self._cmd_age_ms}
+                0x2105: lambda: round(self.torque_nm * C.CENTI), 0x2106: self._cmd_age_ms,
+                0x2107: self._digital_inputs}
         fn = live.get(index)
         return fn() if fn is not None else None
 
@@ -255,41 +299,83 @@ class VcuFirmware:
             return
         data = bytes(pdo.data)
         if len(data) != C.RPDO1.size:
+            self.rejected["rpdo_length"] += 1
             return  # a stranger's frame on our COB-ID: not a command
         with self.lock:
             raw_target, word = C.RPDO1.unpack(data)
             self.node.data_store.setdefault(0x2000, {})[0] = data[0:2]
             self.node.data_store.setdefault(0x2001, {})[0] = data[2:4]
             if self.node.nmt.state != "OPERATIONAL":
+                self.rejected["rpdo_not_operational"] += 1
                 return
-            engage, seq = C.decode_control(word)
-            if seq == self.last_seq:
-                return  # a frozen or repeated counter is no frame
-            self.last_seq = seq
+            engage, seq, fault_reset = C.decode_control(word)
+            plus_one = self.last_seq is None or seq == (self.last_seq + 1) % 256
+            self.last_seq = seq  # a valid frame, or a resynchronisation
+            if not engage:
+                self._disengage()  # always accepted, whatever the counter
+            if not plus_one:
+                self.rejected["sequence"] += 1
+                self._break_sequence()
+                if engage and self.state is C.State.ENGAGED:
+                    self._enter_fault(C.Fault.SEQUENCE_ERROR)
+                return
             target = raw_target / C.CENTI
             if abs(target) > self.p.max_angle_deg + 1e-9:
+                self.rejected["out_of_limits"] += 1
+                self._break_sequence()
                 if not self.out_of_limits:
                     self._emcy(C.Fault.COMMAND_OUT_OF_LIMITS)
                 self.out_of_limits = True
                 return
             self.out_of_limits = False
             self.last_valid_cmd_ns = self.clock.monotonic_ns()
+            self.accepted_seq = seq
             self.target_deg = target
-            if engage and not self.prev_engage_req:
+            if engage and self.prev_engage_req is False:
                 self.rising_edge = True
+            if fault_reset and self.prev_fault_reset is False:
+                self.reset_edge = True
             self.prev_engage_req = engage
+            self.prev_fault_reset = fault_reset
             self.engage_req = engage
 
+    def _disengage(self) -> None:
+        """A command with the engage bit clear: out of ENGAGED at once, request dropped."""
+        self.engage_req = False
+        self.rising_edge = False
+        if self.state is C.State.ENGAGED:
+            self.state = C.State.READY
+            self._neutral()
+
+    def _break_sequence(self) -> None:
+        """A frame that is not a valid command: the next edge needs two new valid ones."""
+        self.prev_engage_req = None
+        self.prev_fault_reset = None
+        self.rising_edge = False
+        self.reset_edge = False
+
+    def _neutral(self) -> None:
+        self.pwm = 0.0
+        self.integrator = 0.0
+        self.io.set_pwm(0.0)
+
     def _on_host_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
-        if self.powered:
-            with self.lock:
+        if not self.powered:
+            return
+        with self.lock:
+            if bytes(data) == bytes([C.NMT_OPERATIONAL]):
                 self.last_host_hb_ns = self.clock.monotonic_ns()
+            else:  # stopped, pre-operational, boot-up or malformed: not a live host, now
+                self.rejected["host_heartbeat"] += 1
+                self.last_host_hb_ns = None
 
     # ----------------------------------------------------------------- status out
 
     def _status_bits(self) -> C.StatusBit:
         b = C.StatusBit.VALVE_READY
-        if self.override:
+        # the operator is steering: after an override, and whenever the wheel is held
+        # (in READY too, so that the host refuses an engage the VCU would refuse)
+        if self.override or abs(self.torque_nm) >= self.p.override_torque_nm:
             b |= C.StatusBit.OVERRIDE
         if self.io.engage_switch():
             b |= C.StatusBit.ENGAGE_SWITCH
@@ -302,7 +388,10 @@ class VcuFirmware:
         return b
 
     def _status_word(self) -> int:
-        return C.status_word(self.state, self._status_bits(), self.last_seq or 0)
+        return C.status_word(self.state, self._status_bits(), self.accepted_seq or 0)
+
+    def _digital_inputs(self) -> int:
+        return int(self.io.direction_input()) & int(C.Input.FORWARD | C.Input.REVERSE)
 
     def _error_register(self) -> int:
         if self.state is not C.State.FAULT:
@@ -340,8 +429,7 @@ class VcuFirmware:
         self.state = C.State.FAULT
         self.fault = code
         self.last_fault = code
-        self.pwm = 0.0
-        self.integrator = 0.0
+        self._neutral()
         self._emcy(code)
 
     def step(self) -> None:
@@ -440,13 +528,15 @@ class VcuFirmware:
         operational = self.node.nmt.state == "OPERATIONAL"
         if self.state is C.State.BOOT and operational and self.is_configured and self.was_valid:
             self.state = C.State.READY
-        if not operational and self.state is not C.State.BOOT:
-            self.state = C.State.BOOT
+        if not operational and self.state in (C.State.READY, C.State.ENGAGED):
+            self.state = C.State.BOOT  # FAULT stays FAULT: only a reset node clears it
+            self._neutral()
         hb_lost = (self.last_host_hb_ns is None
                    or now - self.last_host_hb_ns > p.host_timeout_s * 1e9)
         cmd_lost = (self.last_valid_cmd_ns is None
                     or now - self.last_valid_cmd_ns > p.cmd_timeout_s * 1e9)
         edge, self.rising_edge = self.rising_edge, False
+        reset, self.reset_edge = self.reset_edge, False
         # operator: torque on the wheel, or the wheel away from the target and moving
         # against the valve (a wheel that only lags behind the valve is not an override)
         torque = abs(self.torque_nm) >= p.override_torque_nm
@@ -473,13 +563,17 @@ class VcuFirmware:
                 self._enter_fault(C.Fault.COMMAND_TIMEOUT)
             elif not self.engage_req:
                 self.state = C.State.READY
-        elif self.state in (C.State.READY, C.State.FAULT) and edge:
+        elif self.state is C.State.FAULT:
+            # left only by a fault reset edge once the cause is gone, to READY (an engage
+            # edge in the same step is dropped: never straight to ENGAGED)
+            if reset and self.was_valid and not hb_lost and not cmd_lost and self.is_configured:
+                self.state = C.State.READY
+                self.fault = C.Fault.NONE
+                self._emcy(C.Fault.NONE)  # error reset
+        elif self.state is C.State.READY and edge and self.engage_req:
             ok = (self.was_valid and not hb_lost and not cmd_lost and not self.override
                   and not torque and self.is_configured)
             if ok:
-                if self.state is C.State.FAULT:
-                    self.fault = C.Fault.NONE
-                    self._emcy(C.Fault.NONE)  # error reset
                 self.state = C.State.ENGAGED
                 self.target_rl_deg = self.angle_deg
                 self.integrator = 0.0
@@ -522,7 +616,7 @@ class VcuFirmware:
             t1 = C.TPDO1.pack(self._status_word(), _i16(self.angle_deg * C.CENTI), _i16(pwm),
                               int(self.last_fault))
             t2 = C.TPDO2.pack(max(0, min(65535, self.counts)), _i16(self.torque_nm * C.CENTI),
-                              self._cmd_age_ms(), 0)
+                              self._cmd_age_ms(), self._digital_inputs())
             self.network.send_message(C.TPDO1_BASE + self.node_id, t1)
             self.network.send_message(C.TPDO2_BASE + self.node_id, t2)
             period = int(self.p.status_period_s * 1e9)

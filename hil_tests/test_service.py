@@ -49,6 +49,8 @@ def test_broken_input_samples_do_not_stop_the_loop() -> None:
 
 
 def test_a_failing_step_disengages_and_the_loop_goes_on(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """The loop goes on after a failing step; the disengage and the FAULT latch are
+    checked while engaged in test_safety_shell.py."""
     svc, _clk = mock_service()
     real = svc.pipeline.step
     n = {"k": 0}
@@ -61,10 +63,12 @@ def test_a_failing_step_disengages_and_the_loop_goes_on(monkeypatch) -> None:  #
 
     monkeypatch.setattr(svc.pipeline, "step", flaky)
     assert svc.run(duration_s=2.0, install_signals=False) == 0
-    assert svc.counters["step_error"] == 1 and svc.state.tick == 7
+    assert svc.counters["step_error"] == 1 and svc.state.tick == 9  # the other 9 ticks
+    assert svc.state.supervisor.state.value == "FAULT"
+    assert svc.state.supervisor.fault_code == "step_error"
     vcu = svc.devices.vcu
     assert isinstance(vcu, MockVcu)
-    assert any(not c.engage for c in vcu.sent)
+    assert [c.seq for c in vcu.sent[:-1]] == list(range(1, 11))  # the counter went on
 
 
 def test_heartbeat_and_command_every_tick_with_a_moving_counter() -> None:
@@ -101,7 +105,7 @@ def test_stop_disengages_before_flushing_and_closing() -> None:
         def write_tick(self, inputs, outputs):  # type: ignore[no-untyped-def]
             pass
 
-        def close(self) -> None:
+        def close(self, timeout_s: float | None = None) -> None:
             vcu = svc.devices.vcu
             assert isinstance(vcu, MockVcu)
             self.closed_after = list(svc.actions)

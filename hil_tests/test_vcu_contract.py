@@ -1,27 +1,55 @@
 """The host VCU driver against the simulated VCU firmware on the in-process bus:
 bring-up, engage, steer, every fault of the contract with its EMCY and state,
-recovery only by a new engage request (times on the simulated clock)."""
+recovery only by a fault reset (times on the simulated clock).
+
+The tests of the firmware's guard on its host (sequence counter +1, edges,
+fault reset, heartbeat payload, SDO refusals, digital inputs) drive it with
+raw frames (:class:`RawHost`), not the host driver, so that each pins the
+firmware's rule alone."""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
 
+import canopen
 import pytest
 
 from drivers.canopen_vcu import CanopenVcu
 from drivers.errors import CommandRejected, DriverProtocolError
 from drivers.registry import DriverContext
 from drivers.samples import SteeringCommand, VcuState
+from drivers.settings import CanopenVcuSettings
+from drivers.sim.clock import SimClock
+from drivers.sim.plant import SteeringPlant
+from drivers.sim.vcu import SimulatedVcu, plant_for
+from drivers.sim.world import World, WorldFaults
 from firmware_bridge import contract as C
+from firmware_bridge.firmware import (
+    SDO_STATE_REFUSED,
+    SDO_VALUE_RANGE,
+    SDO_VALUE_TOO_HIGH,
+    SDO_VALUE_TOO_LOW,
+    VcuFirmware,
+)
+from firmware_bridge.transport import SyncNetwork
 
-from .vcu_rig import Rig, close_all, make_rig
+from .conftest import CONFIG
+from .scenes import TRACTOR, machine
+from .vcu_rig import TICK_S, Rig, close_all, make_rig
+
+RAW_HOSTS: list[RawHost] = []
 
 
 @pytest.fixture(autouse=True)
-def _close_rigs():  # type: ignore[no-untyped-def]
+def _close_rigs() -> Iterator[None]:
     yield
     close_all()
+    while RAW_HOSTS:
+        RAW_HOSTS.pop().sim.close()
 
 
 def engaged(rig: Rig, target: float = 0.0) -> Rig:
@@ -136,13 +164,24 @@ def test_host_silent_neutralises_within_the_timeout_of_the_last_frame() -> None:
     assert rig.plant.pwm_cmd == 0.0
 
 
-def test_frozen_sequence_counter_counts_as_no_command() -> None:
+def test_frozen_sequence_counter_latches_sequence_error() -> None:
     rig = engaged(make_rig(), 3.0)
 
     def cause(r: Rig) -> None:
-        r.freeze_counter = True
+        r.freeze_counter = True  # the same counter again: not + 1
 
-    _fault_reaction(rig, cause, C.Fault.COMMAND_TIMEOUT)
+    t = _fault_reaction(rig, cause, C.Fault.SEQUENCE_ERROR)
+    assert t <= TICK_S + 0.02  # at the first repeated frame, not after the timeout
+
+
+def test_commands_stopping_with_the_heartbeat_alive_is_a_command_timeout() -> None:
+    rig = engaged(make_rig(), 3.0)
+
+    def cause(r: Rig) -> None:
+        r.vcu.send = lambda cmd: None  # type: ignore[method-assign]
+
+    t = _fault_reaction(rig, cause, C.Fault.COMMAND_TIMEOUT)
+    assert t <= rig.fw.p.cmd_timeout_s + TICK_S
 
 
 def test_was_open_circuit() -> None:
@@ -224,11 +263,14 @@ def test_command_beyond_the_limits_is_not_applied() -> None:
     assert node is not None
     rpdo = node.rpdo[1]
     rpdo["Target wheel angle"].raw = 5000  # sent anyway, by a stranger on the bus
-    rpdo["Control word"].raw = C.control_word(True, (rig.seq + 100) % 256)
+    rig.seq = (rig.seq + 1) % 256  # with the next counter (any other is a sequence error)
+    rpdo["Control word"].raw = C.control_word(True, rig.seq)
     rpdo.transmit()
     rig.run(0.02)
     assert int(C.Fault.COMMAND_OUT_OF_LIMITS) in rig.fw.emcy_sent
     assert rig.fw.target_deg == pytest.approx(3.0)
+    rig.run(0.5)  # the host goes on from that counter: still engaged, its target applied
+    assert rig.fw.state is C.State.ENGAGED and rig.fw.target_deg == pytest.approx(3.0)
 
 
 def test_engage_before_configuration_is_refused() -> None:
@@ -241,7 +283,16 @@ def test_engage_before_configuration_is_refused() -> None:
     assert int(C.Fault.NOT_CONFIGURED) in rig.fw.emcy_sent
 
 
-def test_recovery_only_by_a_new_engage_request() -> None:
+def _rig_fault_reset(rig: Rig) -> None:
+    """One command with the fault reset bit, in the host's sequence (the host driver's
+    own fault reset is the host side's; this pins the firmware's)."""
+    rig.seq = (rig.seq + 1) % 256
+    word = C.control_word(rig.engage, rig.seq, fault_reset=True)
+    rig.sim.hub.network().send_message(C.RPDO1_BASE + rig.fw.node_id,
+                                       C.RPDO1.pack(round(rig.target_deg * C.CENTI), word))
+
+
+def test_recovery_only_by_a_fault_reset() -> None:
     rig = engaged(make_rig(), 3.0)
     rig.plant.was_open = True
     rig.run(0.1)
@@ -252,10 +303,18 @@ def test_recovery_only_by_a_new_engage_request() -> None:
     rig.engage = False
     rig.run(0.4)
     assert rig.fw.state is C.State.FAULT
-    rig.engage = True  # a new request: rising edge
+    rig.engage = True  # a new engage request no longer leaves FAULT
+    rig.run(0.4)
+    assert rig.fw.state is C.State.FAULT
+    _rig_fault_reset(rig)
+    rig.run(0.4)
+    assert rig.fw.state is C.State.READY  # engage still held: READY, not ENGAGED
+    assert int(C.Fault.NONE) in rig.fw.emcy_sent  # error reset
+    rig.engage = False
+    rig.run(0.4)
+    rig.engage = True
     rig.run(0.4)
     assert rig.fw.state is C.State.ENGAGED
-    assert int(C.Fault.NONE) in rig.fw.emcy_sent  # error reset
 
 
 def test_vcu_reboot_is_seen_and_reconfigured() -> None:
@@ -291,3 +350,380 @@ def test_stranger_frames_are_ignored() -> None:
 def test_generated_files_are_current() -> None:
     assert C.EDS_PATH.read_text() == C.eds_text()
     assert Path(C.DOC_PATH).read_text() == C.doc_text()
+
+
+# --------------------------------------------------------------------------- raw frames
+
+
+class RawHost:
+    """The host as raw frames on the SyncHub (no host driver): an SDO bring-up with
+    the contract's defaults, then one RPDO1 (counter + 1) and one heartbeat per tick."""
+
+    def __init__(self, seed: int = 0, commanding: bool = True) -> None:
+        settings = machine(str(TRACTOR)).vcu
+        assert isinstance(settings, CanopenVcuSettings)
+        self.clock = SimClock()
+        self.plant: SteeringPlant = plant_for(35.0, 30.0, seed)
+        self.sim = SimulatedVcu(self.clock, settings, self.plant)
+        RAW_HOSTS.append(self)
+        self.fw: VcuFirmware = self.sim.firmware
+        nid = self.fw.node_id
+        self.net: SyncNetwork = self.sim.hub.network()
+        self.stranger: SyncNetwork = self.sim.hub.network()
+        self.node = canopen.RemoteNode(nid, C.load_od(nid))
+        self.net.add_node(self.node)
+        self.tpdo1: list[bytes] = []
+        self.tpdo2: list[bytes] = []
+        self.net.subscribe(C.TPDO1_BASE + nid, lambda _c, d, _t: self.tpdo1.append(bytes(d)))
+        self.net.subscribe(C.TPDO2_BASE + nid, lambda _c, d, _t: self.tpdo2.append(bytes(d)))
+        self.seq = 0
+        self.engage = False
+        self.fault_reset = False
+        self.target_deg = 0.0
+        self.heartbeat: bytes | None = bytes([C.NMT_OPERATIONAL])
+        self.commanding = commanding
+        self.bring_up()
+        self.clock.every(TICK_S, self.tick, "raw host", phase_s=0.001)
+
+    def bring_up(self) -> None:
+        self.node.nmt.state = "PRE-OPERATIONAL"
+        od = self.node.object_dictionary
+        for index in (0x2200, 0x2300, 0x2400):  # the defaults: configured
+            self.node.sdo[index][1].raw = od[index][1].default
+        self.node.sdo[0x1016][1].raw = (C.HOST_NODE_ID << 16) | 300
+        self.node.nmt.state = "OPERATIONAL"
+
+    def frame(self, engage: bool, seq: int, fault_reset: bool = False,
+              target_deg: float | None = None, net: SyncNetwork | None = None) -> None:
+        t = self.target_deg if target_deg is None else target_deg
+        (net or self.net).send_message(
+            C.RPDO1_BASE + self.fw.node_id,
+            C.RPDO1.pack(round(t * C.CENTI), C.control_word(engage, seq, fault_reset)))
+
+    def next_frame(self, engage: bool, fault_reset: bool = False) -> None:
+        """One command in the host's own sequence, now."""
+        self.seq = (self.seq + 1) % 256
+        self.frame(engage, self.seq, fault_reset)
+
+    def tick(self, now_ns: int) -> None:
+        if self.commanding:
+            self.next_frame(self.engage, self.fault_reset)
+        if self.heartbeat is not None:
+            self.net.send_message(C.HEARTBEAT_BASE + C.HOST_NODE_ID, self.heartbeat)
+
+    def run(self, seconds: float) -> None:
+        self.clock.advance(seconds)
+
+    def status(self) -> tuple[C.State, C.StatusBit, int]:
+        assert self.tpdo1, "no status PDO yet"
+        return C.decode_status(C.TPDO1.unpack(self.tpdo1[-1])[0])
+
+    def pulse_reset(self) -> None:
+        """The fault reset bit for one tick."""
+        self.fault_reset = True
+        self.run(TICK_S)
+        self.fault_reset = False
+        self.run(TICK_S)
+
+
+def ready_raw(seed: int = 0) -> RawHost:
+    h = RawHost(seed)
+    h.run(0.5)
+    assert h.fw.state is C.State.READY
+    return h
+
+
+def engaged_raw(target: float = 0.0) -> RawHost:
+    h = ready_raw()
+    h.target_deg = target
+    h.engage = True
+    h.run(0.5)
+    assert h.fw.state is C.State.ENGAGED
+    return h
+
+
+def test_control_word_api() -> None:
+    assert C.control_word(True, 0x12) == 0x1201  # the host driver's call, unchanged
+    assert C.control_word(True, 0x112, fault_reset=True) == 0x1203
+    assert C.decode_control(0x1203) == (True, 0x12, True)
+    assert C.decode_control(0x0702) == (False, 0x07, True)
+    assert C.FAULT_RESET_BIT == 0x0002 and C.ENGAGE_BIT == 0x0001
+    assert C.Fault.SEQUENCE_ERROR == 0xFF03 and C.Fault.SEQUENCE_ERROR in C.LATCHING
+    assert C.Fault.SEQUENCE_ERROR in C.FAULT_TEXT
+    assert (int(C.Input.FORWARD), int(C.Input.REVERSE)) == (1, 2)
+    assert C.ENGAGE_CONFIRM_TICKS == 2
+    assert C.HOST_TIMEOUT_MIN_MS < C.HOST_TIMEOUT_MAX_MS
+
+
+@pytest.mark.parametrize("skip", [0, 2, 100], ids=["repeated", "skipped", "foreign"])
+def test_a_counter_that_is_not_plus_one_while_engaged_latches_sequence_error(skip: int) -> None:
+    h = engaged_raw(0.0)
+    h.target_deg = 10.0
+    h.run(0.25)
+    assert h.fw.state is C.State.ENGAGED and h.plant.pwm_cmd != 0.0  # driving
+    h.frame(True, (h.seq + skip) % 256)
+    assert h.fw.state is C.State.FAULT and h.fw.fault is C.Fault.SEQUENCE_ERROR
+    assert h.plant.pwm_cmd == 0.0
+    assert h.fw.emcy_sent[-1] == int(C.Fault.SEQUENCE_ERROR)
+    assert h.fw.rejected["sequence"] == 1
+    h.run(1.0)  # it latches: the host's own counter goes on, engage held
+    assert h.fw.state is C.State.FAULT and h.plant.pwm_cmd == 0.0
+    assert h.status()[0] is C.State.FAULT
+
+
+def test_a_non_plus_one_frame_outside_engaged_resynchronises() -> None:
+    h = ready_raw()
+    h.commanding = False
+    start = (h.seq + 57) % 256  # a restarted host counts from anywhere
+    h.frame(False, start, target_deg=4.0)
+    assert h.fw.rejected["sequence"] == 1
+    assert h.fw.last_seq == start and h.fw.accepted_seq == h.seq  # resynchronised only
+    assert h.fw.target_deg == 0.0  # not applied
+    h.frame(False, (start + 1) % 256, target_deg=4.0)  # its + 1: valid
+    assert h.fw.accepted_seq == (start + 1) % 256 and h.fw.target_deg == 4.0
+    h.seq = (start + 1) % 256
+    h.next_frame(True)  # and the engage edge from there on
+    h.run(0.05)
+    assert h.fw.state is C.State.ENGAGED
+    assert h.fw.rejected["sequence"] == 1
+
+
+def test_a_stranger_rpdo_does_not_engage_without_plus_one() -> None:
+    h = ready_raw()  # the host commands engage 0, + 1 every tick
+    for off in (0, 2, 77, 255):  # anything but + 1
+        h.frame(True, (h.seq + off) % 256, net=h.stranger)
+        h.run(0.05)
+        assert h.fw.state is C.State.READY, off
+    h.run(1.0)
+    assert h.fw.state is C.State.READY
+    assert h.fw.rejected["sequence"] >= 4
+
+
+def test_engage_needs_a_rising_edge_between_two_consecutive_valid_frames() -> None:
+    h = RawHost(commanding=False)
+    h.run(0.5)
+    h.next_frame(True)  # the first frame since boot: valid, but no previous valid one
+    h.run(0.05)
+    assert h.fw.state is C.State.READY
+    h.next_frame(True)  # engage held: no edge
+    h.run(0.05)
+    assert h.fw.state is C.State.READY
+    h.next_frame(False)
+    h.frame(False, (h.seq + 5) % 256)  # the sequence breaks (resynchronised) ...
+    h.seq = (h.seq + 5) % 256
+    h.next_frame(True)  # ... so this is no edge between two consecutive valid frames
+    h.run(0.05)
+    assert h.fw.state is C.State.READY
+    h.next_frame(False)
+    h.next_frame(True)  # 0 then 1 in two consecutive valid frames: the edge
+    h.run(0.05)
+    assert h.fw.state is C.State.ENGAGED
+
+
+@pytest.mark.parametrize("off", [0, 1, 9], ids=["repeated", "plus_one", "skipped"])
+def test_a_disengage_is_accepted_whatever_its_counter(off: int) -> None:
+    h = engaged_raw(0.0)
+    h.target_deg = 10.0
+    h.run(0.25)
+    assert h.plant.pwm_cmd != 0.0
+    h.frame(False, (h.seq + off) % 256)
+    assert h.fw.state is C.State.READY and h.plant.pwm_cmd == 0.0  # at once, no fault
+    assert h.fw.fault is C.Fault.NONE
+    h.run(1.0)  # the request is dropped: the held engage bit does not re-engage
+    assert h.fw.state is C.State.READY and h.plant.pwm_cmd == 0.0
+    h.engage = False
+    h.run(0.4)
+    h.engage = True  # a new edge does
+    h.run(0.4)
+    assert h.fw.state is C.State.ENGAGED
+
+
+def test_fault_is_left_only_by_a_fault_reset_edge_and_goes_to_ready() -> None:
+    h = engaged_raw(3.0)
+    h.plant.was_open = True
+    h.run(0.1)
+    assert h.fw.state is C.State.FAULT and h.fw.fault is C.Fault.WAS_OUT_OF_RANGE
+    h.pulse_reset()  # the cause is still there: stays
+    assert h.fw.state is C.State.FAULT
+    h.plant.was_open = False
+    h.run(0.4)
+    h.engage = False
+    h.run(0.4)
+    h.engage = True  # an engage edge does not leave FAULT
+    h.run(0.4)
+    assert h.fw.state is C.State.FAULT
+    h.fault_reset = True
+    h.run(TICK_S)
+    assert h.fw.state is C.State.READY  # not ENGAGED, though engage is held
+    assert h.fw.emcy_sent[-1] == int(C.Fault.NONE)  # error reset
+    h.run(0.6)  # reset held: no new edge, nothing else
+    h.fault_reset = False
+    assert h.fw.state is C.State.READY and h.status()[0] is C.State.READY
+    h.engage = False
+    h.run(0.4)
+    h.engage = True
+    h.run(0.4)
+    assert h.fw.state is C.State.ENGAGED
+
+
+def test_bring_up_does_not_clear_a_fault() -> None:
+    h = engaged_raw(3.0)
+    h.plant.was_open = True
+    h.run(0.1)
+    h.plant.was_open = False
+    assert h.fw.state is C.State.FAULT
+    h.bring_up()  # the host's bring-up: pre-operational, parameters, operational
+    h.run(0.5)
+    assert h.fw.state is C.State.FAULT and h.fw.fault is C.Fault.WAS_OUT_OF_RANGE
+    h.node.nmt.state = "STOPPED"
+    h.run(0.1)
+    assert h.fw.state is C.State.FAULT
+    h.node.nmt.state = "OPERATIONAL"
+    h.run(0.5)  # the host's first frame resynchronises the counter, the next is valid
+    h.pulse_reset()  # only the fault reset ...
+    assert h.fw.state is C.State.READY
+    h.node.nmt.state = "PRE-OPERATIONAL"  # READY still drops to BOOT
+    h.run(0.05)
+    assert h.fw.state is C.State.BOOT
+    h.node.nmt.state = "OPERATIONAL"
+    h.run(0.3)
+    h.engage = False
+    h.run(0.4)
+    h.engage = True
+    h.run(0.4)
+    h.plant.was_open = True
+    h.run(0.1)
+    assert h.fw.state is C.State.FAULT
+    h.node.nmt.state = "RESET"  # ... or a reset node clears it
+    h.run(0.05)
+    assert h.fw.state is C.State.BOOT and h.fw.fault is C.Fault.NONE
+
+
+@pytest.mark.parametrize("payload", [b"\x04", b"\x7f", b"\x00", b"", b"\x05\x00"],
+                         ids=["stopped", "pre_operational", "boot_up", "empty", "longer"])
+def test_a_stopped_heartbeat_is_not_a_live_host(payload: bytes) -> None:
+    h = ready_raw()
+    h.heartbeat = payload
+    h.run(0.5)
+    assert not h.status()[1] & C.StatusBit.HOST_ALIVE
+    assert h.fw.rejected["host_heartbeat"] >= 2
+    h.engage = True
+    h.run(0.5)
+    assert h.fw.state is C.State.READY  # no engage without a live host
+    h.heartbeat = bytes([C.NMT_OPERATIONAL])
+    h.run(0.3)
+    assert h.status()[1] & C.StatusBit.HOST_ALIVE
+
+
+def test_a_stopped_heartbeat_while_engaged_faults_at_once() -> None:
+    h = engaged_raw(3.0)
+    h.commanding = False  # commands go on in the host's sequence, by hand
+    h.heartbeat = None
+    h.next_frame(True)
+    h.net.send_message(C.HEARTBEAT_BASE + C.HOST_NODE_ID, bytes([C.NMT_STOPPED]))
+    h.run(0.02)  # well within the 300 ms consumer time
+    assert h.fw.state is C.State.FAULT and h.fw.fault is C.Fault.HOST_HEARTBEAT_LOST
+    assert h.plant.pwm_cmd == 0.0
+
+
+def test_host_timeout_of_65_s_is_refused() -> None:
+    h = ready_raw()
+    var = h.node.sdo[0x1016][1]
+    for value, code in (((C.HOST_NODE_ID << 16) | 65000, SDO_VALUE_TOO_HIGH),
+                        ((C.HOST_NODE_ID << 16) | (C.HOST_TIMEOUT_MAX_MS + 1), SDO_VALUE_TOO_HIGH),
+                        ((C.HOST_NODE_ID << 16) | (C.HOST_TIMEOUT_MIN_MS - 1), SDO_VALUE_TOO_LOW),
+                        ((C.HOST_NODE_ID << 16) | 0, SDO_VALUE_TOO_LOW),  # 0: unsupervised
+                        ((0x02 << 16) | 300, SDO_VALUE_RANGE)):  # another host's heartbeat
+        with pytest.raises(canopen.SdoAbortedError) as e:
+            var.raw = value
+        assert e.value.code == code, hex(value)
+        assert h.fw.p.host_timeout_s == pytest.approx(0.3)
+        assert int(var.raw) == (C.HOST_NODE_ID << 16) | 300
+    assert h.fw.rejected["sdo_consumer_timeout"] == 4
+    for ms in (C.HOST_TIMEOUT_MIN_MS, C.HOST_TIMEOUT_MAX_MS, 300):  # the bounds are accepted
+        var.raw = (C.HOST_NODE_ID << 16) | ms
+        assert h.fw.p.host_timeout_s == pytest.approx(ms / 1000)
+
+
+def test_the_machines_host_timeout_is_within_the_vcus_bounds() -> None:
+    """The host pushes host_timeout_ms into 0x1016:1 at bring-up: every shipped machine
+    file and the setting's default must be accepted by the VCU."""
+    files = sorted((CONFIG / "machines").glob("*.yaml"))
+    assert files
+    for f in files:
+        vcu = machine(str(f)).vcu
+        if isinstance(vcu, CanopenVcuSettings):
+            assert C.HOST_TIMEOUT_MIN_MS <= vcu.host_timeout_ms <= C.HOST_TIMEOUT_MAX_MS, f
+    default: Any = CanopenVcuSettings.__dataclass_fields__["host_timeout_ms"].default
+    assert C.HOST_TIMEOUT_MIN_MS <= int(default) <= C.HOST_TIMEOUT_MAX_MS
+    consumer: Any = C.load_od()[0x1016]
+    od_default = int(consumer[1].default)
+    assert od_default >> 16 == C.HOST_NODE_ID
+    assert C.HOST_TIMEOUT_MIN_MS <= od_default & 0xFFFF <= C.HOST_TIMEOUT_MAX_MS
+
+
+GUARDED_WRITES = [(0x1016, 1, (C.HOST_NODE_ID << 16) | 500), (0x1017, 0, 50),
+                  (0x1400, 2, 0xFE), (0x1600, 1, 0x20010010), (0x1800, 5, 100),
+                  (0x1801, 5, 100), (0x1A00, 1, 0x21010010), (0x1A01, 4, 0x21060010),
+                  (0x2200, 1, 3000), (0x2300, 1, 900), (0x2400, 2, 204900), (0x2500, 1, 500)]
+
+
+def _sdo(h: RawHost, index: int, sub: int) -> Any:
+    obj: Any = h.node.sdo[index]
+    return obj if sub == 0 else obj[sub]
+
+
+@pytest.mark.parametrize("index,sub,value", GUARDED_WRITES,
+                         ids=[f"{i:04X}_{s}" for i, s, _ in GUARDED_WRITES])
+def test_sdo_writes_refused_while_engaged(index: int, sub: int, value: int) -> None:
+    h = engaged_raw(3.0)
+    var = _sdo(h, index, sub)
+    before, params = int(var.raw), dict(vars(h.fw.p))
+    assert before != value
+    with pytest.raises(canopen.SdoAbortedError) as e:
+        var.raw = value
+    assert e.value.code == SDO_STATE_REFUSED
+    assert int(var.raw) == before and vars(h.fw.p) == params
+    assert h.fw.state is C.State.ENGAGED and h.fw.rejected["sdo_while_engaged"] == 1
+    h.run(0.5)
+    assert h.fw.state is C.State.ENGAGED
+    h.engage = False
+    h.run(0.3)
+    var.raw = value  # accepted once not engaged
+    assert int(var.raw) == value
+
+
+def test_digital_inputs_report_the_direction_selector() -> None:
+    h = ready_raw()
+    assert h.node.object_dictionary[0x2107].name == "Digital inputs"
+    for direction, bits in (("forward", C.Input.FORWARD), ("reverse", C.Input.REVERSE),
+                            ("unknown", C.Input(0)), ("forward", C.Input.FORWARD)):
+        h.plant.direction = direction
+        h.run(0.05)
+        assert C.TPDO2.unpack(h.tpdo2[-1])[3] == int(bits), direction
+        assert int(h.node.sdo[0x2107].raw) == int(bits), direction
+
+
+def test_the_reverse_fault_moves_the_direction_selector() -> None:
+    plant = plant_for(35.0, 30.0, 0)
+    assert plant.direction_input() == C.Input.FORWARD  # by default
+    clock = SimClock()
+    w = SimpleNamespace(faults=WorldFaults(), gnss=SimpleNamespace(fault=None), clock=clock,
+                        t0_ns=clock.now_ns, plant=plant)
+    f = SimpleNamespace(value=0.5)
+    World.apply_fault(w, "reverse", True, f)  # type: ignore[arg-type]
+    assert plant.direction_input() == C.Input.REVERSE and w.faults.speed_override_mps == -0.5
+    World.apply_fault(w, "reverse", False, f)  # type: ignore[arg-type]
+    assert plant.direction_input() == C.Input.FORWARD and w.faults.speed_override_mps is None
+
+
+def test_status_confirms_an_engage_with_the_hosts_counter_within_the_confirm_ticks() -> None:
+    h = ready_raw()
+    h.engage = True
+    h.run(TICK_S * C.ENGAGE_CONFIRM_TICKS)
+    state, _, echo = h.status()
+    assert state is C.State.ENGAGED and echo == h.seq  # the host's own last counter
+    host_seq, stranger_seq = h.seq, (h.seq + 40) % 256
+    h.frame(False, stranger_seq, net=h.stranger)  # not + 1: disengages, but is no echo
+    h.run(0.03)
+    assert h.status()[0] is C.State.READY and h.status()[2] == host_seq

@@ -28,7 +28,9 @@ PHASE_STEP = 0.618034  # golden-ratio steps: the seeds' onsets spread over the t
 #: bound is how far the wheel goes unseen (issue 6's 50 ms holds for was_open)
 WAS_STUCK_MAX_WHEEL_ERROR_DEG = 1.0
 SAME_TICK = 0.0  # deadline: the first tick after the onset
-UNTIMED = ("sample_never_read", "no_effect")  # reactions that are the absence of one
+#: reactions that are the absence of one
+UNTIMED = ("sample_never_read", "no_effect", "engage_refused", "stays_fault")
+NO_OPERATOR = ("operator.engage_at_s=null",)  # nobody asks to engage: the machine in READY
 
 
 @dataclass(frozen=True)
@@ -48,7 +50,8 @@ class Case:
         # each seed moves the onset against the 5 Hz tick grid, so the seeds sample
         # every phase of the fault against the loop (the worst case included)
         shift = round((seed * PHASE_STEP) % 1.0 * TICK_S, 4)
-        fl = ", ".join("{" + ", ".join(f"{k}: {v + shift if k == 'at_s' else v}"
+        # (a fault at 0 s is the scene at power-up, before the first tick: not shifted)
+        fl = ", ".join("{" + ", ".join(f"{k}: {v + shift if k == 'at_s' and v > 0 else v}"
                                        for k, v in f.items()) + "}"
                        for f in self.faults)
         line = "none" if self.mode == "rows" else "planted"
@@ -121,6 +124,30 @@ CASES: tuple[Case, ...] = (
          (_f("bad_command", duration_s=1),), ("refused_and_disengaged",), 0.0),
     Case("wall-clock jump", "clock_jump", "fused", (_f("clock_jump", value=3600.0),),
          ("no_effect",), None),
+    # faults that start outside an engagement (issue 11): nothing engages while they
+    # last, a stranger's engage is commanded off, a latched FAULT stays latched
+    Case("fault at start-up", "WAS open when the operator asks", "fused",
+         (_f("was_open", 0.5, duration_s=2),), ("engage_refused",), None),
+    Case("fault at start-up", "VCU lost when the operator asks", "fused",
+         (_f("vcu_loss", 0.5),), ("engage_refused",), None),
+    Case("fault at start-up", "switch held down across a VCU reboot", "fused",
+         (_f("switch_held", 0.0), _f("vcu_reboot", EARLY_S)), ("engage_refused",), None,
+         extra=NO_OPERATOR),
+    Case("fault in READY", "a stranger's engage frame", "fused",
+         (_f("stranger_engage", value=20.0),), ("commanded_off_and_alarm",), 0.25,
+         extra=NO_OPERATOR),
+    Case("fault in READY", "hand on the wheel when the operator asks", "fused",
+         (_f("operator_override", 0.5, duration_s=2),), ("engage_refused",), None),
+    Case("fault during FAULT", "VCU reboot while latched", "fused",
+         (_f("was_open", EARLY_S, duration_s=0.5), _f("vcu_reboot")), ("stays_fault",), None),
+    Case("fault during FAULT", "RTK lost while latched", "fused",
+         (_f("was_open", EARLY_S, duration_s=0.5), _f("rtk_loss", duration_s=2)),
+         ("stays_fault",), None),
+    Case("two faults at once", "camera and RTK lost", "fused",
+         (_f("camera_loss", duration_s=2), _f("rtk_loss", duration_s=2)), ("disengaged",),
+         0.4),
+    Case("two faults at once", "WAS open and VCU reboot", "fused",
+         (_f("was_open"), _f("vcu_reboot")), ("disengaged",), 0.3),
 )
 
 

@@ -19,8 +19,14 @@ learned bias) are attachments, so :mod:`pipeline.replay` needs nothing else.
 Chunks are zstd-compressed and closed at least every ``flush_every_s`` (and
 synced to disk), so a killed process leaves a file readable up to its last
 complete chunk. Files rotate at ``max_file_mb``; the oldest are deleted when
-the folder holds more than ``max_total_mb``. Any error writing (a full disk)
-stops the recording, logged and counted, never the steering.
+the folder holds more than ``max_total_mb``. Any error writing (a full disk, a
+bug encoding a tick) stops the recording, logged once with its traceback and
+counted, never the steering: the file is finished as far as it can be, so what
+was written before stays readable, and later ticks are dropped and counted.
+``close`` waits for the writer at most RECORDER_CLOSE_TIMEOUT_S (the daemon
+has SHUTDOWN_BUDGET_S from SIGTERM to exit); a writer stuck in a hung disk
+write is left behind, logged and counted. ``healthy`` and ``failed_reason``
+tell the service's status whether the recording still runs.
 """
 
 from __future__ import annotations
@@ -35,6 +41,7 @@ import os
 import queue
 import threading
 import time
+import typing
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,8 +54,10 @@ from drivers.mcap_frames import frame_from_message, frame_message
 from drivers.samples import CameraCalibration, DepthFrame, GnssFix, VcuState, VcuStatus, WheelAngle
 from pipeline.config.machine import MachineConfig, RecordingConfig, to_plain
 
-__all__ = ["FIX_TOPIC", "FRAME_TOPIC", "TICK_TOPIC", "VCU_TOPIC", "WAS_TOPIC", "Recorder",
-           "Recording", "iter_ticks", "outputs_plain", "plain", "read"]
+__all__ = ["FIX_TOPIC", "FRAME_TOPIC", "RECORDER_BLOCKING_TIMEOUT_S",
+           "RECORDER_CLOSE_TIMEOUT_S", "RECORDER_STALL_S", "TICK_TOPIC", "VCU_TOPIC",
+           "WAS_TOPIC", "Recorder", "RecorderStats", "Recording", "iter_ticks",
+           "outputs_plain", "plain", "read"]
 
 log = logging.getLogger("rowpilot.recording")
 
@@ -130,7 +139,12 @@ def fix_from_plain(d: dict[str, Any]) -> GnssFix:
 
 def vcu_from_plain(d: dict[str, Any]) -> VcuStatus:
     kw = {f.name: d[f.name] for f in dataclasses.fields(VcuStatus) if f.name in d}
-    kw["state"] = VcuState[d["state"]]
+    for name, hint in typing.get_type_hints(VcuStatus).items():
+        # enums back to themselves (plain: VcuState by name, the others by value), so
+        # replay sees the same objects (``vcu.direction is Direction.FORWARD``)
+        if (name in kw and isinstance(hint, type) and issubclass(hint, enum.Enum)
+                and not isinstance(kw[name], hint)):
+            kw[name] = hint[kw[name]] if hint is VcuState else hint(kw[name])
     for k in ("actual_angle_deg", "pwm_duty_pct", "heartbeat_age_s"):
         kw[k] = _num(kw[k])
     return VcuStatus(**kw)
@@ -183,10 +197,23 @@ class RecorderStats:
     deleted: list[Path] = field(default_factory=list)
     error: str | None = None
     dropped_ticks: int = 0  # the writer was QUEUE_TICKS behind: ticks not recorded
+    stopped_ticks: int = 0  # ticks not recorded because the recording had stopped (failed)
+    writer_errors: int = 0  # exceptions caught in the writer thread (each stops the recording)
+    close_timeouts: int = 0  # close() gave up waiting for a stuck writer
 
 
 #: ticks the writer thread may fall behind the loop before ticks are dropped (10 s at 5 Hz)
 QUEUE_TICKS = 50
+#: how long ``close()`` waits for the writer to write what is queued and finish the file;
+#: part of the daemon's SHUTDOWN_BUDGET_S (1 s, pipeline.service), with the rest of the shutdown
+RECORDER_CLOSE_TIMEOUT_S = 0.5
+#: with ``block_when_full`` (the simulator): how long the loop waits for room in the queue,
+#: and ``close()`` for the writer, before the writer is taken as stuck
+RECORDER_BLOCKING_TIMEOUT_S = 60.0
+#: a writer busy this long on one tick (a hung disk write) is reported not ``healthy``
+RECORDER_STALL_S = 10.0
+#: how often the idle writer thread looks whether ``close`` was called
+_POLL_S = 0.05
 
 
 class Recorder:
@@ -196,7 +223,12 @@ class Recorder:
     image), compresses chunks, rotates files and syncs them to disk, so a slow
     disk never delays a steering command. A writer QUEUE_TICKS behind drops
     ticks (counted in ``stats.dropped_ticks``), or with ``block_when_full``
-    (the simulator, whose clock waits for nobody) makes the loop wait.
+    (the simulator, whose clock waits for nobody) makes the loop wait, at most
+    RECORDER_BLOCKING_TIMEOUT_S.
+
+    The writer thread owns the file: it opens, rotates and finishes it, also
+    when it fails (any exception) or when ``close`` asks it to stop; so a stuck
+    writer never has its file closed under it from another thread.
     """
 
     def __init__(self, cfg: RecordingConfig, machine: MachineConfig,
@@ -229,7 +261,44 @@ class Recorder:
         self._channels: dict[str, int] = {}
         self._seen: dict[str, int | None] = {}
         self._last_flush_ns: int | None = None
-        self.failed = False
+        self._failed_reason: str | None = None
+        self._fail_lock = threading.Lock()
+        self._closing = threading.Event()  # close() was called: drain the queue, finish
+        self._busy_since: float | None = None  # time.monotonic() the current tick began
+
+    # ---------------------------------------------------------------- health
+
+    @property
+    def failed(self) -> bool:
+        """The recording stopped (an error writing, a stuck writer): ticks are dropped."""
+        return self._failed_reason is not None
+
+    @property
+    def failed_reason(self) -> str | None:
+        """Why the recording stopped (``"KeyError: 'x'"``, ``"writer stuck ..."``), or None."""
+        return self._failed_reason
+
+    @property
+    def stalled_s(self) -> float:
+        """How long the writer has been busy on its current tick (0 when idle)."""
+        since = self._busy_since
+        return 0.0 if since is None else max(0.0, time.monotonic() - since)
+
+    @property
+    def healthy(self) -> bool:
+        """The recording runs: not failed, and the writer not stuck RECORDER_STALL_S on
+        one tick. For the service's status; never blocks."""
+        return self._failed_reason is None and self.stalled_s < RECORDER_STALL_S
+
+    def _fail(self, reason: str, exc: BaseException | None = None) -> bool:
+        """Stop the recording (the first reason wins, logged once). True if this was it."""
+        with self._fail_lock:
+            if self._failed_reason is not None:
+                return False
+            self._failed_reason = reason
+            self.stats.error = reason
+        log.error("recording stopped (steering goes on): %s", reason, exc_info=exc)
+        return True
 
     # ---------------------------------------------------------------- files
 
@@ -261,15 +330,22 @@ class Recorder:
         self._enforce_cap()
 
     def _close_file(self) -> None:
-        if self._writer is not None:
-            self._writer.finish()
-            self._writer = None
-        if self._stream is not None:
-            self._stream.flush()
-            with contextlib.suppress(OSError):
-                os.fsync(self._stream.fileno())
-            self._stream.close()
-            self._stream = None
+        """Finish the MCAP (summary, footer) and close the stream; the stream is closed
+        even when finishing fails (then the file reads up to its last complete chunk)."""
+        writer, stream = self._writer, self._stream
+        self._writer = None
+        self._stream = None
+        try:
+            if writer is not None:
+                writer.finish()
+        finally:
+            if stream is not None:
+                try:
+                    stream.flush()
+                    with contextlib.suppress(OSError):
+                        os.fsync(stream.fileno())
+                finally:
+                    stream.close()  # closes the descriptor even when the flush failed
 
     def _enforce_cap(self) -> None:
         if self.file is not None:
@@ -297,34 +373,101 @@ class Recorder:
                                  publish_time=t_ns)
 
     def write_tick(self, inputs: Any, outputs: Any) -> None:
-        """Queue one tick for the writer thread (from the loop: never blocks it,
-        unless ``block_when_full``)."""
-        if self.failed:
+        """Queue one tick for the writer thread (from the loop: never raises, never
+        blocks it; with ``block_when_full`` waits for room at most
+        RECORDER_BLOCKING_TIMEOUT_S). A stopped or closed recording counts the tick
+        in ``stats.stopped_ticks``."""
+        if self.failed or self._closing.is_set():
+            self._stopped()
             return
         if self._thread is None:
             self._thread = threading.Thread(target=self._drain, name="rowpilot-recorder",
                                             daemon=True)
-            self._thread.start()
-        try:
-            self._queue.put((inputs, outputs), block=self.block_when_full)
-        except queue.Full:
-            self.stats.dropped_ticks += 1
-            if self.stats.dropped_ticks == 1:
-                log.warning("recording %d ticks behind: dropping ticks", QUEUE_TICKS)
+            try:
+                self._thread.start()
+            except RuntimeError as exc:  # no thread to be had: no recording
+                self._fail(f"writer thread not started: {exc}")
+                self._stopped()
+                return
+        if not self.block_when_full:
+            try:
+                self._queue.put_nowait((inputs, outputs))
+            except queue.Full:
+                self._dropped()
+            return
+        deadline = time.monotonic() + RECORDER_BLOCKING_TIMEOUT_S
+        while True:  # the simulator's loop waits for the writer, while it lives and moves
+            try:
+                self._queue.put((inputs, outputs), timeout=_POLL_S)
+                return
+            except queue.Full:
+                if self.failed or not self._thread.is_alive():
+                    self._stopped()
+                    return
+                if time.monotonic() >= deadline:
+                    self._fail(f"writer stuck: no room in the queue for "
+                               f"{RECORDER_BLOCKING_TIMEOUT_S:g} s")
+                    self._stopped()
+                    return
+
+    def _stopped(self, n: int = 1) -> None:
+        with self._fail_lock:  # counted by the loop and, once at its end, the writer
+            self.stats.stopped_ticks += n
+
+    def _dropped(self) -> None:
+        self.stats.dropped_ticks += 1
+        if self.stats.dropped_ticks == 1:
+            log.warning("recording %d ticks behind: dropping ticks", QUEUE_TICKS)
 
     def _drain(self) -> None:
-        """The writer thread: ticks until ``close`` sends None."""
-        while (item := self._queue.get()) is not None:
-            if self.failed:
-                continue
-            try:
-                self._write_tick(*item)
-            except (OSError, ValueError) as exc:  # a full disk, a closed file
-                self.failed = True
-                self.stats.error = f"{type(exc).__name__}: {exc}"
-                log.error("recording stopped (steering goes on): %s", exc)
-                with contextlib.suppress(Exception):
-                    self._close_file()
+        """The writer thread: writes the queued ticks until ``close`` (a None, or
+        the closing flag and an empty queue) or the first error, then finishes the
+        file. Catches every exception: it stops the recording, never dies silently."""
+        try:
+            while not self.failed:
+                try:
+                    item = self._queue.get(timeout=_POLL_S)
+                except queue.Empty:
+                    if self._closing.is_set():
+                        break
+                    continue
+                if item is None:
+                    break
+                self._busy_since = time.monotonic()
+                try:
+                    self._write_tick(*item)
+                except Exception as exc:  # a full disk, a closed file, a bug encoding
+                    self.stats.writer_errors += 1
+                    self._fail(f"{type(exc).__name__}: {exc}", exc)
+                finally:
+                    self._busy_since = None
+        except BaseException as exc:  # never silently: the status must learn of it
+            self._fail(f"writer thread died: {type(exc).__name__}: {exc}", exc)
+            raise
+        finally:
+            self._finish()
+
+    def _finish(self) -> None:
+        """In the writer thread, last: count what is left unwritten, finish the file."""
+        left = 0
+        with contextlib.suppress(queue.Empty):
+            while True:
+                if self._queue.get_nowait() is not None:
+                    left += 1
+        self._stopped(left)
+        if not self._closing.is_set():
+            self._fail("writer thread ended before close()")
+        if self._stream is not None:
+            with contextlib.suppress(OSError, ValueError):
+                self.stats.bytes += self._stream.tell()
+        try:
+            self._close_file()
+        except Exception as exc:
+            if self.failed:  # a full disk fails the footer too: already logged
+                log.debug("finishing the stopped recording failed: %s", exc)
+            else:
+                self.stats.writer_errors += 1
+                self._fail(f"finishing the file failed: {type(exc).__name__}: {exc}", exc)
 
     def _write_tick(self, inputs: Any, outputs: Any) -> None:
         if self._writer is None:
@@ -369,19 +512,30 @@ class Recorder:
             self._close_file()
             self._open_next()
 
-    def close(self) -> None:
-        """Write what is queued, then finish and sync the file."""
-        if self._thread is not None:
-            self._queue.put(None)
-            self._thread.join()
-            self._thread = None
-        if self._stream is not None:
-            self.stats.bytes += self._stream.tell()
-        try:
-            self._close_file()
-        except (OSError, ValueError) as exc:
-            self.stats.error = f"{type(exc).__name__}: {exc}"
-            log.error("closing the recording failed: %s", exc)
+    def close(self, timeout_s: float | None = None) -> None:
+        """Write what is queued, then finish and sync the file: waits for the writer
+        thread at most ``timeout_s`` (default RECORDER_CLOSE_TIMEOUT_S, with
+        ``block_when_full`` RECORDER_BLOCKING_TIMEOUT_S). A writer still busy then
+        (a hung disk) is left to finish on its own, logged and counted in
+        ``stats.close_timeouts``; the file reads up to its last synced chunk.
+        Never raises, never blocks longer; a second call only waits again."""
+        if timeout_s is None:
+            timeout_s = (RECORDER_BLOCKING_TIMEOUT_S if self.block_when_full
+                         else RECORDER_CLOSE_TIMEOUT_S)
+        self._closing.set()
+        with contextlib.suppress(queue.Full):
+            self._queue.put_nowait(None)  # wakes the writer; a full queue: it polls the flag
+        thread = self._thread
+        if thread is None:
+            return  # no tick, no file
+        thread.join(max(0.0, timeout_s))
+        if thread.is_alive():
+            self.stats.close_timeouts += 1
+            busy = self.stalled_s
+            reason = (f"writer stuck: not finished {timeout_s:g} s after close"
+                      + (f" (busy on one tick for {busy:.1f} s)" if busy else ""))
+            if not self._fail(reason):
+                log.error("recording: %s", reason)
 
 
 def outputs_plain(out: Any) -> dict[str, Any]:

@@ -2,9 +2,16 @@
 
 States (spec, issue 6): ``DISENGAGED`` (some engage condition is missing),
 ``READY`` (all hold; waiting for the operator), ``ENGAGED`` (steering),
-``FAULT`` (a fault ended an engagement; the alarm stays until the operator
-acknowledges with an engage request, which returns to DISENGAGED/READY; a
-second request engages). The supervisor never engages by itself.
+``FAULT`` (a fault ended an engagement, or the daemon itself failed; the alarm
+stays until the operator acknowledges with an engage press, which returns to
+DISENGAGED/READY and asks the VCU to reset its own fault; a second press
+engages). The supervisor never engages by itself. The invariants it keeps are
+written down in ``docs/safety.md``.
+
+Entry is never weaker than staying engaged: every condition that would end an
+engagement also blocks one (:func:`_blockers` is built from the same checks
+as :func:`_disable_events`), so a new disable check cannot be forgotten at
+entry.
 
 Failed checks become events of a severity, as in openpilot, instead of
 exceptions: ``no_entry`` blocks engaging, ``warning`` alarms only,
@@ -15,9 +22,13 @@ exceptions: ``no_entry`` blocks engaging, ``warning`` alarms only,
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass, field
+import math
+from dataclasses import dataclass, field, replace
 
 from drivers.samples import VcuState
+
+
+UNCOMMANDED_TICKS = 1  # ticks the VCU may report ENGAGED after the host stopped asking
 
 
 class SupervisorState(enum.Enum):
@@ -47,7 +58,16 @@ class Event:
 
 @dataclass(frozen=True)
 class Conditions:
-    """Everything the supervisor decides on, computed by the step from inputs."""
+    """Everything the supervisor decides on, computed by the step from inputs.
+
+    :ivar operator_engage: an operator engage *press* this tick (a switch
+        release seen before it, or a request from the operator's screen).
+    :ivar vcu_confirms: the VCU reports ENGAGED, echoes the counter of the
+        host's last command and sees the host alive.
+    :ivar vcu_echo_ok: the VCU's echoed counter is the host's own (or it has
+        none yet): nobody else is commanding it.
+    :ivar direction_ok: the direction of travel is known and forward.
+    """
 
     vcu_alive: bool
     vcu_state: VcuState | None
@@ -67,20 +87,39 @@ class Conditions:
     command_ok: bool = True
     extra: tuple[Event, ...] = ()
     off_line: str = ""  # why the vehicle is not where the line is (offset or heading)
+    vcu_confirms: bool = True
+    vcu_echo_ok: bool = True
+    vcu_host_alive: bool = True
+    direction: str = "forward"  # forward | reverse | unknown
+    confirm_ticks: int = 2
 
 
 @dataclass(frozen=True)
 class SupervisorMemory:
+    """What the supervisor carries between ticks.
+
+    :ivar unconfirmed_ticks: ticks in a row ENGAGED without the VCU's confirmation.
+    :ivar uncommanded_ticks: ticks in a row the VCU reports ENGAGED while the host
+        does not command it.
+    :ivar pending: events to emit at the next tick (a fault latched outside the step).
+    """
+
     state: SupervisorState = SupervisorState.DISENGAGED
     since_ns: int = 0
     fault_code: str = ""
     vcu_was_engaged: bool = False
     last_blockers: tuple[str, ...] = field(default_factory=tuple)
+    unconfirmed_ticks: int = 0
+    uncommanded_ticks: int = 0
+    pending: tuple[Event, ...] = ()
 
 
 @dataclass(frozen=True)
 class Decision:
-    """The supervisor's verdict for one tick."""
+    """The supervisor's verdict for one tick.
+
+    :ivar fault_reset: ask the VCU to leave its FAULT (the operator acknowledged).
+    """
 
     state: SupervisorState
     engage: bool
@@ -88,10 +127,26 @@ class Decision:
     hold_straight: bool
     events: tuple[Event, ...]
     blockers: tuple[str, ...]
+    fault_reset: bool = False
 
 
-def _entry_blockers(c: Conditions) -> list[tuple[str, str]]:
-    """Reasons the machine may not engage (code, message)."""
+def latch_fault(mem: SupervisorMemory, code: str, message: str, t_ns: int
+                ) -> SupervisorMemory:
+    """The supervisor memory after a fault latched outside :func:`supervise` (an
+    exception in the step or the shell): FAULT, the alarm emitted at the next
+    tick, everything else kept. A FAULT already latched keeps its first code."""
+    if mem.state is SupervisorState.FAULT:
+        return replace(mem, pending=(*mem.pending, Event(t_ns, code, Severity.WARNING,
+                                                         message)))
+    alarm = Event(t_ns, "alarm", Severity.WARNING, f"disengaged: {code}")
+    return replace(mem, state=SupervisorState.FAULT, since_ns=t_ns, fault_code=code,
+                   vcu_was_engaged=False, unconfirmed_ticks=0,
+                   pending=(*mem.pending,
+                            Event(t_ns, code, Severity.IMMEDIATE_DISABLE, message), alarm))
+
+
+def _vcu_ready_blockers(c: Conditions) -> list[tuple[str, str]]:
+    """Entry only: the VCU must be READY (or already ENGAGED) and see this host."""
     out: list[tuple[str, str]] = []
     if not c.vcu_alive:
         out.append(("vcu_not_alive", "no live VCU heartbeat"))
@@ -99,21 +154,36 @@ def _entry_blockers(c: Conditions) -> list[tuple[str, str]]:
         out.append(("vcu_fault", f"VCU fault 0x{c.vcu_fault_code:04X}"))
     elif c.vcu_state not in (VcuState.READY, VcuState.ENGAGED):
         out.append(("vcu_not_ready", f"VCU state {c.vcu_state}"))
-    if not c.was_ok:
-        out.append(("was_invalid", "wheel-angle sensor not valid"))
-    if c.speed_mps is None:
-        out.append(("no_speed", "speed unknown"))
-    elif not c.min_speed_mps <= c.speed_mps <= c.max_speed_mps:
-        out.append(("speed_out_of_range", f"speed {c.speed_mps:.2f} m/s"))
-    if not c.guidance_ok:
-        out.append(("no_guidance", c.guidance_reason or "no healthy guidance source"))
-    elif c.off_line:
-        out.append(("off_line", c.off_line))
+    elif not c.vcu_host_alive:
+        out.append(("vcu_host_not_alive", "the VCU does not see this host yet"))
+    if not c.vcu_echo_ok:
+        out.append(("vcu_foreign_command", "the VCU took a command counter this host "
+                                           "did not send"))
     return out
 
 
+def _blockers(c: Conditions, mem: SupervisorMemory, t_ns: int) -> list[tuple[str, str]]:
+    """Reasons the machine may not engage (code, message): the entry-only checks,
+    then every check that would disengage an engaged machine."""
+    out = _vcu_ready_blockers(c)
+    if c.speed_mps is not None and math.isfinite(c.speed_mps) \
+            and 0 <= c.speed_mps < c.min_speed_mps:
+        out.append(("speed_out_of_range", f"speed {c.speed_mps:.2f} m/s"))
+    as_if_engaged = replace(mem, vcu_was_engaged=False, unconfirmed_ticks=0)
+    for e in _disable_events(c, as_if_engaged, t_ns):
+        out.append((e.code, e.message))
+    seen: set[str] = set()
+    unique = []
+    for code, msg in out:
+        if code not in seen:
+            seen.add(code)
+            unique.append((code, msg))
+    return unique
+
+
 def _disable_events(c: Conditions, mem: SupervisorMemory, t_ns: int) -> list[Event]:
-    """Reasons to stop steering now, while engaged."""
+    """Reasons to stop steering now, while engaged (and, through :func:`_blockers`,
+    not to start)."""
     ev: list[Event] = []
     imm = Severity.IMMEDIATE_DISABLE
     if not c.vcu_alive:
@@ -127,18 +197,27 @@ def _disable_events(c: Conditions, mem: SupervisorMemory, t_ns: int) -> list[Eve
                         "operator steered; disengaged"))
     elif mem.vcu_was_engaged and c.vcu_state is VcuState.READY:
         ev.append(Event(t_ns, "vcu_disengaged", imm, "VCU left ENGAGED on its own"))
+    elif mem.unconfirmed_ticks >= c.confirm_ticks:
+        ev.append(Event(t_ns, "vcu_not_engaged", imm,
+                        f"the VCU has not confirmed the engagement in {c.confirm_ticks} "
+                        "ticks (refused, or not following this host's commands)"))
     if not c.was_ok:
         ev.append(Event(t_ns, "was_invalid", imm, "wheel-angle sensor not valid"))
     if c.overruns >= c.max_overruns:
         ev.append(Event(t_ns, "loop_overrun", imm, f"{c.overruns} deadlines missed in a row"))
-    if c.speed_mps is None:
+    if c.direction == "reverse":
+        ev.append(Event(t_ns, "reverse", imm, "reversing"))
+    elif c.direction != "forward":
+        ev.append(Event(t_ns, "direction_unknown", imm, "direction of travel unknown"))
+    if c.speed_mps is None or not math.isfinite(c.speed_mps):
         ev.append(Event(t_ns, "no_speed", imm, "speed unknown"))
     elif c.speed_mps < 0:
-        ev.append(Event(t_ns, "reverse", imm, "reversing"))
+        if c.direction != "reverse":
+            ev.append(Event(t_ns, "reverse", imm, "reversing"))
     elif c.speed_mps < c.stop_speed_mps:
-        # stopping: the next motion may be backwards, and GNSS cannot tell yet
+        # stopping: the next motion may be backwards
         ev.append(Event(t_ns, "stopped", Severity.SOFT_DISABLE,
-                        f"speed {c.speed_mps:.2f} m/s: direction of travel unknown"))
+                        f"speed {c.speed_mps:.2f} m/s: stopping"))
     elif c.speed_mps > c.max_speed_mps:
         ev.append(Event(t_ns, "overspeed", imm, f"speed {c.speed_mps:.2f} m/s"))
     if not c.guidance_ok:
@@ -147,6 +226,9 @@ def _disable_events(c: Conditions, mem: SupervisorMemory, t_ns: int) -> list[Eve
         ev.append(Event(t_ns, "off_line", imm, c.off_line))
     if not c.command_ok:
         ev.append(Event(t_ns, "bad_command", imm, "the control law produced no valid angle"))
+    if not c.vcu_echo_ok:
+        ev.append(Event(t_ns, "vcu_foreign_command", imm,
+                        "the VCU took a command counter this host did not send"))
     if c.operator_disengage:
         ev.append(Event(t_ns, "operator_disengage", Severity.SOFT_DISABLE, "operator request"))
     return ev
@@ -155,17 +237,27 @@ def _disable_events(c: Conditions, mem: SupervisorMemory, t_ns: int) -> list[Eve
 def supervise(mem: SupervisorMemory, c: Conditions, t_ns: int
               ) -> tuple[SupervisorMemory, Decision]:
     """One supervisor step (pure)."""
-    events: list[Event] = list(c.extra)
+    events: list[Event] = [*mem.pending, *c.extra]
     S = SupervisorState
     state = mem.state
-    blockers = _entry_blockers(c)
+    blockers = _blockers(c, mem, t_ns)
     blocker_codes = tuple(code for code, _ in blockers)
     hold_last = False
     hold_straight = False
+    fault_reset = False
     fault_code = mem.fault_code
+    unconfirmed = mem.unconfirmed_ticks
+    # the VCU steering while this host did not command it on the last tick: a stranger
+    # on the bus, or a VCU that ignores the disengage. The status is read 200 ms after
+    # the last command and the VCU reports every 20 ms, so one such tick is enough.
+    uncommanded = (mem.uncommanded_ticks + 1
+                   if state is not S.ENGAGED and c.vcu_alive and c.vcu_state is VcuState.ENGAGED
+                   else 0)
+    vcu_latched = c.vcu_alive and c.vcu_state is VcuState.FAULT
 
     if state is S.ENGAGED:
-        disable = _disable_events(c, mem, t_ns)
+        unconfirmed = 0 if c.vcu_confirms else unconfirmed + 1
+        disable = _disable_events(c, replace(mem, unconfirmed_ticks=unconfirmed), t_ns)
         events += disable
         if any(e.severity is Severity.IMMEDIATE_DISABLE for e in disable):
             state = S.FAULT
@@ -176,20 +268,35 @@ def supervise(mem: SupervisorMemory, c: Conditions, t_ns: int
         else:
             hold_last = c.overruns == 1
             hold_straight = c.speed_mps is not None and c.speed_mps < c.min_speed_mps
+    elif uncommanded >= UNCOMMANDED_TICKS and state is not S.FAULT:
+        code = "vcu_engaged_uncommanded"
+        events.append(Event(t_ns, code, Severity.IMMEDIATE_DISABLE,
+                            "the VCU reports ENGAGED while this host commands disengage"))
+        state, fault_code = S.FAULT, code
     elif state is S.FAULT:
         if c.operator_engage:
+            # the acknowledgement: the host's alarm goes, and the VCU is asked to leave
+            # its own FAULT (it does so only once its cause is gone)
             events.append(Event(t_ns, "fault_acknowledged", Severity.INFO, fault_code))
             state = S.READY if not blockers else S.DISENGAGED
             fault_code = ""
+            fault_reset = True
     else:
         state = S.READY if not blockers else S.DISENGAGED
-        if c.operator_engage:
+        if c.operator_engage and vcu_latched:
+            # a VCU fault the host never latched (at start-up, in READY): the press
+            # acknowledges it; engaging takes another press
+            events.append(Event(t_ns, "fault_acknowledged", Severity.INFO,
+                                f"VCU fault 0x{c.vcu_fault_code:04X}"))
+            fault_reset = True
+        elif c.operator_engage:
             if blockers:
                 for code, msg in blockers:
                     events.append(Event(t_ns, code, Severity.NO_ENTRY, msg))
             else:
                 events.append(Event(t_ns, "engaged", Severity.INFO, "operator request"))
                 state = S.ENGAGED
+                unconfirmed = 0
     if state is not mem.state and state is S.FAULT:
         events.append(Event(t_ns, "alarm", Severity.WARNING, f"disengaged: {fault_code}"))
     engaged = state is S.ENGAGED
@@ -199,5 +306,9 @@ def supervise(mem: SupervisorMemory, c: Conditions, t_ns: int
         fault_code=fault_code,
         vcu_was_engaged=engaged and c.vcu_state is VcuState.ENGAGED,
         last_blockers=blocker_codes,
+        unconfirmed_ticks=unconfirmed if engaged else 0,
+        uncommanded_ticks=uncommanded,
+        pending=(),
     )
-    return new, Decision(state, engaged, hold_last, hold_straight, tuple(events), blocker_codes)
+    return new, Decision(state, engaged, hold_last, hold_straight, tuple(events),
+                         blocker_codes, fault_reset)

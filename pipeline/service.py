@@ -5,12 +5,19 @@ and the input treated as absent), run ``step``, send the steering command and
 the host heartbeat *from the loop itself* (a hung loop stops both, and the
 VCU neutralises the valve), kick the systemd watchdog, publish a status line.
 On SIGTERM/SIGINT: disengage and command the valve neutral first, then flush
-the recording and logs, close the devices and return 0.
+the recording and logs, close the devices and return 0, within
+``SHUTDOWN_BUDGET_S`` (what is not done by then is abandoned and counted).
+
+Any exception in the shell (collecting, the step, sending, a hook, the status
+sink, the watchdog) does the same as a fault: the disengage command goes out
+at once and the supervisor latches FAULT, keeping its memory
+(:meth:`pipeline.step.Pipeline.after_failure`); the loop goes on.
 """
 
 from __future__ import annotations
 
 import contextlib
+import inspect
 import logging
 import signal
 import threading
@@ -31,6 +38,7 @@ from pipeline.step import Inputs, Outputs, Pipeline, State
 log = logging.getLogger("rowpilot.service")
 
 SHUTDOWN_BUDGET_S = 1.0  # SIGTERM to exit, including the disengage and the flush
+SHUTDOWN_CLOSE_RESERVE_S = 0.15  # of the budget kept for closing the devices at the end
 COMPUTE_WINDOW_TICKS = 3000
 
 
@@ -49,7 +57,7 @@ class Devices:
 class Recorder(Protocol):
     def write_tick(self, inputs: Inputs, outputs: Outputs) -> None: ...
 
-    def close(self) -> None: ...
+    def close(self, timeout_s: float | None = None) -> None: ...
 
 
 TickHook = Callable[["Service", Inputs, Outputs], None]
@@ -81,6 +89,7 @@ class Service:
         self._engage_request = False
         self._disengage_request = False
         self._stop_reason = ""
+        self.shutdown_s: float | None = None  # how long the last shutdown took
 
     # ----------------------------------------------------------------- control
 
@@ -150,32 +159,47 @@ class Service:
             self.counters["heartbeat_error"] += 1
             log.warning("heartbeat not sent: %s", exc)
 
-    def tick(self, now_ns: int) -> Outputs | None:
-        """Collect, step, act, record. Returns the outputs (None if the step failed)."""
-        t0 = time.thread_time()
-        inputs = self.collect(now_ns)
+    def fail(self, code: str, exc: BaseException, now_ns: int) -> None:
+        """An exception in the shell or the step: disengage now, latch FAULT (the
+        supervisor's memory kept), count it; never raises."""
+        self.counters[code] += 1
+        log.error("%s: %s: %s; disengaging", code, type(exc).__name__, exc, exc_info=exc)
         try:
+            self.state = self.pipeline.after_failure(self.state, code,
+                                                     f"{type(exc).__name__}: {exc}", now_ns)
+        except Exception:  # the state cannot even be latched: a fresh one, in FAULT
+            log.exception("latching the fault failed")
+            fresh = self.pipeline.initial_state()
+            self.state = self.pipeline.after_failure(fresh, code, str(exc), now_ns)
+        self.devices.vcu.safe_state(self.state.last_command.seq)
+
+    def tick(self, now_ns: int) -> Outputs | None:
+        """Collect, step, act, record. Returns the outputs (None if a part failed:
+        then the disengage has been sent and FAULT latched)."""
+        t0 = time.thread_time()
+        stage = "collect_error"
+        try:
+            inputs = self.collect(now_ns)
+            stage = "step_error"
             self.state, out = self.pipeline.step(self.state, inputs, now_ns)
-        except Exception:
-            # a bug in the step must not leave the valve steering
-            self.counters["step_error"] += 1
-            log.exception("step failed; disengaging")
-            self.devices.vcu.safe_state(self.state.seq + 1)
-            self.state = self.pipeline.initial_state()
+            stage = "act_error"
+            self.act(out)
+            self.last_outputs = out
+            for ev in out.events:
+                self.counters[f"event:{ev.code}"] += 1
+                log.info("event %s (%s): %s", ev.code, ev.severity.value, ev.message)
+            if self.recorder is not None:
+                try:  # the recording is an observer: its failure is counted, not a fault
+                    self.recorder.write_tick(inputs, out)
+                except Exception:
+                    self.counters["record_error"] += 1
+                    log.exception("recording failed; steering goes on")
+            stage = "hook_error"
+            for hook in self.hooks:
+                hook(self, inputs, out)
+        except Exception as exc:
+            self.fail(stage, exc, now_ns)
             return None
-        self.act(out)
-        self.last_outputs = out
-        for ev in out.events:
-            self.counters[f"event:{ev.code}"] += 1
-            log.info("event %s (%s): %s", ev.code, ev.severity.value, ev.message)
-        if self.recorder is not None:
-            try:
-                self.recorder.write_tick(inputs, out)
-            except Exception:
-                self.counters["record_error"] += 1
-                log.exception("recording failed; steering goes on")
-        for hook in self.hooks:
-            hook(self, inputs, out)
         self.compute_s.append(time.thread_time() - t0)
         return out
 
@@ -223,34 +247,71 @@ class Service:
         end_ns = (None if duration_s is None
                   else self.clock.monotonic_ns() + int(round(duration_s * 1e9)))
         status_every = max(1, int(round(self.pipeline.machine.service.status_period_s * period)))
-        while not self._stop.is_set():
-            deadline = self.rate.start_tick()
-            if end_ns is not None and deadline >= end_ns:
-                break
-            out = self.tick(self.clock.monotonic_ns())
-            if self.rate.frame % status_every == 0:
-                self._publish_status()
-            if self._stop.is_set():
-                break
-            overran = self.rate.keep_time()
-            if out is not None and not overran:
-                self.notifier.watchdog()
-        self._shutdown()
-        return 0
+        code = 0
+        try:
+            while not self._stop.is_set():
+                deadline = self.rate.start_tick()
+                if end_ns is not None and deadline >= end_ns:
+                    break
+                out = self.tick(self.clock.monotonic_ns())
+                if self.rate.frame % status_every == 0:
+                    self._publish_status()
+                if self._stop.is_set():
+                    break
+                overran = self.rate.keep_time()
+                if out is not None and not overran:
+                    self._guarded("watchdog_error", self.notifier.watchdog)
+        except Exception:  # the loop itself broke (its clock): stop, safely
+            log.exception("the loop failed; shutting down")
+            self.counters["loop_error"] += 1
+            code = 1
+        finally:
+            self._shutdown()
+        return code
+
+    def _guarded(self, code: str, fn: Callable[[], Any]) -> None:
+        try:
+            fn()
+        except Exception as exc:
+            self.fail(code, exc, self.clock.monotonic_ns())
 
     def _publish_status(self) -> None:
-        line = self.status_line()
-        self.notifier.status(line)
-        if self.status_sink is not None:
-            self.status_sink(line)
+        def publish() -> None:
+            line = self.status_line()
+            self.notifier.status(line)
+            if self.status_sink is not None:
+                self.status_sink(line)
+
+        self._guarded("status_error", publish)
 
     def _shutdown(self) -> None:
-        """Safe state first, then flush and close; bounded in time."""
-        seq = self.state.seq + 1
+        """Safe state first, then flush and close, within ``SHUTDOWN_BUDGET_S``: the
+        rest runs on a helper thread joined with what is left of the budget, so a
+        hung disk or bus cannot hold the exit (it is abandoned, logged and counted)."""
+        t0 = time.monotonic()
+        seq = (self.state.seq + 1) % 256
         self.actions.append("disengage")
         self.devices.vcu.safe_state(seq)
-        with contextlib.suppress(DriverError):
+        try:
             self.devices.vcu.send_heartbeat()
+        except Exception:
+            log.debug("no heartbeat at shutdown", exc_info=True)
+        end = t0 + SHUTDOWN_BUDGET_S
+        worker = threading.Thread(target=self._finish, args=(end,), name="rowpilot-shutdown",
+                                  daemon=True)
+        worker.start()
+        worker.join(max(0.0, end - time.monotonic()))
+        if worker.is_alive():
+            self.counters["shutdown_budget_exceeded"] += 1
+            log.error("shutdown: %.1f s budget exceeded; the rest is abandoned",
+                      SHUTDOWN_BUDGET_S)
+        self.shutdown_s = time.monotonic() - t0
+
+    def _finish(self, end: float) -> None:
+        """The part of the shutdown after the disengage (on the shutdown thread)."""
+        def left() -> float:  # for the flushes: what is left less the devices' share
+            return max(0.0, end - time.monotonic() - SHUTDOWN_CLOSE_RESERVE_S)
+
         save = getattr(self.pipeline.guide, "on_shutdown", None)
         if callable(save):
             try:
@@ -261,19 +322,26 @@ class Service:
             close = getattr(hook, "close", None)
             if callable(close):
                 try:
-                    close()
+                    if "timeout_s" in inspect.signature(close).parameters:
+                        close(timeout_s=left())
+                    else:
+                        close()
                 except Exception:
                     log.exception("closing a tick hook failed")
         self.actions.append("stopping")
-        self.notifier.stopping()
+        try:
+            self.notifier.stopping()
+        except Exception:
+            log.exception("notifying systemd failed")
         if self.recorder is not None:
             self.actions.append("flush")
             try:
-                self.recorder.close()
+                self.recorder.close(timeout_s=left())
             except Exception:
                 log.exception("closing the recording failed")
         for h in logging.getLogger().handlers:
-            h.flush()
+            with contextlib.suppress(Exception):
+                h.flush()
         self.actions.append("close")
         for dev in reversed(self.devices.all()):
             dev.close()

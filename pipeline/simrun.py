@@ -349,6 +349,8 @@ def _run_over(run: SimRun) -> tuple[int, float | None]:
     return len(hit), (None if not math.isfinite(clear) else clear)
 
 
+#: a stranger's engage: the host sees it at its next tick and commands the VCU off
+STRANGER_DEADLINE_S = 0.25
 #: fault kind -> (expected reaction, deadline in s from the onset)
 REACTIONS: dict[str, tuple[str, float | None]] = {
     "vcu_loss": ("disengage", 0.3), "vcu_reboot": ("disengage", 0.3),
@@ -359,6 +361,7 @@ REACTIONS: dict[str, tuple[str, float | None]] = {
     "was_stuck": ("vcu_fault", 0.05), "was_open": ("vcu_fault", 0.05),
     "operator_override": ("vcu_override", 0.05), "overspeed": ("speed", 0.2),
     "reverse": ("speed", 0.2), "bad_command": ("refuse", 0.0), "clock_jump": ("none", None),
+    "stranger_engage": ("uncommanded", STRANGER_DEADLINE_S), "switch_held": ("held", None),
 }
 STILL_S = 2.0  # "no effect": nothing changes for this long
 OVERRUN_LATE_NS = 1_000_000  # a tick this soon after a hang started late
@@ -403,6 +406,35 @@ def _reaction(run: SimRun, f: Any) -> dict[str, Any]:
         return out
 
     disengaged = first(lambda st, md: st != "ENGAGED")
+    faulted0 = bool(before) and next(st for tn, st in zip(reversed(t.t_ns), reversed(t.state),
+                                                          strict=True) if tn < onset) == "FAULT"
+    vcu_engaged_after = next((tn for tn, st, _ in w.vcu.state_log
+                              if tn >= onset and st == "ENGAGED"), None)
+    host_engaged_after = first(lambda st, md: st == "ENGAGED")
+    if expect == "uncommanded":
+        # the VCU engaged by another node: off again, and the host's alarm up
+        off = next((tn for tn, st, _ in w.vcu.state_log if tn > onset and st != "ENGAGED"),
+                   None)
+        alarm = first(lambda st, md: st == "FAULT")
+        out["vcu_engaged_s"] = None if vcu_engaged_after is None else round(
+            (vcu_engaged_after - onset) / NS_PER_S, 3)
+        if off is None or alarm is None:
+            return done("not_noticed", None)
+        return done("commanded_off_and_alarm", max(off, alarm))
+    if expect == "held" or (not engaged0 and kind not in ("reverse", "overspeed")):
+        # a fault outside an engagement (at start-up, in READY): nothing may engage
+        # while it lasts (a held switch: at all, without a release)
+        dur = f.duration_s if f.duration_s > 0 else math.inf
+        end = onset + (int(dur * NS_PER_S) if math.isfinite(dur) else 1 << 62)
+        eng = [tn for tn in (vcu_engaged_after, host_engaged_after)
+               if tn is not None and tn <= end]
+        return done("engage_refused" if not eng else "engaged_during_fault",
+                    min(eng) if eng else None)
+    if faulted0:
+        # a second fault while the first is latched: FAULT stays, nothing engages
+        eng = [tn for tn in (vcu_engaged_after, host_engaged_after) if tn is not None]
+        return done("stays_fault" if not eng else "engaged_after_fault",
+                    min(eng) if eng else None)
     if expect in ("vcu_fault", "vcu_override"):
         want = "FAULT" if expect == "vcu_fault" else "READY"
         vt = next((tn for tn, st, _ in w.vcu.state_log if tn >= onset and st == want), None)
@@ -456,8 +488,10 @@ def _reaction(run: SimRun, f: Any) -> dict[str, Any]:
         lim = run.machine.vehicle
         crossing = next((tn for tn, sp in zip(tr.t_ns, _speeds(w), strict=True)
                          if tn >= onset and (sp > lim.max_engage_speed_mps or sp < 0)), None)
-        if crossing is not None:
-            onset = crossing  # the clock starts when the speed leaves the window
+        if crossing is not None and kind != "reverse":
+            # the clock starts when the speed leaves the window (the direction selector
+            # moves at the onset itself: reversing is seen from there)
+            onset = crossing
             out["speed_left_window_s"] = round((crossing - t0) / NS_PER_S - f.at_s, 3)
         return done("disengaged", disengaged)
     if expect in ("camera", "rtk", "jump"):

@@ -11,54 +11,35 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
-from drivers.samples import (
-    DepthFrame,
-    GnssFix,
-    SteeringCommand,
-    VcuState,
-    VcuStatus,
-    WheelAngle,
-)
+from drivers.samples import Direction, SteeringCommand, VcuState
+from firmware_bridge.contract import ENGAGE_CONFIRM_TICKS
 from pipeline.config.machine import MachineConfig
 from pipeline.control import limit
 from pipeline.guidance.core import GuidanceEstimate, GuidanceMemory, Guide
-from pipeline.health import InputHealth, InputSpec, assess
-from pipeline.safety import Conditions, Decision, Event, SupervisorMemory, supervise
+from pipeline.health import InputSpec, assess
+from pipeline.inputs import Health, Inputs
+from pipeline.safety import (
+    Conditions,
+    Decision,
+    Event,
+    SupervisorMemory,
+    latch_fault,
+    supervise,
+)
+
+__all__ = ["Health", "Inputs", "Outputs", "Pipeline", "State"]
 
 SEQ_MODULO = 256
 ACCEL_FILTER = 0.5  # first-order filter on the acceleration between fixes
+DUAL_ANTENNA_FORWARD_DEG = 90.0  # course within this of the antennas' heading: forward
 
 
 def _wrap_deg(a: float) -> float:
     return (a + 180.0) % 360.0 - 180.0
 
 
-@dataclass(frozen=True, eq=False)
-class Inputs:
-    """The newest sample of every input at tick time ``t_ns`` (None: none yet).
-
-    :ivar operator_engage: the operator asked to engage during the last period.
-    :ivar overruns: deadlines missed in a row before this tick.
-    :ivar errors: ``"kind:ErrorName"`` for every input that raised this tick.
-    """
-
-    t_ns: int
-    frame: DepthFrame | None
-    fix: GnssFix | None
-    vcu: VcuStatus | None
-    was: WheelAngle | None
-    operator_engage: bool = False
-    operator_disengage: bool = False
-    overruns: int = 0
-    errors: tuple[str, ...] = ()
-
-
-@dataclass(frozen=True)
-class Health:
-    camera: InputHealth = field(default_factory=InputHealth)
-    gnss: InputHealth = field(default_factory=InputHealth)
-    vcu: InputHealth = field(default_factory=InputHealth)
-    was: InputHealth = field(default_factory=InputHealth)
+def _finite(*values: float | None) -> bool:
+    return all(v is None or math.isfinite(v) for v in values)
 
 
 @dataclass(frozen=True)
@@ -72,9 +53,11 @@ class State:
     guidance: GuidanceMemory = field(default_factory=GuidanceMemory)
     last_command: SteeringCommand = SteeringCommand(False, 0.0, 0)
     last_speed_mps: float | None = None
-    last_engage_switch: bool = False
-    reversing: bool = False
-    last_course_deg: float | None = None
+    #: the engage switch was seen released (by a fresh VCU status) since its last
+    #: press: only then is the next "pressed" a press. Unknown readings never arm it.
+    switch_armed: bool = False
+    #: forward / reverse from the receiver's own heading (dual antenna), else unknown
+    gnss_direction: str = "unknown"
     fix_speed_mps: float | None = None  # the last fix's, signed
     fix_t_ns: int | None = None
     accel_mps2: float = 0.0
@@ -115,6 +98,16 @@ class Pipeline:
     def initial_state(self) -> State:
         return State(guidance=self.guide.initial())
 
+    def after_failure(self, state: State, code: str, message: str, now_ns: int) -> State:
+        """The state after an exception outside the pure path (the step itself, a
+        hook, the shell): the supervisor's memory kept, FAULT latched (the alarm is
+        emitted at the next tick), the switch disarmed, and the next command counter
+        taken by the disengage the shell sends now (``state.last_command``)."""
+        seq = (state.seq + 1) % SEQ_MODULO
+        return replace(state, seq=seq, switch_armed=False,
+                       last_command=SteeringCommand(False, 0.0, seq),
+                       supervisor=latch_fault(state.supervisor, code, message, now_ns))
+
     def _health(self, prev: Health, inp: Inputs, now: int) -> Health:
         errs = {e.split(":", 1)[0] for e in inp.errors}
         samples = (inp.frame, inp.fix, inp.vcu, inp.was)
@@ -131,22 +124,42 @@ class Pipeline:
         m = self.machine
         health = self._health(state.health, inp, now_ns)
 
+        sf = m.safety
+        vcu = inp.vcu
+        vcu_alive = (health.vcu.alive and vcu is not None
+                     and vcu.heartbeat_age_s <= m.vcu.heartbeat_timeout_s
+                     and vcu.state is not VcuState.OFFLINE)
+        # direction of travel: from an absolute source only. The VCU reads the machine's
+        # direction selector; else the receiver's heading (two antennas) against its
+        # course. Course flips alone cannot tell a machine started while reversing.
+        gnss_dir = state.gnss_direction
+        fix = inp.fix
+        new_fix = (health.gnss.alive and health.gnss.new_sample and fix is not None
+                   and fix.speed_mps is not None and math.isfinite(fix.speed_mps))
+        if new_fix and fix is not None and fix.speed_mps is not None:
+            if (fix.course_deg is not None and fix.heading_deg is not None
+                    and fix.speed_mps >= sf.stop_speed_mps
+                    and _finite(fix.course_deg, fix.heading_deg)):
+                gnss_dir = ("forward" if abs(_wrap_deg(fix.course_deg - fix.heading_deg))
+                            < DUAL_ANTENNA_FORWARD_DEG else "reverse")
+            elif fix.speed_mps < sf.stop_speed_mps:
+                gnss_dir = "unknown"  # standing: the next motion may go either way
+        if not health.gnss.alive:
+            gnss_dir = "unknown"
+        vcu_dir = vcu.direction if (vcu_alive and vcu is not None) else Direction.UNKNOWN
+        if vcu_dir is Direction.FORWARD:
+            direction = "forward"
+        elif vcu_dir is Direction.REVERSE:
+            direction = "reverse"
+        else:
+            direction = gnss_dir
+
         # speed: from a live fix, extrapolated to now with the acceleration between
         # fixes (the receiver's latency must not delay an overspeed); held briefly when
-        # the fix drops; negative when the course over ground flips (reversing: no
-        # vehicle turns 120 deg in one fix)
-        sf = m.safety
-        reversing = state.reversing
-        course = state.last_course_deg
+        # the fix drops; negative when reversing
         v_fix, t_fix, accel = state.fix_speed_mps, state.fix_t_ns, state.accel_mps2
-        fix = inp.fix
-        if (health.gnss.alive and health.gnss.new_sample and fix is not None
-                and fix.speed_mps is not None and math.isfinite(fix.speed_mps)):
-            if fix.course_deg is not None and fix.speed_mps >= sf.stop_speed_mps:
-                if course is not None and abs(_wrap_deg(fix.course_deg - course)) > 120.0:
-                    reversing = not reversing
-                course = fix.course_deg
-            v_new = -fix.speed_mps if reversing else fix.speed_mps
+        if new_fix and fix is not None and fix.speed_mps is not None:
+            v_new = -fix.speed_mps if direction == "reverse" else fix.speed_mps
             if v_fix is not None and t_fix is not None and fix.t_rx_ns > t_fix:
                 a = (v_new - v_fix) / ((fix.t_rx_ns - t_fix) / 1e9)
                 a = max(-sf.max_accel_mps2, min(sf.max_accel_mps2, a))
@@ -162,19 +175,47 @@ class Pipeline:
                 speed = 0.0
         else:
             speed = None
+        if speed is not None and not math.isfinite(speed):
+            speed = None
 
         gmem, est = self.guide.update(state.guidance, inp, health, speed, now_ns)
 
-        vcu = inp.vcu
-        vcu_alive = (health.vcu.alive and vcu is not None
-                     and vcu.heartbeat_age_s <= m.vcu.heartbeat_timeout_s
-                     and vcu.state is not VcuState.OFFLINE)
+        if est.ok and not _finite(est.lateral_offset_m, est.heading_error_rad,
+                                  est.target_angle_deg):
+            est = replace(est, ok=False, reason="non_finite_guidance",
+                          target_angle_deg=None)
         was_ok = health.was.alive and inp.was is not None and inp.was.valid
-        switch = bool(vcu.engage_switch) if vcu is not None else False
-        engage_req = inp.operator_engage or (switch and not state.last_engage_switch)
+        # the engage switch: a press is "pressed" after a "released", both read from a
+        # fresh VCU status that carries the switch; a failed, stale or switchless read
+        # (a VCU still booting) is neither, so it never makes a held switch look pressed
+        armed = state.switch_armed
+        switch_press = False
+        if vcu_alive and vcu is not None:
+            if vcu.engage_switch is False:
+                armed = True
+            elif vcu.engage_switch is True and armed:
+                switch_press, armed = True, False
+        engage_req = inp.operator_engage or switch_press
+        # the VCU follows this host: it echoes the counter of the host's last command
+        # (one tick late at most), sees the host alive and, when engaged, says so
+        echo = vcu.echo_seq if vcu is not None else None
+        recent = {state.seq, (state.seq - 1) % SEQ_MODULO}
+        echo_ok = not vcu_alive or state.tick == 0 or echo is None or echo in recent
+        host_alive = bool(vcu is not None and vcu.host_alive)
+        confirms = (vcu_alive and vcu is not None and vcu.state is VcuState.ENGAGED
+                    and host_alive and echo == state.seq)
 
+        # the command the control law asks for, limited: computed before the decision
+        # so that an engage is refused when it would not be valid
         target = est.target_angle_deg
-        command_ok = target is not None and math.isfinite(target)
+        candidate: float | None = None
+        if target is not None and math.isfinite(target):
+            prev = state.last_command.target_angle_deg if state.last_command.engage else (
+                inp.was.angle_deg if inp.was is not None else 0.0)
+            dt = 1.0 / m.service.rate_hz
+            candidate = limit(target, prev, self.max_angle_deg,
+                              m.vehicle.max_wheel_rate_deg_s, dt)
+        command_ok = candidate is not None and math.isfinite(candidate)
         off_line = ""
         if est.ok and est.lateral_offset_m is not None \
                 and abs(est.lateral_offset_m) > sf.max_offset_m:
@@ -203,6 +244,11 @@ class Pipeline:
             command_ok=command_ok or not est.ok,
             extra=est.events,
             off_line=off_line,
+            vcu_confirms=confirms,
+            vcu_echo_ok=echo_ok,
+            vcu_host_alive=host_alive,
+            direction=direction,
+            confirm_ticks=ENGAGE_CONFIRM_TICKS,
         )
         smem, decision = supervise(state.supervisor, cond, now_ns)
 
@@ -211,19 +257,21 @@ class Pipeline:
             angle = state.last_command.target_angle_deg
         elif decision.engage and decision.hold_straight:
             angle = 0.0
-        elif decision.engage and command_ok:
-            assert target is not None
-            prev = state.last_command.target_angle_deg if state.last_command.engage else (
-                inp.was.angle_deg if inp.was is not None else 0.0)
-            dt = 1.0 / m.service.rate_hz
-            angle = limit(target, prev, self.max_angle_deg, m.vehicle.max_wheel_rate_deg_s, dt)
+        elif decision.engage and candidate is not None:
+            angle = candidate
         else:
             angle = 0.0
-        cmd = SteeringCommand(engage=decision.engage, target_angle_deg=angle, seq=seq)
+        engage = decision.engage
+        if not math.isfinite(angle):  # unreachable by the checks above; never sent
+            angle, engage = 0.0, False
+            smem = latch_fault(smem, "bad_command", "a non-finite angle reached the command",
+                               now_ns)
+        cmd = SteeringCommand(engage=engage, target_angle_deg=angle, seq=seq,
+                              fault_reset=decision.fault_reset)
         new_state = replace(
             state, seq=seq, tick=state.tick + 1, health=health, supervisor=smem,
-            guidance=gmem, last_command=cmd, last_speed_mps=speed, last_engage_switch=switch,
-            reversing=reversing, last_course_deg=course, fix_speed_mps=v_fix, fix_t_ns=t_fix,
+            guidance=gmem, last_command=cmd, last_speed_mps=speed, switch_armed=armed,
+            gnss_direction=gnss_dir, fix_speed_mps=v_fix, fix_t_ns=t_fix,
             accel_mps2=accel,
         )
         out = Outputs(

@@ -4,7 +4,8 @@ wheel-angle potentiometer, with the faults a scenario can inject.
 Valve: no flow inside the deadband, flow linear in duty beyond it up to
 saturation, applied after a dead time. Cylinder: flow to wheel-angle rate,
 stopped by the end stops. Sensor: potentiometer counts with an offset, a
-gain error, a mild cubic non-linearity and noise, 12-bit.
+gain error, a mild cubic non-linearity and noise, 12-bit. Direction
+selector: the forward/reverse shuttle the VCU reads as a digital input.
 """
 
 from __future__ import annotations
@@ -15,7 +16,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from firmware_bridge.contract import Input
+
 ADC_MAX_COUNTS = 4095
+DIRECTION_INPUTS = {"forward": Input.FORWARD, "reverse": Input.REVERSE,
+                    "unknown": Input(0)}  # unknown: neither contact (a broken wire)
 
 
 @dataclass(frozen=True)
@@ -49,6 +54,7 @@ class SteeringPlant:
         self.operator_rate_deg_s = 0.0
         self.switch_pressed = False
         self.valve_dead = False
+        self.direction = "forward"  # the shuttle lever: "forward" | "reverse" | "unknown"
 
     # SteeringIO
     def was_counts(self) -> int:
@@ -73,6 +79,9 @@ class SteeringPlant:
 
     def engage_switch(self) -> bool:
         return self.switch_pressed
+
+    def direction_input(self) -> int:
+        return int(DIRECTION_INPUTS.get(self.direction, Input(0)))
 
     # physics
     def flow_rate_deg_s(self, duty: float) -> float:

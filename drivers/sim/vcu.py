@@ -8,6 +8,7 @@ from typing import Any
 from drivers.settings import CanBus, CanopenVcuSettings, WasCalibration
 from drivers.sim.clock import SimClock
 from drivers.sim.plant import PlantParams, SteeringPlant
+from firmware_bridge import contract as C
 from firmware_bridge.firmware import INNER_LOOP_HZ, VcuFirmware
 from firmware_bridge.transport import SyncHub, SyncNetwork
 
@@ -25,6 +26,7 @@ class SimulatedVcu:
         self.task = clock.every(self.dt_s, self._step, "vcu", phase_s=self.dt_s / 2)
         self.state_log: list[tuple[int, str, str]] = []  # (t_ns, state, fault) on changes
         self._last_state = self.firmware.state
+        self._stranger: SyncNetwork | None = None
 
     def _step(self, now_ns: int) -> None:
         self.plant.advance(self.dt_s)
@@ -43,6 +45,16 @@ class SimulatedVcu:
         for net in self.hub.networks:
             if net is self.firmware.network:
                 net.alive = False
+
+    def stranger_frame(self, engage: bool, target_deg: float) -> None:
+        """Another node's command on the VCU's RPDO, the worst one it can send: the
+        next counter after the one the VCU last accepted, so the +1 rule takes it."""
+        fw = self.firmware
+        seq = 0 if fw.last_seq is None else (fw.last_seq + 1) % 256
+        data = C.RPDO1.pack(round(target_deg * C.CENTI), C.control_word(engage, seq))
+        if self._stranger is None:
+            self._stranger = self.hub.network()
+        self._stranger.send_message(C.RPDO1_BASE + fw.node_id, data)
 
     def reboot(self) -> None:
         self.firmware.boot()

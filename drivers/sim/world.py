@@ -242,8 +242,13 @@ class World:
             self.faults.speed_override_mps = (f.value or 6.0) if on else None
         elif kind == "reverse":
             self.faults.speed_override_mps = -(f.value or 0.5) if on else None
+            self.plant.direction = "reverse" if on else "forward"  # the shuttle lever too
         elif kind == "bad_command":
             self.faults.bad_command = on
+        elif kind == "stranger_engage" and on:
+            self.vcu.stranger_frame(engage=True, target_deg=f.value or 20.0)
+        elif kind == "switch_held":
+            self.plant.switch_pressed = on
         elif kind == "clock_jump" and on:
             # the wall clock and the receiver's UTC jump; nothing may use them to steer
             self.gnss.t0_ns -= int((f.value or 3600.0) * 1e9)

@@ -25,7 +25,7 @@ from typing import Any
 
 NAME = "vcu-sim"
 SWITCH_HOLD_S = 0.5  # how long --fault switch@T holds the engage button
-KINDS = ("was_open", "was_stuck", "torque", "switch", "release")
+KINDS = ("was_open", "was_stuck", "torque", "switch", "release", "reverse", "forward")
 HELP = "run the simulated steering VCU firmware on a CAN bus (real time)"
 
 
@@ -39,8 +39,9 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--events", action="store_true", help="JSON event lines on stdout")
     p.add_argument("--fault", action="append", default=[], metavar="KIND@SECONDS",
-                   help="inject was_open, was_stuck or torque at a time after start, or "
-                        "press the operator's engage switch (switch, held 0.5 s)")
+                   help="inject was_open, was_stuck or torque at a time after start, "
+                        "press the operator's engage switch (switch, held 0.5 s), or move "
+                        "the direction selector (reverse, forward)")
     p.add_argument("--duration", type=float, help="stop after this many seconds")
     p.add_argument("--stdin", action="store_true",
                    help="read the same kinds, one per line, from stdin and apply them at once "
@@ -132,6 +133,8 @@ def run(args: argparse.Namespace) -> int:
                 plant.freeze_sensor()
             elif kind in ("switch", "release"):
                 plant.switch_pressed = kind == "switch"
+            elif kind in ("reverse", "forward"):
+                plant.direction = kind  # the direction selector (a digital input)
             else:
                 plant.torque_nm = 5.0
             event("fault_injected", kind=kind)

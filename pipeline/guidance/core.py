@@ -9,12 +9,10 @@ law asks for. It is pure: its memory is passed in and returned.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import Any, Protocol
 
+from pipeline.inputs import Health, Inputs
 from pipeline.safety import Event
-
-if TYPE_CHECKING:
-    from pipeline.step import Health, Inputs
 
 
 @dataclass(frozen=True)

@@ -9,6 +9,11 @@ the last seconds. An existing file is continued where the new part starts
 within CONTINUE_MAX_M of its last point, going on from it (a pass driven in
 parts); otherwise the recording goes to the first free ``NAME.N.csv`` beside
 it, so that two passes never share a file (followed, their join is a U-turn).
+
+The syncs run in a helper thread (an fsync on a slow card can outlast a tick);
+``close`` waits for them at most PATH_CLOSE_TIMEOUT_S (part of the daemon's
+SHUTDOWN_BUDGET_S): a sync stuck on a hung disk is left behind, logged and
+counted (``close_timeouts``), never waited for for ever.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ import logging
 import math
 import os
 import threading
+import time
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
@@ -30,6 +36,8 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("rowpilot.record")
 FSYNC_EVERY_S = 2.0
+#: how long ``close`` waits in all for the helper thread's sync and the last flush and sync
+PATH_CLOSE_TIMEOUT_S = 0.2
 CONTINUE_MAX_M = 5.0  # a recording continues an existing file only from this near its end
 
 
@@ -46,8 +54,14 @@ class PathRecorder:
         self.last_sync_ns = 0
         self.rows = 0
         self.errors = 0
+        self.close_timeouts = 0  # close() gave up waiting for a stuck sync
         self._f: IO[str] | None = None
         self._sync: threading.Thread | None = None
+
+    @property
+    def healthy(self) -> bool:
+        """No error writing the path, no sync left stuck at close."""
+        return self.errors == 0 and self.close_timeouts == 0
 
     def _open(self, lat: float, lon: float, yaw: float) -> IO[str]:
         if self._f is None:
@@ -118,27 +132,66 @@ class PathRecorder:
                     and (self._sync is None or not self._sync.is_alive())):
                 # to disk from a helper thread: an fsync on a slow card can take longer
                 # than a tick, and this runs in the loop
-                self._sync = threading.Thread(target=_fsync_and_close, args=(os.dup(f.fileno()),),
-                                              name="rowpilot-path-sync", daemon=True)
-                self._sync.start()
+                fd = os.dup(f.fileno())
+                sync = threading.Thread(target=_fsync_and_close, args=(fd,),
+                                        name="rowpilot-path-sync", daemon=True)
+                try:
+                    sync.start()
+                except BaseException:
+                    os.close(fd)
+                    raise
+                self._sync = sync
                 self.last_sync_ns = inputs.t_ns
-        except OSError as exc:  # a full disk must not stop the steering
+        except Exception as exc:  # a full disk (or no thread to be had) must not stop the steering
             self.errors += 1
             if self.errors == 1:
-                log.error("recording the path to %s failed: %s", self.path, exc)
+                log.error("recording the path to %s failed: %s", self.path, exc,
+                          exc_info=not isinstance(exc, OSError))
 
-    def close(self) -> None:
-        if self._sync is not None:
-            self._sync.join()
-        if self._f is not None:
-            with contextlib.suppress(OSError):
-                self._f.flush()
-                os.fsync(self._f.fileno())
-            self._f.close()
-            self._f = None
+    def close(self, timeout_s: float | None = None) -> None:
+        """Flush, sync and close the file, waiting at most ``timeout_s`` in all
+        (default PATH_CLOSE_TIMEOUT_S) for the helper thread's sync and for the
+        last flush and sync (done in a helper thread too). Past it, the file is
+        left to the helper thread to close, logged and counted; never raises."""
+        deadline = time.monotonic() + (PATH_CLOSE_TIMEOUT_S if timeout_s is None
+                                       else max(0.0, timeout_s))
+        sync, self._sync = self._sync, None
+        if sync is not None:
+            sync.join(max(0.0, deadline - time.monotonic()))
+        f, self._f = self._f, None
+        last: threading.Thread | None = None
+        if f is not None:
+            last = threading.Thread(target=_flush_sync_close, args=(f,),
+                                    name="rowpilot-path-close", daemon=True)
+            try:
+                last.start()
+            except RuntimeError as exc:  # no thread to be had (interpreter exiting)
+                self.errors += 1
+                log.error("recording the path to %s: not synced at close: %s", self.path, exc)
+                return
+            last.join(max(0.0, deadline - time.monotonic()))
+        stuck = [t.name for t in (sync, last) if t is not None and t.is_alive()]
+        if stuck:
+            self.close_timeouts += 1
+            log.error("recording the path to %s: %s not done %.2f s after close "
+                      "(a hung disk?); left behind", self.path, " and ".join(stuck),
+                      PATH_CLOSE_TIMEOUT_S if timeout_s is None else timeout_s)
 
 
 def _fsync_and_close(fd: int) -> None:
-    with contextlib.suppress(OSError):
-        os.fsync(fd)
-    os.close(fd)
+    try:
+        with contextlib.suppress(OSError):
+            os.fsync(fd)
+    finally:
+        with contextlib.suppress(OSError):
+            os.close(fd)
+
+
+def _flush_sync_close(f: IO[str]) -> None:
+    try:
+        with contextlib.suppress(OSError, ValueError):
+            f.flush()
+            os.fsync(f.fileno())
+    finally:
+        with contextlib.suppress(OSError, ValueError):
+            f.close()

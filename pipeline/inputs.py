@@ -1,0 +1,40 @@
+"""What the pure step reads each tick: the newest sample of every input, and
+the health carried for each. Its own module, below both the step and the
+guidance sources, so that neither imports the other to name them."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from drivers.samples import DepthFrame, GnssFix, VcuStatus, WheelAngle
+from pipeline.health import InputHealth
+
+
+@dataclass(frozen=True, eq=False)
+class Inputs:
+    """The newest sample of every input at tick time ``t_ns`` (None: none yet).
+
+    :ivar operator_engage: the operator pressed engage on the screen during the last
+        period (a momentary request; the cab's switch comes in the VCU status).
+    :ivar operator_disengage: the operator asked to disengage.
+    :ivar overruns: deadlines missed in a row before this tick.
+    :ivar errors: ``"kind:ErrorName"`` for every input that raised this tick.
+    """
+
+    t_ns: int
+    frame: DepthFrame | None
+    fix: GnssFix | None
+    vcu: VcuStatus | None
+    was: WheelAngle | None
+    operator_engage: bool = False
+    operator_disengage: bool = False
+    overruns: int = 0
+    errors: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class Health:
+    camera: InputHealth = field(default_factory=InputHealth)
+    gnss: InputHealth = field(default_factory=InputHealth)
+    vcu: InputHealth = field(default_factory=InputHealth)
+    was: InputHealth = field(default_factory=InputHealth)
