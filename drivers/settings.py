@@ -225,7 +225,6 @@ class CanopenVcuSettings(VcuCommon):
     driver: Literal["canopen"]
     bus: CanBus
     node_id: int = param(0x20, ge=1, le=127)
-    host_heartbeat_ms: int = param(50, ge=10, le=1000, doc="expected host heartbeat period")
     host_timeout_ms: int = param(300, ge=HOST_TIMEOUT_MIN_MS, le=HOST_TIMEOUT_MAX_MS,
                                  doc="VCU neutralises after this silence")
     status_period_ms: int = param(20, ge=5, le=1000, doc="VCU status TPDO period")

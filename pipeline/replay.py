@@ -7,6 +7,13 @@ unchanged build gives identical outputs; the first difference is reported
 with its tick and field. A recording made under the simulator's
 ``bad_command`` fault does not replay (the fault is injected outside the
 step).
+
+A recording is a file from outside: its attachments are accepted only under
+the roles :class:`pipeline.recording.Recorder` writes (:data:`ATTACHMENT_ROLES`),
+each once, and are written under names of replay's own making inside its
+temporary folder (the recorded path is never used as a path); any other
+attachment refuses the replay, naming it. A recorded file the recording does
+not carry is not read from this machine either.
 """
 
 from __future__ import annotations
@@ -15,7 +22,7 @@ import dataclasses
 import json
 import math
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -38,6 +45,35 @@ from pipeline.step import Inputs, Pipeline
 
 class ReplayError(Exception):
     """A recording that cannot be replayed (not one of ours, missing pieces)."""
+
+
+#: attachment roles the recorder writes (``ROLE:original path``), and the file
+#: name each is restored under
+ATTACHMENT_ROLES = {"rtk_line": "rtk_line.csv", "bias": "bias.json"}
+
+
+def restore_attachments(attachments: dict[str, bytes], workdir: Path) -> dict[str, Path]:
+    """Write each known attachment into ``workdir``; role -> file.
+
+    :raises ReplayError: an unknown role, a role twice, or a file that would land
+        outside ``workdir``.
+    """
+    root = workdir.resolve()
+    unknown = [n for n in attachments if n.partition(":")[0] not in ATTACHMENT_ROLES]
+    if unknown:
+        raise ReplayError("unknown attachment(s) " + ", ".join(repr(n) for n in unknown)
+                          + f": a rowpilot recording attaches only {', '.join(ATTACHMENT_ROLES)}")
+    out: dict[str, Path] = {}
+    for name, data in attachments.items():
+        role = name.partition(":")[0]
+        if role in out:
+            raise ReplayError(f"attachment role {role!r} appears twice ({name!r})")
+        f = (root / ATTACHMENT_ROLES[role]).resolve()
+        if f.parent != root:  # pragma: no cover - the names above are plain
+            raise ReplayError(f"attachment {name!r} would be written outside {root}")
+        f.write_bytes(data)
+        out[role] = f
+    return out
 
 
 @dataclass
@@ -92,23 +128,63 @@ def rebuild(rec: Recording, workdir: Path) -> tuple[MachineConfig, CameraCalibra
     meta = rec.meta
     if "machine" not in meta:
         raise ReplayError("not a rowpilot recording (no 'rowpilot' metadata)")
-    m = machine_from_plain(json.loads(meta["machine"]))
+    try:
+        m = machine_from_plain(json.loads(meta["machine"]))
+        cal_d = json.loads(meta.get("calibration", "null"))
+        cal = CameraCalibration(**cal_d) if cal_d else None
+        cal_problems = cal.problems() if cal is not None else []
+    except (ValueError, TypeError) as exc:
+        raise ReplayError(f"the recording's machine or calibration is malformed: {exc}") from exc
+    if cal_problems:
+        raise ReplayError(f"the recording's calibration: {'; '.join(cal_problems)}")
     rtk = m.guidance.rtk
-    for name, data in rec.attachments.items():
-        role, _, orig = name.partition(":")
-        f = workdir / f"{role}-{Path(orig).name}"
-        f.write_bytes(data)
-        if role == "rtk_line" and rtk.line is not None:
-            rtk = dataclasses.replace(rtk, line=dataclasses.replace(rtk.line, file=f))
-        elif role == "bias":
-            rtk = dataclasses.replace(rtk, bias_file=f)
+    files = restore_attachments(rec.attachments, workdir)
+    if rtk.line is not None and rtk.line.file is not None:
+        if "rtk_line" not in files:
+            raise ReplayError(f"the recording does not carry its guidance path "
+                              f"({rtk.line.file})")
+        rtk = dataclasses.replace(rtk, line=dataclasses.replace(rtk.line,
+                                                                file=files["rtk_line"]))
+    # the bias the recorded run started from, or none (never this machine's file);
     # replay writes nothing: no recorded path, no saved bias, no recording
-    rtk = dataclasses.replace(rtk, record_path=None)
+    rtk = dataclasses.replace(rtk, bias_file=files.get("bias"), record_path=None)
     m = dataclasses.replace(m, guidance=dataclasses.replace(m.guidance, rtk=rtk),
                             recording=dataclasses.replace(m.recording, enabled=False))
-    cal_d = json.loads(meta.get("calibration", "null"))
-    cal = CameraCalibration(**cal_d) if cal_d else None
     return m, cal, meta.get("kernels", "auto")
+
+
+MALFORMED = (KeyError, TypeError, ValueError, AttributeError)  # a tick not as we write it
+
+
+def _ticks(rec: Recording) -> Iterator[tuple[dict[str, Any], dict[str, Any], Inputs]]:
+    """(tick message, its samples, its inputs) of every tick; a malformed one is
+    a :class:`ReplayError`, not a traceback."""
+    it = iter_ticks(rec)
+    k = 0
+    while True:
+        try:
+            item = next(it, None)
+            if item is None:
+                return
+            msg, named = item
+            missing = [t for t, s in named.items() if s is KeyError]
+            if missing:
+                raise ReplayError(f"tick {msg['tick']}: the recording lacks the {missing} "
+                                  "sample it names")
+            i = msg["inputs"]
+            inp = Inputs(t_ns=int(msg["t_ns"]), frame=named[FRAME_TOPIC], fix=named[FIX_TOPIC],
+                         vcu=named[VCU_TOPIC], was=named[WAS_TOPIC],
+                         operator_engage=bool(i["operator_engage"]),
+                         operator_disengage=bool(i["operator_disengage"]),
+                         overruns=int(i["overruns"]), errors=tuple(i["errors"]))
+            for key in ("tick", "outputs"):
+                if key not in msg:
+                    raise KeyError(key)
+        except MALFORMED as exc:
+            raise ReplayError(f"tick message {k} is malformed: {type(exc).__name__}: {exc}"
+                              ) from exc
+        k += 1
+        yield msg, named, inp
 
 
 def replay(paths: Sequence[Path], check: bool = True, kernels: str | None = None
@@ -130,18 +206,8 @@ def replay(paths: Sequence[Path], check: bool = True, kernels: str | None = None
         state = pipe.initial_state()
         outs: list[dict[str, Any]] = []
         n = 0
-        for msg, named in iter_ticks(rec):
-            missing = [t for t, s in named.items() if s is KeyError]
-            if missing:
-                raise ReplayError(f"tick {msg['tick']}: the recording lacks the {missing} "
-                                  "sample it names")
-            i = msg["inputs"]
-            inp = Inputs(t_ns=msg["t_ns"], frame=named[FRAME_TOPIC], fix=named[FIX_TOPIC],
-                         vcu=named[VCU_TOPIC], was=named[WAS_TOPIC],
-                         operator_engage=i["operator_engage"],
-                         operator_disengage=i["operator_disengage"], overruns=i["overruns"],
-                         errors=tuple(i["errors"]))
-            state, out = pipe.step(state, inp, msg["t_ns"])
+        for msg, _named, inp in _ticks(rec):
+            state, out = pipe.step(state, inp, inp.t_ns)
             got = json.loads(json.dumps(outputs_plain(out), allow_nan=False))
             outs.append(got)
             n += 1

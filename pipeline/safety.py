@@ -27,7 +27,6 @@ from dataclasses import dataclass, field, replace
 
 from drivers.samples import VcuState
 
-
 UNCOMMANDED_TICKS = 1  # ticks the VCU may report ENGAGED after the host stopped asking
 
 

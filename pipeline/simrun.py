@@ -242,6 +242,11 @@ class SimRun:
         return LineConfig(kind="path", file=f)
 
     def _engage(self, now_ns: int) -> None:
+        """The operator's engage button. In FAULT the press acknowledges; the operator
+        presses again a moment later to engage."""
+        if self.service.state.supervisor.state is SupervisorState.FAULT:
+            self.clock.at(now_ns + int(ACK_TO_ENGAGE_S * NS_PER_S), self._engage,
+                          "operator:engage_after_ack")
         self.service.request_engage()
 
     def _on_tick(self, service: Service, inputs: Inputs, out: Outputs) -> None:
@@ -349,6 +354,7 @@ def _run_over(run: SimRun) -> tuple[int, float | None]:
     return len(hit), (None if not math.isfinite(clear) else clear)
 
 
+ACK_TO_ENGAGE_S = 0.6  # the simulated operator's second press after acknowledging
 #: a stranger's engage: the host sees it at its next tick and commands the VCU off
 STRANGER_DEADLINE_S = 0.25
 #: fault kind -> (expected reaction, deadline in s from the onset)

@@ -55,7 +55,6 @@ vcu:
   rate_hz: 50
   max_age_s: 0.1
   heartbeat_timeout_s: 0.1     # 5 VCU heartbeats (20 ms); + one tick: lost within 300 ms
-  host_heartbeat_ms: 50
   host_timeout_ms: 300
   status_period_ms: 20
   limits: {max_angle_deg: 35.0, max_angle_rate_deg_s: 30.0}

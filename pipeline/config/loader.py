@@ -11,6 +11,20 @@ Supported field types: ``bool``, ``int``, ``float``, ``str``, ``Path``
 dataclasses told apart by a ``Literal`` field named ``driver``, ``kind`` or
 ``mode`` (the discriminator). A dataclass may define ``check(self)`` returning
 ``[(relative_key, message), ...]`` for rules across fields.
+
+The YAML itself is held to a safe subset, so a file cannot mean something
+other than it reads or cost more than its size to load:
+
+* anchors, aliases and merge keys (``&a``, ``*a``, ``<<``) are refused at the
+  first one, before anything is composed (an alias bomb expands exponentially);
+  so are files larger than :data:`MAX_FILE_BYTES`, anything but a regular
+  file, and nesting deeper than :data:`MAX_DEPTH`;
+* numbers are read by our own grammar, not YAML 1.1's: decimal integers
+  (hexadecimal ``0x..`` too, for CAN ids), decimal floats; leading zeros
+  (``010`` is octal 8 in YAML 1.1), ``0o``/``0b``, underscores and
+  sexagesimal ``5:00`` (300) are refused with the reason;
+* booleans are ``true`` or ``false`` only (not ``yes/no/on/off/y/n``); a
+  ``Literal`` of strings compares the text, so ``median_filter: off`` is ``'off'``.
 """
 
 from __future__ import annotations
@@ -18,6 +32,9 @@ from __future__ import annotations
 import dataclasses
 import math
 import operator
+import os
+import re
+import stat
 import types
 import typing
 from collections.abc import Callable, Iterator
@@ -36,6 +53,17 @@ _FLOAT_TAG = "tag:yaml.org,2002:float"
 _BOOL_TAG = "tag:yaml.org,2002:bool"
 _NULL_TAG = "tag:yaml.org,2002:null"
 _STR_TAG = "tag:yaml.org,2002:str"
+
+MAX_FILE_BYTES = 1 << 20  # a machine or scenario file is a few kB
+MAX_DEPTH = 32  # mappings and lists nested deeper than this are refused
+
+# the number forms a field accepts (everything else is refused with its reason)
+_DEC_INT = re.compile(r"[-+]?(?:0|[1-9][0-9]*)\Z")
+_HEX_INT = re.compile(r"0x[0-9a-fA-F]+\Z")
+_DEC_FLOAT = re.compile(
+    r"[-+]?(?:(?:0|[1-9][0-9]*)(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][-+]?[0-9]+)?\Z")
+_NON_FINITE = re.compile(r"[-+]?\.(?:inf|Inf|INF)\Z|\.(?:nan|NaN|NAN)\Z")
+_YAML11_BOOLS = frozenset({"yes", "no", "on", "off", "y", "n"})
 
 
 @dataclass(frozen=True)
@@ -91,15 +119,52 @@ def _line(node: Node) -> int:
     return int(node.start_mark.line) + 1
 
 
-def compose_text(text: str, name: str) -> Node:
-    """Parse YAML text into a node tree, rejecting duplicate keys and anchors.
+class _Refused(Exception):
+    def __init__(self, line: int, message: str) -> None:
+        super().__init__(message)
+        self.line = line
+        self.message = message
 
-    :raises ConfigError: on a syntax error, an empty document or a duplicate key.
+
+class _StrictLoader(yaml.SafeLoader):
+    """Composes nodes but refuses, at the first one and before composing it, an
+    anchor or an alias (so ``<<: *base`` too), and nesting past :data:`MAX_DEPTH`."""
+
+    _depth = 0
+
+    def compose_node(self, parent: Node | None, index: Any) -> Node | None:
+        event: yaml.Event = self.peek_event()  # type: ignore[no-untyped-call]
+        mark = event.start_mark
+        line = int(mark.line) + 1 if mark is not None else 1
+        if isinstance(event, yaml.AliasEvent):
+            raise _Refused(line, f"YAML alias *{event.anchor} refused: anchors and aliases "
+                           "are not allowed; write the value out")
+        anchor = getattr(event, "anchor", None)
+        if anchor is not None:
+            raise _Refused(line, f"YAML anchor &{anchor} refused: anchors and aliases "
+                           "are not allowed; write the value out")
+        if self._depth >= MAX_DEPTH:
+            raise _Refused(line, f"nested deeper than {MAX_DEPTH} levels")
+        self._depth += 1
+        try:
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+
+
+def compose_text(text: str, name: str) -> Node:
+    """Parse YAML text into a node tree, rejecting duplicate keys, anchors and
+    aliases, and deep nesting.
+
+    :raises ConfigError: on a syntax error, an empty document, a duplicate key,
+        an anchor or alias, or nesting past :data:`MAX_DEPTH`.
     """
-    loader = yaml.SafeLoader(text)
+    loader = _StrictLoader(text)
     loader.name = name  # every mark (and so every error) names the file
     try:
         node = loader.get_single_node()
+    except _Refused as exc:
+        raise ConfigError([ConfigProblem(name, exc.line, "", exc.message)]) from None
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark or exc.context_mark
         line = int(mark.line) + 1 if mark is not None else 1
@@ -138,11 +203,21 @@ def _check_duplicates(node: Node, prefix: str, name: str, out: list[ConfigProble
 
 
 def compose_file(path: Path) -> Node:
-    """Read and parse a YAML file (see :func:`compose_text`)."""
+    """Read and parse a YAML file (see :func:`compose_text`): a regular file of at
+    most :data:`MAX_FILE_BYTES` (not a device, a pipe or a folder)."""
+    def refuse(message: str) -> ConfigError:
+        return ConfigError([ConfigProblem(str(path), 1, "", message)])
+
     try:
-        text = path.read_text(encoding="utf-8")
+        with open(path, "rb") as f:
+            if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
+                raise refuse("cannot read: not a regular file")
+            data = f.read(MAX_FILE_BYTES + 1)
+        text = data.decode("utf-8")
     except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError([ConfigProblem(str(path), 1, "", f"cannot read: {exc}")]) from exc
+        raise refuse(f"cannot read: {exc}") from exc
+    if len(data) > MAX_FILE_BYTES:
+        raise refuse(f"larger than {MAX_FILE_BYTES} bytes: not a configuration file")
     return compose_text(text, str(path))
 
 
@@ -213,19 +288,9 @@ class _Builder:
         if dataclasses.is_dataclass(tp) and isinstance(tp, type):
             return self._dataclass(tp, node, key)
         if tp is bool:
-            return self._scalar(node, key, (_BOOL_TAG,), "a boolean (true/false)")
-        if tp is int:
-            v = self._scalar(node, key, (_INT_TAG,), "an integer")
-            return v
-        if tp is float:
-            v = self._scalar(node, key, (_INT_TAG, _FLOAT_TAG), "a number")
-            if v is _BAD:
-                return v
-            f = float(v)
-            if not math.isfinite(f):
-                self.fail(node, key, f"{_describe(node)} is not a finite number")
-                return _BAD
-            return f
+            return self._bool(node, key)
+        if tp is int or tp is float:
+            return self._number(node, key, tp is int)
         if tp is str:
             if isinstance(node, ScalarNode) and node.tag != _NULL_TAG:
                 return str(node.value)
@@ -244,15 +309,54 @@ class _Builder:
             return _BAD
         raise TypeError(f"unsupported config type {tp!r} at {key}")
 
-    def _scalar(self, node: Node, key: str, tags: tuple[str, ...], what: str) -> Any:
-        if not isinstance(node, ScalarNode) or node.tag not in tags:
+    def _bool(self, node: Node, key: str) -> Any:
+        what = "a boolean (true/false)"
+        if isinstance(node, ScalarNode) and node.tag in (_BOOL_TAG, _STR_TAG):
+            text = str(node.value)
+            if node.tag == _BOOL_TAG and text in ("true", "false"):
+                return text == "true"
+            if node.tag == _BOOL_TAG or text.lower() in _YAML11_BOOLS:
+                self.fail(node, key, f"expected {what}, got {text!r}: write true or false "
+                          "(YAML 1.1 reads yes/no/on/off in ways YAML 1.2 does not)")
+                return _BAD
+        self.fail(node, key, f"expected {what}, got {_describe(node)}")
+        return _BAD
+
+    def _number(self, node: Node, key: str, integer: bool) -> Any:
+        """An int or float field, read by our grammar from the scalar's text."""
+        what = "an integer" if integer else "a number"
+        if not isinstance(node, ScalarNode) or node.tag == _NULL_TAG:
             self.fail(node, key, f"expected {what}, got {_describe(node)}")
             return _BAD
-        return _construct(node)
+        text = str(node.value).strip()
+        quirk = _number_quirk(text, integer)
+        if quirk is not None:
+            self.fail(node, key, f"{text}: {quirk}")
+            return _BAD
+        numeric = node.tag in (_INT_TAG, _FLOAT_TAG)
+        if numeric and _DEC_INT.match(text):
+            return int(text) if integer else float(int(text))
+        if numeric and integer and _HEX_INT.match(text):
+            return int(text, 16)
+        if numeric and not integer and _NON_FINITE.match(text):
+            self.fail(node, key, f"{text} is not a finite number")
+            return _BAD
+        if node.tag == _FLOAT_TAG and not integer and _DEC_FLOAT.match(text):
+            f = float(text)
+            if not math.isfinite(f):
+                self.fail(node, key, f"{text} is not a finite number")
+                return _BAD
+            return f
+        self.fail(node, key, f"expected {what}, got {_describe(node)}")
+        return _BAD
 
     def _literal(self, choices: tuple[Any, ...], node: Node, key: str) -> Any:
         if isinstance(node, ScalarNode):
-            v = node.value if node.tag == _STR_TAG else self._raw(node)
+            if all(isinstance(c, str) for c in choices):
+                # the text, not YAML 1.1's reading of it (off is False, 010 is 8)
+                v: Any = str(node.value)
+            else:
+                v = node.value if node.tag == _STR_TAG else self._raw(node)
             for c in choices:
                 if v == c and type(v) is type(c):
                     return c
@@ -393,6 +497,31 @@ def _construct(node: Node) -> Any:
     """The Python value of a resolved scalar node (YAML 1.1 rules, as PyYAML)."""
     ctor: Any = yaml.constructor.SafeConstructor()
     return ctor.construct_object(node, deep=True)
+
+
+def _number_quirk(text: str, integer: bool) -> str | None:
+    """Why a number's text is refused (a YAML 1.1 form that reads as something
+    else than it looks), or None."""
+    body = text.lstrip("+-")
+    low = body.lower()
+    if ":" in body and re.fullmatch(r"[0-9_]+(?::[0-9_]+)+(?:\.[0-9_]*)?", body):
+        return "sexagesimal (base 60) number refused: YAML 1.1 reads 5:00 as 300"
+    if "_" in body and re.fullmatch(r"[0-9a-fA-FxXoObB_.]+", body):
+        return "underscores in numbers are refused: write the digits only"
+    if low.startswith("0o"):
+        return "octal (0o) numbers are refused: write the decimal value"
+    if low.startswith("0b"):
+        return "binary (0b) numbers are refused: write the decimal value"
+    if low.startswith("0x"):
+        if not integer:
+            return "hexadecimal is accepted for integer fields only"
+        if text != body:
+            return "a signed hexadecimal number is refused: write the decimal value"
+        return None
+    if re.fullmatch(r"0[0-9]+(?:\.[0-9]*)?(?:[eE][-+]?[0-9]+)?", body):
+        return ("a leading zero is refused: YAML 1.1 reads it as octal (010 is 8); "
+                "write the decimal value")
+    return None
 
 
 def _describe(node: Node) -> str:

@@ -8,6 +8,7 @@ file, line and key of every problem, before any device is opened.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -17,6 +18,7 @@ from yaml.nodes import MappingNode, Node, ScalarNode
 from drivers.settings import (
     CameraCommon,
     CameraSettings,
+    CanopenVcuSettings,
     GnssCommon,
     GnssSettings,
     VcuCommon,
@@ -142,6 +144,18 @@ class GeoPoint:
     lon_deg: float = param(ge=-180, le=180)
 
 
+MIN_AB_LENGTH_M = 10.0  # a shorter AB line's heading is A's and B's noise (1 cm at 10 m: 0.06 deg)
+EARTH_RADIUS_M = 6371008.8  # mean radius: enough for a length check
+
+
+def ground_distance_m(a: GeoPoint, b: GeoPoint) -> float:
+    """Great-circle distance between two points (haversine), m."""
+    p1, p2 = math.radians(a.lat_deg), math.radians(b.lat_deg)
+    dp, dl = p2 - p1, math.radians(b.lon_deg - a.lon_deg)
+    h = math.sin(dp / 2) ** 2 + math.cos(p1) * math.cos(p2) * math.sin(dl / 2) ** 2
+    return 2 * EARTH_RADIUS_M * math.asin(min(1.0, math.sqrt(h)))
+
+
 @dataclass(frozen=True, kw_only=True)
 class LineConfig:
     """The RTK guidance line: AB, A plus heading, or a recorded path (CSV of
@@ -156,6 +170,11 @@ class LineConfig:
     def check(self) -> list[tuple[str, str]]:
         if self.kind == "ab" and (self.a is None or self.b is None):
             return [("kind", "an AB line needs a and b")]
+        if self.kind == "ab" and self.a is not None and self.b is not None:
+            length = ground_distance_m(self.a, self.b)
+            if not length >= MIN_AB_LENGTH_M:
+                return [("b", f"B is {length:.2f} m from A: an AB line must be at least "
+                              f"{MIN_AB_LENGTH_M:g} m long")]
         if self.kind == "a_heading" and (self.a is None or self.heading_deg is None):
             return [("kind", "an A+heading line needs a and heading_deg")]
         if self.kind == "path" and self.file is None:
@@ -225,6 +244,16 @@ class ControlConfig:
 
 
 GNSS_MIN_PERIODS_OF_AGE = 1.5  # a fix is at most this many periods old when nothing is lost
+# The host sends the VCU a command and a heartbeat once per tick, nothing from a
+# timer: the VCU's host timeout must outlast a tick and its jitter, or it drops
+# out on a late tick. 1.5 ticks: 300 ms at the shipped 5 Hz.
+VCU_HOST_TIMEOUT_MIN_TICKS = 1.5
+# The VCU's own heartbeat: its producer time (0x1017, 20 ms, firmware_bridge/
+# contract.py; not pushed at bring-up). The host calls it lost after
+# heartbeat_timeout_s: at least this many periods, or one late frame is a loss.
+VCU_HEARTBEAT_PERIOD_S = 0.020
+VCU_HEARTBEAT_MIN_PERIODS = 2.0
+VCU_STATUS_MIN_PERIODS_OF_AGE = 2.0  # vcu.max_age_s against the status TPDO period
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -295,6 +324,35 @@ class MachineConfig:
         if self.gnss.max_age_s * self.gnss.rate_hz < GNSS_MIN_PERIODS_OF_AGE:
             out.append(("gnss.max_age_s", f"shorter than {GNSS_MIN_PERIODS_OF_AGE} periods at "
                         f"{self.gnss.rate_hz:g} Hz: every fix would look stale"))
+        out += self._check_vcu_timing()
+        return out
+
+    def _check_vcu_timing(self) -> list[tuple[str, str]]:
+        """The VCU's supervision times against the service's tick (across sections)."""
+        out: list[tuple[str, str]] = []
+        v = self.vcu
+        tick_ms = 1000.0 / self.service.rate_hz
+        hb_min_s = VCU_HEARTBEAT_MIN_PERIODS * VCU_HEARTBEAT_PERIOD_S
+        if v.heartbeat_timeout_s < hb_min_s:
+            out.append(("vcu.heartbeat_timeout_s",
+                        f"{v.heartbeat_timeout_s:g} s is shorter than "
+                        f"{VCU_HEARTBEAT_MIN_PERIODS:g} VCU heartbeats "
+                        f"({VCU_HEARTBEAT_PERIOD_S * 1000:g} ms each): one late heartbeat "
+                        "would be a lost VCU"))
+        if isinstance(v, CanopenVcuSettings):
+            if v.host_timeout_ms < VCU_HOST_TIMEOUT_MIN_TICKS * tick_ms:
+                out.append(("vcu.host_timeout_ms",
+                            f"{v.host_timeout_ms} ms is shorter than "
+                            f"{VCU_HOST_TIMEOUT_MIN_TICKS:g} ticks of the service "
+                            f"({tick_ms:g} ms at service.rate_hz {self.service.rate_hz:g}): "
+                            "the VCU would drop out between two commands"))
+            status_s = v.status_period_ms / 1000.0
+            if v.max_age_s < VCU_STATUS_MIN_PERIODS_OF_AGE * status_s:
+                out.append(("vcu.max_age_s",
+                            f"{v.max_age_s:g} s is shorter than "
+                            f"{VCU_STATUS_MIN_PERIODS_OF_AGE:g} status periods "
+                            f"(vcu.status_period_ms {v.status_period_ms}): every status "
+                            "would look stale"))
         return out
 
 

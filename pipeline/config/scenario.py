@@ -26,6 +26,7 @@ FAULT_KINDS = (
     "camera_loss", "camera_freeze", "rtk_float", "rtk_loss", "rtk_age", "nmea_garbage",
     "gnss_silence", "position_jump", "vcu_loss", "vcu_reboot", "loop_overrun", "was_stuck",
     "was_open", "operator_override", "overspeed", "reverse", "bad_command", "clock_jump",
+    "stranger_engage", "switch_held",
 )
 
 

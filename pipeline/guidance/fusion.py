@@ -11,12 +11,19 @@ heading, ``psi``, with GST's noise. Each measurement is gated by its
 innovation (chi-square); a source rejected too often in a row is unhealthy.
 Between measurements the state moves with the vehicle's speed and yaw rate.
 All of it is pure: the state is a tuple passed in and returned.
+
+Nothing non-finite gets in: a measurement (value, noise, anchor) with a NaN
+or an infinity is rejected before the gate, counted as gated and in
+``rejected_nonfinite``, and the gate is written ``not (d2 <= gate)`` so a NaN
+innovation is a rejection too; motion inputs that are not finite are taken
+as no motion. :func:`is_finite` tells the guide when a state went bad anyway
+(it then starts again from the prior).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -35,6 +42,8 @@ class FilterState:
     initialised: bool = False
     gated_vision: int = 0
     gated_rtk: int = 0
+    rejected_nonfinite: int = 0  # measurements or motion inputs refused as NaN/infinite
+    resets: int = 0  # times the state went non-finite and was reset to the prior
 
     @property
     def P(self) -> np.ndarray:  # noqa: N802 (the covariance's usual name)
@@ -49,6 +58,15 @@ class FilterState:
         return float(math.sqrt(max(self.P[2, 2], 0.0)))
 
 
+def _all_finite(*values: float | None) -> bool:
+    return all(v is None or math.isfinite(v) for v in values)
+
+
+def is_finite(s: FilterState) -> bool:
+    """Every element of the state and its covariance is finite."""
+    return bool(np.isfinite(s.x).all() and np.isfinite(s.p).all())
+
+
 def initial(cfg: FusionConfig, bias_m: float = 0.0, bias_sigma_m: float | None = None
             ) -> FilterState:
     sb = cfg.bias_prior_m if bias_sigma_m is None else bias_sigma_m
@@ -59,9 +77,13 @@ def predict(s: FilterState, cfg: FusionConfig, now_ns: int, speed_mps: float,
             yaw_rate_rad_s: float, curvature_per_m: float) -> FilterState:
     """Move the state to ``now_ns`` with the vehicle's motion against the line."""
     if s.t_ns is None:
-        return FilterState(s.x, s.p, now_ns, s.initialised, s.gated_vision, s.gated_rtk)
+        return replace(s, t_ns=now_ns)
     dt = max(0.0, (now_ns - s.t_ns) / 1e9)
     e, psi, b = s.x
+    if not _all_finite(speed_mps, yaw_rate_rad_s, curvature_per_m):
+        # unknown motion: none (the process noise still grows the covariance)
+        s = replace(s, rejected_nonfinite=s.rejected_nonfinite + 1)
+        speed_mps, yaw_rate_rad_s, curvature_per_m = 0.0, 0.0, 0.0
     v = speed_mps
     e2 = e + v * math.sin(psi) * dt
     psi2 = psi + (yaw_rate_rad_s - v * curvature_per_m) * dt
@@ -70,13 +92,20 @@ def predict(s: FilterState, cfg: FusionConfig, now_ns: int, speed_mps: float,
                  (math.radians(cfg.process_heading_deg_s) ** 2) * dt,
                  (cfg.bias_walk_m_per_s ** 2) * dt])
     P = F @ s.P @ F.T + q
-    return FilterState((e2, psi2, b), tuple(P.reshape(-1)), now_ns, s.initialised,
-                       s.gated_vision, s.gated_rtk)
+    return replace(s, x=(e2, psi2, b), p=tuple(P.reshape(-1)), t_ns=now_ns)
 
 
 def update(s: FilterState, z: np.ndarray, H: np.ndarray, R: np.ndarray, gate: float
            ) -> tuple[FilterState, bool, float]:
-    """One measurement: (state, accepted, normalised innovation squared)."""
+    """One measurement: (state, accepted, normalised innovation squared).
+
+    A measurement that is not finite (value or noise), or a state that is not,
+    is not accepted (d2 is infinite); neither is one whose innovation is not
+    finite or fails the gate.
+    """
+    if not (np.isfinite(z).all() and np.isfinite(R).all() and np.isfinite(H).all()
+            and is_finite(s)):
+        return s, False, math.inf
     x = np.array(s.x)
     P = s.P
     nu = z - H @ x
@@ -88,14 +117,14 @@ def update(s: FilterState, z: np.ndarray, H: np.ndarray, R: np.ndarray, gate: fl
     except np.linalg.LinAlgError:
         return s, False, math.inf
     d2 = float(nu @ Si @ nu)
-    if s.initialised and d2 > gate:
-        return s, False, d2
+    if not math.isfinite(d2) or (s.initialised and not d2 <= gate):
+        return s, False, d2  # written so that a NaN is a rejection, never an accept
     K = P @ H.T @ Si
     x2 = x + K @ nu
     P2 = (np.eye(N) - K @ H) @ P
     P2 = 0.5 * (P2 + P2.T)
-    return FilterState((float(x2[0]), float(x2[1]), float(x2[2])), tuple(P2.reshape(-1)),
-                       s.t_ns, True, s.gated_vision, s.gated_rtk), True, d2
+    return replace(s, x=(float(x2[0]), float(x2[1]), float(x2[2])),
+                   p=tuple(P2.reshape(-1)), initialised=True), True, d2
 
 
 def vision_sigma(cfg: FusionConfig, quality: float) -> float:
@@ -110,9 +139,12 @@ def measure_vision(s: FilterState, cfg: FusionConfig, offset_m: float, heading_r
     """Vision's offset of the control point from the rows (m, left positive),
     measured ``x_anchor_m`` ahead along the vehicle's axis (so it reads
     ``e - b + psi * x_anchor_m``), and its heading error (rad)."""
+    if not _all_finite(offset_m, heading_rad, quality, x_anchor_m):
+        return replace(s, gated_vision=s.gated_vision + 1,
+                       rejected_nonfinite=s.rejected_nonfinite + 1), False
     sig = vision_sigma(cfg, quality)
     if not math.isfinite(sig):
-        return s, False
+        return s, False  # below the quality floor: no measurement, not a disagreement
     xa = x_anchor_m
     if heading_rad is None:
         z, H = np.array([offset_m]), np.array([[1.0, xa, -1.0]])
@@ -125,12 +157,14 @@ def measure_vision(s: FilterState, cfg: FusionConfig, offset_m: float, heading_r
         R = np.diag([sig * sig, sh * sh])
         gate = cfg.gate_chi2
     s2, ok, _ = update(s, z, H, R, gate)
-    gv = 0 if ok else s.gated_vision + 1
-    return FilterState(s2.x, s2.p, s2.t_ns, s2.initialised, gv, s2.gated_rtk), ok
+    return replace(s2, gated_vision=0 if ok else s.gated_vision + 1), ok
 
 
 def measure_rtk(s: FilterState, cfg: FusionConfig, offset_m: float, heading_rad: float | None,
                 sigma_m: float) -> tuple[FilterState, bool]:
+    if not _all_finite(offset_m, heading_rad, sigma_m):
+        return replace(s, gated_rtk=s.gated_rtk + 1,
+                       rejected_nonfinite=s.rejected_nonfinite + 1), False
     sig = max(sigma_m, cfg.rtk_sigma_min_m)
     if heading_rad is None:
         z, H = np.array([offset_m]), np.array([[1.0, 0.0, 0.0]])
@@ -143,5 +177,4 @@ def measure_rtk(s: FilterState, cfg: FusionConfig, offset_m: float, heading_rad:
         R = np.diag([sig * sig, sh * sh])
         gate = cfg.gate_chi2
     s2, ok, _ = update(s, z, H, R, gate)
-    gr = 0 if ok else s.gated_rtk + 1
-    return FilterState(s2.x, s2.p, s2.t_ns, s2.initialised, s2.gated_vision, gr), ok
+    return replace(s2, gated_rtk=0 if ok else s.gated_rtk + 1), ok

@@ -5,11 +5,22 @@ Every guide is pure: ``update(memory, inputs, health, speed, now)`` returns
 the new memory and a :class:`GuidanceEstimate` naming the mode (``vision``,
 ``rtk``, ``fused`` or ``none``) and the reason for it, so the operator and the
 log always know what steers and why.
+
+Every guide derives from :class:`CheckedGuide`, whose ``update`` passes each
+estimate through :func:`finite_estimate`: an estimate with ``ok`` carries a
+finite offset, heading error and target angle, or it is turned into
+``ok=False`` (reason ``guidance_nonfinite``) with an event. The fused filter
+is reset to its prior when its state is ever not finite, and the learned bias
+is bounded (:func:`check_bias`) when it is read and when it is saved.
 """
 
 from __future__ import annotations
 
 import json
+import logging
+import math
+import os
+import stat
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -27,6 +38,48 @@ from pipeline.safety import Event, Severity
 
 if TYPE_CHECKING:
     from pipeline.step import Health, Inputs
+
+log = logging.getLogger("rowpilot.guidance")
+
+STEERING_FIELDS = ("lateral_offset_m", "heading_error_rad", "target_angle_deg")
+NUMBER_FIELDS = (*STEERING_FIELDS, "quality")
+
+
+def _finite(v: Any) -> bool:
+    return isinstance(v, (int, float)) and math.isfinite(v)
+
+
+def finite_estimate(est: GuidanceEstimate, now_ns: int) -> GuidanceEstimate:
+    """``est``, or, when a number in it is not finite (or ``ok`` lacks one of the
+    steering numbers), the same with those numbers None, ``ok=False`` and an event."""
+    bad = [n for n in NUMBER_FIELDS if getattr(est, n) is not None
+           and not _finite(getattr(est, n))]
+    missing = [n for n in STEERING_FIELDS if getattr(est, n) is None] if est.ok else []
+    if not bad and not missing:
+        return est
+    cleared: dict[str, Any] = {n: None for n in bad}
+    if not est.ok and not any(n in STEERING_FIELDS for n in bad):
+        return replace(est, **cleared)  # a NaN quality on a not-ok estimate: just drop it
+    what = ", ".join([*(f"{n} not finite" for n in bad), *(f"no {n}" for n in missing)])
+    ev = Event(now_ns, "guidance_nonfinite", Severity.WARNING,
+               f"{est.mode} guidance: {what}; not steered on")
+    return replace(est, ok=False, mode="none", reason="guidance_nonfinite",
+                   events=(*est.events, ev), **cleared)
+
+
+class CheckedGuide:
+    """Base of every guide: ``update`` is :meth:`estimate` with
+    :func:`finite_estimate` applied, so no guide can steer on a NaN."""
+
+    def update(self, mem: GuidanceMemory, inp: Inputs, health: Health, speed_mps: float | None,
+               now_ns: int) -> tuple[GuidanceMemory, GuidanceEstimate]:
+        m, est = self.estimate(mem, inp, health, speed_mps, now_ns)
+        return m, finite_estimate(est, now_ns)
+
+    def estimate(self, mem: GuidanceMemory, inp: Inputs, health: Health,
+                 speed_mps: float | None, now_ns: int
+                 ) -> tuple[GuidanceMemory, GuidanceEstimate]:
+        raise NotImplementedError
 
 
 class Steerer:
@@ -56,7 +109,7 @@ def _vision_ok(r: VisionReading, min_quality: float) -> bool:
     return r.held is not None and r.held.quality >= min_quality
 
 
-class VisionGuide:
+class VisionGuide(CheckedGuide):
     """Vision only (``source: rows`` or ``edge``)."""
 
     def __init__(self, machine: MachineConfig, detector: Detector) -> None:
@@ -67,8 +120,9 @@ class VisionGuide:
     def initial(self) -> GuidanceMemory:
         return VisionMemory()
 
-    def update(self, mem: GuidanceMemory, inp: Inputs, health: Health, speed_mps: float | None,
-               now_ns: int) -> tuple[GuidanceMemory, GuidanceEstimate]:
+    def estimate(self, mem: GuidanceMemory, inp: Inputs, health: Health,
+                 speed_mps: float | None, now_ns: int
+                 ) -> tuple[GuidanceMemory, GuidanceEstimate]:
         assert isinstance(mem, VisionMemory)
         g = self.m.guidance
         m, r = read_camera(self.detector, mem, inp, health, now_ns, g.vision_hold_s)
@@ -86,20 +140,86 @@ class VisionGuide:
             quality=o.quality, observation=r.observation, events=r.events)
 
 
-def load_bias(path: Path | None) -> tuple[float, float | None]:
-    """(bias, its sigma) saved for this field, or (0, None)."""
-    if path is None or not path.is_file():
+# The learned row-to-line bias, as read from and written to ``rtk.bias_file``.
+# A planter that drove a quarter of a row off its line planted the neighbour's
+# row: a larger bias is a filter that locked onto the wrong row, not a planting
+# offset. In edge mode the machine file has no row spacing: 30-inch corn's.
+BIAS_LIMIT_ROW_FRACTION = 0.25
+EDGE_ROW_SPACING_M = 0.76
+BIAS_SIGMA_FLOOR_M = 1e-4  # a smaller (positive) sigma is raised to this: it would freeze the bias
+BIAS_SIGMA_MAX_M = 10.0  # FusionConfig.bias_prior_m's own maximum
+BIAS_DEFAULT_SIGMA_M = 0.05  # a file without a sigma (an older one)
+MAX_BIAS_FILE_BYTES = 4096
+
+
+class BiasFileError(ValueError):
+    """A bias (read or about to be saved) outside the bounds; the message says why."""
+
+
+def bias_limit_m(machine: MachineConfig) -> float:
+    """The largest row-to-line bias believed: a quarter of the row spacing."""
+    rows = machine.perception.rows
+    spacing = rows.row_spacing_m if rows is not None else EDGE_ROW_SPACING_M
+    return BIAS_LIMIT_ROW_FRACTION * spacing
+
+
+def check_bias(bias_m: Any, sigma_m: Any, limit_m: float) -> str | None:
+    """Why (bias, sigma) cannot be used, or None: both plain finite numbers,
+    ``|bias| <= limit_m``, ``0 < sigma <= BIAS_SIGMA_MAX_M``."""
+    for name, v in (("bias_m", bias_m), ("bias_sigma_m", sigma_m)):
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            return f"{name} is {v!r}, not a number"
+        if not math.isfinite(v):
+            return f"{name} is {v!r}, not a finite number"
+    if not abs(bias_m) <= limit_m:
+        return (f"bias_m {bias_m:g} m is beyond {limit_m:g} m (a quarter of the row "
+                "spacing): the filter followed the wrong row")
+    if not 0.0 < sigma_m <= BIAS_SIGMA_MAX_M:
+        return f"bias_sigma_m {sigma_m:g} m is outside (0, {BIAS_SIGMA_MAX_M:g}] m"
+    return None
+
+
+def load_bias(path: Path | None, limit_m: float) -> tuple[float, float | None]:
+    """(bias, its sigma) saved for this field, or (0, None): the prior, also when
+    the file is unreadable or out of bounds (logged; never raised)."""
+    if path is None or not path.exists():
         return 0.0, None
+
+    def refuse(why: str) -> tuple[float, float | None]:
+        log.warning("bias file %s refused (%s): starting from the prior", path, why)
+        return 0.0, None
+
     try:
-        d = json.loads(path.read_text())
-        return float(d["bias_m"]), float(d.get("bias_sigma_m", 0.05))
-    except (OSError, ValueError, KeyError, TypeError):
-        return 0.0, None
+        with open(path, "rb") as f:
+            if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
+                return refuse("not a regular file")
+            raw = f.read(MAX_BIAS_FILE_BYTES + 1)
+        if len(raw) > MAX_BIAS_FILE_BYTES:
+            return refuse(f"larger than {MAX_BIAS_FILE_BYTES} bytes")
+        d = json.loads(raw.decode("utf-8"))
+    except (OSError, ValueError) as exc:
+        return refuse(f"{type(exc).__name__}: {exc}")
+    if not isinstance(d, dict) or "bias_m" not in d:
+        return refuse("not an object with bias_m")
+    bias, sigma = d["bias_m"], d.get("bias_sigma_m", BIAS_DEFAULT_SIGMA_M)
+    why = check_bias(bias, sigma, limit_m)
+    if why is not None:
+        return refuse(why)
+    return float(bias), max(float(sigma), BIAS_SIGMA_FLOOR_M)
 
 
-def save_bias(path: Path, bias_m: float, sigma_m: float) -> None:
+def save_bias(path: Path, bias_m: float, sigma_m: float, limit_m: float) -> None:
+    """Write (bias, sigma) for the next start, atomically.
+
+    :raises BiasFileError: when they fail :func:`check_bias` (nothing is written).
+    """
+    why = check_bias(bias_m, sigma_m, limit_m)
+    if why is not None:
+        raise BiasFileError(f"{path}: not saved: {why}")
     tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps({"bias_m": bias_m, "bias_sigma_m": sigma_m}))
+    sigma = max(float(sigma_m), BIAS_SIGMA_FLOOR_M)
+    tmp.write_text(json.dumps({"bias_m": float(bias_m), "bias_sigma_m": sigma},
+                              allow_nan=False))
     tmp.replace(path)
 
 
@@ -110,7 +230,7 @@ class RtkGuideMemory(GuidanceMemory):
     last_good_ns: int | None = None
 
 
-class _RtkBase:
+class _RtkBase(CheckedGuide):
     def __init__(self, machine: MachineConfig) -> None:
         self.m = machine
         cfg = machine.guidance.rtk
@@ -118,7 +238,8 @@ class _RtkBase:
         self.line: Polyline | None = None
         if cfg.line is not None:
             self.frame, self.line = build_line(cfg.line, cfg.projection)
-        self.bias_m, self.bias_sigma_m = load_bias(cfg.bias_file)
+        self.bias_limit_m = bias_limit_m(machine)
+        self.bias_m, self.bias_sigma_m = load_bias(cfg.bias_file, self.bias_limit_m)
         self.steer = Steerer(machine)
 
     def read(self, mem: RtkMemory, inp: Inputs, health: Health, now_ns: int
@@ -133,13 +254,14 @@ class RtkGuide(_RtkBase):
     def initial(self) -> GuidanceMemory:
         return RtkGuideMemory()
 
-    def update(self, mem: GuidanceMemory, inp: Inputs, health: Health, speed_mps: float | None,
-               now_ns: int) -> tuple[GuidanceMemory, GuidanceEstimate]:
+    def estimate(self, mem: GuidanceMemory, inp: Inputs, health: Health,
+                 speed_mps: float | None, now_ns: int
+                 ) -> tuple[GuidanceMemory, GuidanceEstimate]:
         assert isinstance(mem, RtkGuideMemory)
         rm, r = self.read(mem.rtk, inp, health, now_ns)
         m = replace(mem, rtk=rm)
         hold_ns = int(self.m.guidance.rtk.lost_after_s * 1e9)
-        events = _jump_events(r, now_ns)
+        events = _rtk_events(r, now_ns)
         if r.usable:
             m = replace(m, last_good=r, last_good_ns=now_ns)
         elif (r.reason in ("rtk_jump_dropped",) and mem.last_good is not None
@@ -178,8 +300,11 @@ class FusedGuide(_RtkBase):
         self.detector = detector
 
     def initial(self) -> GuidanceMemory:
-        f = fusion.initial(self.m.guidance.fusion, self.bias_m, self.bias_sigma_m)
-        return FusedMemory(filt=f)
+        return FusedMemory(filt=self.prior())
+
+    def prior(self) -> fusion.FilterState:
+        """The filter at the start: the field's saved bias (or none) and nothing else."""
+        return fusion.initial(self.m.guidance.fusion, self.bias_m, self.bias_sigma_m)
 
     def learned_bias(self, mem: GuidanceMemory) -> tuple[float, float] | None:
         if isinstance(mem, FusedMemory) and mem.filt.initialised:
@@ -187,14 +312,37 @@ class FusedGuide(_RtkBase):
         return None
 
     def on_shutdown(self, mem: GuidanceMemory) -> None:
-        """Save the learned row-to-line bias for this field (``rtk.bias_file``)."""
+        """Save the learned row-to-line bias for this field (``rtk.bias_file``);
+        a bias out of bounds is logged and not saved (the old file stays)."""
         path = self.m.guidance.rtk.bias_file
         learned = self.learned_bias(mem)
         if path is not None and learned is not None:
-            save_bias(path, *learned)
+            try:
+                save_bias(path, *learned, self.bias_limit_m)
+            except BiasFileError as exc:
+                log.error("%s", exc)
 
-    def update(self, mem: GuidanceMemory, inp: Inputs, health: Health, speed_mps: float | None,
-               now_ns: int) -> tuple[GuidanceMemory, GuidanceEstimate]:
+    def _guard(self, f: fusion.FilterState, now_ns: int, stage: str, events: list[Event]
+               ) -> fusion.FilterState:
+        """``f``, or the prior (with an event) when any of it is not finite."""
+        if fusion.is_finite(f):
+            return f
+        events.append(Event(now_ns, "fusion_reset", Severity.WARNING,
+                            f"the fusion filter's state is not finite after {stage}: "
+                            "reset to the prior"))
+        return replace(self.prior(), t_ns=now_ns, rejected_nonfinite=f.rejected_nonfinite,
+                       resets=f.resets + 1)
+
+    def _measured(self, before: fusion.FilterState, after: fusion.FilterState, source: str,
+                  now_ns: int, events: list[Event]) -> fusion.FilterState:
+        if after.rejected_nonfinite > before.rejected_nonfinite:
+            events.append(Event(now_ns, f"{source}_nonfinite", Severity.WARNING,
+                                f"a non-finite {source} measurement was rejected"))
+        return self._guard(after, now_ns, f"the {source} update", events)
+
+    def estimate(self, mem: GuidanceMemory, inp: Inputs, health: Health,
+                 speed_mps: float | None, now_ns: int
+                 ) -> tuple[GuidanceMemory, GuidanceEstimate]:
         assert isinstance(mem, FusedMemory)
         g = self.m.guidance
         fc = g.fusion
@@ -203,12 +351,15 @@ class FusedGuide(_RtkBase):
         curv = rr.curvature_per_m if rr.offset_m is not None else mem.curvature_per_m
         v = speed_mps or 0.0
         wheel = inp.was.angle_deg if inp.was is not None else 0.0
-        f = fusion.predict(mem.filt, fc, now_ns, v, control.yaw_rate(self.m.vehicle, v, wheel),
-                           curv)
-        events: list[Event] = [*vr.events, *_jump_events(rr, now_ns)]
+        events: list[Event] = [*vr.events, *_rtk_events(rr, now_ns)]
+        f = self._guard(mem.filt, now_ns, "the last tick", events)
+        f = fusion.predict(f, fc, now_ns, v, control.yaw_rate(self.m.vehicle, v, wheel), curv)
+        f = self._measured(mem.filt, f, "motion", now_ns, events)
         rtk_good, vis_good = mem.rtk_good_ns, mem.vision_good_ns
         if rr.usable and rr.new and rr.offset_m is not None:
+            f0 = f
             f, ok = fusion.measure_rtk(f, fc, rr.offset_m, rr.heading_err_rad, rr.sigma_m)
+            f = self._measured(f0, f, "rtk", now_ns, events)
             if ok:
                 rtk_good = now_ns
         o = vr.observation
@@ -218,8 +369,10 @@ class FusedGuide(_RtkBase):
             # straight fit, or the bias learns the curve; and filter the line where
             # vision anchored it, so the heading's error is not extrapolated
             xa, ya, hd = anchor_on_curve(o, curv)
+            f0 = f
             f, ok = fusion.measure_vision(f, fc, -ya, None if hd is None else -hd, o.quality,
                                           x_anchor_m=xa)
+            f = self._measured(f0, f, "vision", now_ns, events)
             if ok:
                 vis_good = now_ns
         hold_r = int(g.rtk.lost_after_s * 1e9)
@@ -256,7 +409,10 @@ class FusedGuide(_RtkBase):
             detail={"bias_m": b, "bias_sigma_m": f.bias_sigma_m, "rtk_offset_m": e})
 
 
-def _jump_events(r: RtkReading, now_ns: int) -> tuple[Event, ...]:
+def _rtk_events(r: RtkReading, now_ns: int) -> tuple[Event, ...]:
+    if r.reason == "rtk_bad_fix" and r.new:
+        return (Event(now_ns, "rtk_bad_fix", Severity.WARNING,
+                      "GNSS fix with a non-finite or impossible value: rejected"),)
     if r.reason == "rtk_jump_dropped":
         return (Event(now_ns, "rtk_jump_dropped", Severity.WARNING,
                       "GNSS position jumped against the motion: sample dropped"),)
@@ -271,7 +427,7 @@ def _reset_offset(f: fusion.FilterState) -> fusion.FilterState:
     P[0, :] = 0.0
     P[:, 0] = 0.0
     P[0, 0] = fusion.BIG
-    return fusion.FilterState(f.x, tuple(P.reshape(-1)), f.t_ns, False, 0, 0)
+    return replace(f, p=tuple(P.reshape(-1)), initialised=False, gated_vision=0, gated_rtk=0)
 
 
 def build(machine: MachineConfig, detector: Detector | None) -> Any:

@@ -6,12 +6,19 @@ at point A (exact, through ECEF) or UTM (pyproj). Cross-track error of a
 point is its signed distance to the line, left of the direction of travel
 positive: for a straight line through A with direction B - A this is
 ``(A*x + B*y + C) / sqrt(A^2 + B^2)`` of the spec.
+
+A line comes from outside (the machine file's points, a recorded CSV): every
+point must be a finite latitude/longitude, an AB line at least
+``MIN_AB_LENGTH_M`` long, a path file at most ``MAX_PATH_FILE_BYTES`` and two
+distinct points at least; otherwise :class:`LineError` names the file and why.
 """
 
 from __future__ import annotations
 
 import csv
 import math
+import os
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -20,11 +27,12 @@ import numpy as np
 import numpy.typing as npt
 
 from drivers.geodesy import TangentPlane
-from pipeline.config.machine import LineConfig
+from pipeline.config.machine import MIN_AB_LENGTH_M, LineConfig
 
 EXTEND_M = 5000.0  # an AB line continues this far beyond A and B
 SEARCH_SEGMENTS = 200  # the nearest segment is looked for this far around the last one
 MAX_POINT_TURN_DEG = 90.0  # a recorded path that turns more at one point turns back on itself
+MAX_PATH_FILE_BYTES = 64 << 20  # a pass of 100 km at 0.5 m is 200000 rows, ~6 MB
 
 
 class LineError(ValueError):
@@ -81,8 +89,12 @@ class Polyline:
     def __init__(self, pts: npt.NDArray[np.float64]) -> None:
         if len(pts) < 2:
             raise ValueError("a line needs two points at least")
+        if not np.isfinite(pts).all():
+            raise ValueError("a line's points must be finite")
         keep = np.r_[True, np.hypot(*np.diff(pts, axis=0).T) > 1e-6]
         self.p = np.ascontiguousarray(pts[keep])
+        if len(self.p) < 2:
+            raise ValueError("a line needs two distinct points at least")
         d = np.diff(self.p, axis=0)
         self.seg_len = np.hypot(d[:, 0], d[:, 1])
         self.heading = np.arctan2(d[:, 1], d[:, 0])
@@ -124,18 +136,34 @@ def straight(ax: float, ay: float, heading: float) -> Polyline:
                               [ax + c * EXTEND_M, ay + s * EXTEND_M]]))
 
 
+def _geo_point(lat: float, lon: float, where: str) -> tuple[float, float]:
+    if not (math.isfinite(lat) and math.isfinite(lon)):
+        raise ValueError(f"{where}: ({lat}, {lon}) is not a finite latitude, longitude")
+    if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+        raise ValueError(f"{where}: ({lat}, {lon}) is not a latitude, longitude")
+    return lat, lon
+
+
 def read_path_csv(path: Path) -> list[tuple[float, float]]:
-    """``lat_deg,lon_deg`` rows (a header row is allowed)."""
-    out = []
+    """``lat_deg,lon_deg`` rows (a header row is allowed); every point finite and
+    on the globe, the file at most :data:`MAX_PATH_FILE_BYTES`."""
+    out: list[tuple[float, float]] = []
     with open(path, newline="") as f:
-        for row in csv.reader(f):
+        st = os.fstat(f.fileno())
+        if not stat.S_ISREG(st.st_mode):
+            raise ValueError("not a regular file")
+        if st.st_size > MAX_PATH_FILE_BYTES:
+            raise ValueError(f"larger than {MAX_PATH_FILE_BYTES} bytes")
+        for n, row in enumerate(csv.reader(f), start=1):
             if not row or row[0].strip().startswith("#"):
                 continue
             try:
-                out.append((float(row[0]), float(row[1])))
+                lat, lon = float(row[0]), float(row[1])
             except ValueError:
                 if out:  # only a header may fail to parse
                     raise
+                continue
+            out.append(_geo_point(lat, lon, f"row {n}"))
     return out
 
 
@@ -150,7 +178,10 @@ def build_line(cfg: LineConfig, projection: str) -> tuple[LocalFrame, Polyline]:
         if len(pts) < 2:
             raise LineError(f"{cfg.file}: a recorded path needs two points")
         frame = LocalFrame(pts[0][0], pts[0][1], projection)
-        line = Polyline(np.array([frame.to_local(la, lo) for la, lo in pts]))
+        try:
+            line = Polyline(np.array([frame.to_local(la, lo) for la, lo in pts]))
+        except ValueError as exc:
+            raise LineError(f"{cfg.file}: {exc}") from exc
         turn = np.degrees(np.abs(line.turn_rad))
         if turn.size and float(turn.max()) > MAX_POINT_TURN_DEG:
             k = int(np.argmax(turn))
@@ -160,10 +191,22 @@ def build_line(cfg: LineConfig, projection: str) -> tuple[LocalFrame, Polyline]:
                 "recordings in one file? Follow one pass per file")
         return frame, line
     assert cfg.a is not None
+    try:
+        _geo_point(cfg.a.lat_deg, cfg.a.lon_deg, "point A")
+        if cfg.b is not None:
+            _geo_point(cfg.b.lat_deg, cfg.b.lon_deg, "point B")
+        if cfg.heading_deg is not None and not math.isfinite(cfg.heading_deg):
+            raise ValueError(f"heading {cfg.heading_deg} is not finite")
+    except ValueError as exc:
+        raise LineError(f"guidance line: {exc}") from exc
     frame = LocalFrame(cfg.a.lat_deg, cfg.a.lon_deg, projection)
     if cfg.kind == "ab":
         assert cfg.b is not None
         bx, by = frame.to_local(cfg.b.lat_deg, cfg.b.lon_deg)
+        length = math.hypot(bx, by)
+        if not length >= MIN_AB_LENGTH_M:  # the config check's rule, for lines built in code
+            raise LineError(f"guidance line: B is {length:.2f} m from A: an AB line must be "
+                            f"at least {MIN_AB_LENGTH_M:g} m long")
         return frame, straight(0.0, 0.0, math.atan2(by, bx))
     assert cfg.heading_deg is not None
     return frame, straight(0.0, 0.0, math.radians(90.0 - cfg.heading_deg))

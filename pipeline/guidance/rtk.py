@@ -7,7 +7,10 @@ its cross-track error, and its heading error when a heading is known (a dual
 antenna's HDT, else the course over ground above a minimum speed). A fix is
 usable only when it is RTK fixed with corrections younger than the limit;
 a fix inconsistent with the last one moved by the speed is a position jump
-and is dropped (two in a row: RTK lost).
+and is dropped (two in a row: RTK lost). A fix with a non-finite or
+impossible number in any field used here (position, speed, course, heading,
+roll, sigmas, correction age) is rejected whole (``rtk_bad_fix``) and counted
+in ``RtkMemory.bad_fixes``; nothing of it reaches the memory.
 """
 
 from __future__ import annotations
@@ -41,6 +44,7 @@ class RtkMemory:
     last_good_ns: int | None = None
     hint: int | None = None
     course_prev_deg: float | None = None
+    bad_fixes: int = 0  # fixes rejected for a non-finite or impossible value
 
 
 @dataclass(frozen=True)
@@ -87,6 +91,27 @@ def roll_rad(cfg: RtkConfig, fix: GnssFix) -> float | None:
     return 0.0
 
 
+def fix_problem(fix: GnssFix) -> str | None:
+    """Why a fix cannot be used at all (a number that is not finite or not
+    possible), or None. Absent fields (None) are fine."""
+    values = {"lat_deg": fix.lat_deg, "lon_deg": fix.lon_deg, "speed_mps": fix.speed_mps,
+              "course_deg": fix.course_deg, "heading_deg": fix.heading_deg,
+              "roll_deg": fix.roll_deg, "sigma_lat_m": fix.sigma_lat_m,
+              "sigma_lon_m": fix.sigma_lon_m, "age_s": fix.age_s}
+    for name, v in values.items():
+        if v is not None and not math.isfinite(v):
+            return f"{name} is {v}"
+    if fix.lat_deg is not None and not -90.0 <= fix.lat_deg <= 90.0:
+        return f"lat_deg is {fix.lat_deg}"
+    if fix.lon_deg is not None and not -180.0 <= fix.lon_deg <= 180.0:
+        return f"lon_deg is {fix.lon_deg}"
+    for name in ("sigma_lat_m", "sigma_lon_m", "age_s"):
+        v = values[name]
+        if v is not None and v < 0:
+            return f"{name} is {v}"
+    return None
+
+
 def read_fix(cfg: RtkConfig, frame: LocalFrame | None, line: Polyline | None, ant: Antenna,
              mem: RtkMemory, fix: GnssFix | None, alive: bool, now_ns: int
              ) -> tuple[RtkMemory, RtkReading]:
@@ -96,6 +121,11 @@ def read_fix(cfg: RtkConfig, frame: LocalFrame | None, line: Polyline | None, an
 
     if fix is None or not alive:
         return lost("rtk_stale", mem)
+    if fix_problem(fix) is not None:
+        if fix.seq == mem.last_seq:  # counted when it came
+            return mem, RtkReading(False, "rtk_bad_fix")
+        return (replace(mem, last_seq=fix.seq, bad_fixes=mem.bad_fixes + 1),
+                RtkReading(False, "rtk_bad_fix", new=True))
     if not fix.has_position:
         return lost("rtk_no_fix", mem)
     new = fix.seq != mem.last_seq
@@ -134,7 +164,8 @@ def read_fix(cfg: RtkConfig, frame: LocalFrame | None, line: Polyline | None, an
         px = mem.last_x + mem.last_speed * dt * math.cos(py_yaw)
         py = mem.last_y + mem.last_speed * dt * math.sin(py_yaw)
         # the speed may be off by a tenth; beyond that and the threshold: a jump
-        if math.hypot(x - px, y - py) > cfg.jump_threshold_m + 0.1 * mem.last_speed * dt:
+        # (written so that a NaN distance is a jump too)
+        if not math.hypot(x - px, y - py) <= cfg.jump_threshold_m + 0.1 * mem.last_speed * dt:
             jump = True
     if jump:
         m = replace(m, jumps_in_row=m.jumps_in_row + 1)

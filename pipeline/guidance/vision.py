@@ -3,10 +3,15 @@
 An accepted observation is held for ``hold_s`` (a frame or two of rows with
 a gap, a weedy cross-section); beyond that vision is not healthy and says
 why. Perception runs here, inside the pure step, so a recording replays it.
+A found observation with a number that is not finite (offset, heading,
+bearing, quality, navigation point, fit geometry) is not used: it becomes a
+not-found observation, is counted in ``VisionMemory.bad_observations`` and raises an
+event, so nothing downstream (the vision guide, the fusion filter) sees it.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
@@ -26,6 +31,7 @@ class VisionMemory(GuidanceMemory):
     frames: int = 0
     accepted: int = 0
     bad_frames: int = 0
+    bad_observations: int = 0  # observations refused for a non-finite number
 
 
 @dataclass(frozen=True)
@@ -39,6 +45,26 @@ class VisionReading:
     events: tuple[Event, ...] = ()
 
 
+def observation_problem(o: Observation) -> str | None:
+    """The first number of ``o`` that is not finite (named), or None."""
+    values: dict[str, float | None] = {
+        "line_offset_m": o.line_offset_m, "heading_rad": o.heading_rad,
+        "bearing_rad": o.bearing_rad, "quality": o.quality}
+    for name, pair in (("nav_point_m", o.nav_point_m), ("fit_geometry", o.fit_geometry)):
+        if pair is not None:
+            values[f"{name}[0]"], values[f"{name}[1]"] = pair
+    for name, v in values.items():
+        if v is not None and not math.isfinite(v):
+            return f"{name} is {v}"
+    return None
+
+
+def not_found(o: Observation) -> Observation:
+    """``o`` with nothing to steer by in it."""
+    return replace(o, found=False, nav_point_m=None, bearing_rad=None, heading_rad=None,
+                   line_offset_m=None, quality=0.0, fit_geometry=None)
+
+
 def read_camera(detector: Detector, mem: VisionMemory, inp: Inputs, health: Health,
                 now_ns: int, hold_s: float) -> tuple[VisionMemory, VisionReading]:
     """Run perception on a new, fresh frame; keep the newest accepted observation."""
@@ -49,6 +75,12 @@ def read_camera(detector: Detector, mem: VisionMemory, inp: Inputs, health: Heal
         try:
             obs = detector.detect(inp.frame)
             m = replace(m, frames=m.frames + 1)
+            why = observation_problem(obs) if obs.found else None  # else nothing steers on it
+            if why is not None:
+                obs = not_found(obs)
+                m = replace(m, bad_observations=m.bad_observations + 1)
+                events = (Event(now_ns, "vision_nonfinite", Severity.WARNING,
+                                f"perception returned {why}: observation not used"),)
             if obs.found:
                 m = replace(m, last=obs, last_ns=now_ns, accepted=m.accepted + 1)
         except PerceptionInputError as exc:
