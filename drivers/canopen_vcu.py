@@ -103,6 +103,8 @@ class CanopenVcu(SteeringVCU):
         self.bootups = 0
         self._needs_config = False
         self._config_thread: threading.Thread | None = None
+        self._foreign = 0  # foreign command frames since the last status read
+        self._last_seq = 0  # the counter of this host's last command
         self.configured_values: dict[tuple[int, int], int] = {}
 
     # ----------------------------------------------------------------- bring-up
@@ -131,6 +133,9 @@ class CanopenVcu(SteeringVCU):
         self.network.unsubscribe(C.EMCY_BASE + s.node_id, self.node.emcy.on_emcy)
         self.network.subscribe(C.HEARTBEAT_BASE + s.node_id, self._on_heartbeat)
         self.network.subscribe(C.EMCY_BASE + s.node_id, self._on_emcy)
+        # this host is the only one that commands the VCU: a command frame heard on the
+        # bus is someone else's (the bus does not echo our own)
+        self.network.subscribe(C.RPDO1_BASE + s.node_id, self._on_foreign_command)
         self.node.tpdo.read(from_od=True)
         self.node.rpdo.read(from_od=True)
         self.node.tpdo[1].add_callback(self._on_tpdo1)
@@ -218,6 +223,25 @@ class CanopenVcu(SteeringVCU):
                 self._tpdo1 = None
             self._hb_state = state
 
+    def _on_foreign_command(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        """Another node's command on the VCU's RPDO: counted and reported in the next
+        status; one with the engage bit is answered at once, from the receive thread,
+        with a disengage (which the VCU takes whatever its counter), so a stranger's
+        engagement lasts a frame time and the VCU's step, not a host period."""
+        with self._lock:
+            self._foreign += 1
+            seq = self._last_seq
+        self.counters["foreign_commands"] += 1
+        if len(data) >= C.RPDO1.size and C.decode_control(
+                int.from_bytes(bytes(data[2:4]), "little"))[0]:
+            net = self.network
+            if net is not None:
+                try:
+                    net.send_message(can_id, C.RPDO1.pack(0, C.control_word(False, seq)))
+                except Exception:
+                    log.exception("vcu: the disengage answering a foreign command failed")
+        log.warning("vcu: a command frame from another node on 0x%03X", can_id)
+
     def _on_emcy(self, can_id: int, data: bytearray, timestamp: float) -> None:
         if len(data) < 3:
             self.counters["rejected:emcy_short"] += 1
@@ -256,6 +280,8 @@ class CanopenVcu(SteeringVCU):
         assert self.network is not None
         data = C.RPDO1.pack(round(cmd.target_angle_deg * C.CENTI),
                             C.control_word(cmd.engage, cmd.seq, cmd.fault_reset))
+        with self._lock:
+            self._last_seq = cmd.seq
         self.network.send_message(node.rpdo[1].cob_id, data)
 
     def _send_heartbeat(self) -> None:
@@ -292,6 +318,7 @@ class CanopenVcu(SteeringVCU):
             last_emcy = self.emcy[-1].code if self.emcy else 0
             hb_state = self._hb_state
             configuring = self._needs_config
+            foreign, self._foreign = self._foreign, 0
         if hb is None:
             return None
         age = (now - hb) / 1e9
@@ -299,7 +326,7 @@ class CanopenVcu(SteeringVCU):
             return VcuStatus(t_rx_ns=hb, seq=self._seq, state=VcuState.BOOT,
                              actual_angle_deg=0.0, was_raw_counts=0, pwm_duty_pct=0.0,
                              fault_code=0, heartbeat_age_s=age, valve_ready=False,
-                             emcy_code=last_emcy)
+                             emcy_code=last_emcy, foreign_commands=foreign)
         word, angle, pwm, fault = t1
         state, bits, echo = C.decode_status(word)
         vstate = VcuState(int(state))
@@ -319,7 +346,7 @@ class CanopenVcu(SteeringVCU):
             override=bool(bits & C.StatusBit.OVERRIDE),
             engage_switch=bool(bits & C.StatusBit.ENGAGE_SWITCH), emcy_code=last_emcy,
             echo_seq=echo, host_alive=bool(bits & C.StatusBit.HOST_ALIVE),
-            direction=direction)
+            direction=direction, foreign_commands=foreign)
 
     def was_valid(self) -> bool:
         """The VCU's own verdict on its wheel-angle sensor (status bit 6)."""

@@ -179,6 +179,8 @@ class VcuStatus:
     :ivar host_alive: the VCU's own verdict on this host (heartbeat and commands
         within its timeouts).
     :ivar direction: the direction selector the VCU reads.
+    :ivar foreign_commands: command frames from another node heard on the bus since
+        the last status.
     """
 
     t_rx_ns: int
@@ -196,6 +198,7 @@ class VcuStatus:
     echo_seq: int | None = None
     host_alive: bool = False
     direction: Direction = Direction.UNKNOWN
+    foreign_commands: int = 0
 
 
 @dataclass(frozen=True)

@@ -284,12 +284,9 @@ def test_engage_before_configuration_is_refused() -> None:
 
 
 def _rig_fault_reset(rig: Rig) -> None:
-    """One command with the fault reset bit, in the host's sequence (the host driver's
-    own fault reset is the host side's; this pins the firmware's)."""
-    rig.seq = (rig.seq + 1) % 256
-    word = C.control_word(rig.engage, rig.seq, fault_reset=True)
-    rig.sim.hub.network().send_message(C.RPDO1_BASE + rig.fw.node_id,
-                                       C.RPDO1.pack(round(rig.target_deg * C.CENTI), word))
+    """The host's next command carries the fault reset bit (through the host driver:
+    a frame from another node would be answered by the driver as a stranger's)."""
+    rig.fault_reset = True
 
 
 def test_recovery_only_by_a_fault_reset() -> None:

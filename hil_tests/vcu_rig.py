@@ -27,6 +27,7 @@ class Rig:
     target_deg: float = 0.0
     host_alive: bool = True
     freeze_counter: bool = False
+    fault_reset: bool = False  # the next command carries the fault reset bit (once)
 
     @property
     def fw(self):  # type: ignore[no-untyped-def]
@@ -41,7 +42,8 @@ class Rig:
             return
         if not self.freeze_counter:
             self.seq = (self.seq + 1) % 256
-        self.vcu.send(SteeringCommand(self.engage, self.target_deg, self.seq))
+        reset, self.fault_reset = self.fault_reset, False
+        self.vcu.send(SteeringCommand(self.engage, self.target_deg, self.seq, reset))
         self.vcu.send_heartbeat()
 
     def run(self, seconds: float) -> None:

@@ -240,6 +240,9 @@ def table(outcomes: Sequence[Outcome]) -> str:
             errs = [o.detail.get("wheel_error_at_fault_deg") or 0.0 for o in os_]
             extra = f"; wheel error at fault max {max(errs):.2f} deg"
             dl = f"wheel <= {WAS_STUCK_MAX_WHEEL_ERROR_DEG} deg"
+        if case.faults[-1]["kind"] == "stranger_engage":
+            moved = [o.detail.get("wheel_moved_deg") or 0.0 for o in os_]
+            extra = f"; wheel moved max {max(moved):.2f} deg"
         lines.append(f"| {case.row} | {case.name} | {', '.join(labels)} | {_stat(ts)}{extra} "
                      f"| {dl} | {ok}/{len(os_)} |")
     return "\n".join(lines)

@@ -91,6 +91,7 @@ class Conditions:
     vcu_host_alive: bool = True
     direction: str = "forward"  # forward | reverse | unknown
     confirm_ticks: int = 2
+    foreign_command: bool = False  # another node's command frame heard on the bus
 
 
 @dataclass(frozen=True)
@@ -228,6 +229,9 @@ def _disable_events(c: Conditions, mem: SupervisorMemory, t_ns: int) -> list[Eve
     if not c.vcu_echo_ok:
         ev.append(Event(t_ns, "vcu_foreign_command", imm,
                         "the VCU took a command counter this host did not send"))
+    elif c.foreign_command:
+        ev.append(Event(t_ns, "vcu_foreign_command", imm,
+                        "another node sent the VCU a command"))
     if c.operator_disengage:
         ev.append(Event(t_ns, "operator_disengage", Severity.SOFT_DISABLE, "operator request"))
     return ev
@@ -271,6 +275,11 @@ def supervise(mem: SupervisorMemory, c: Conditions, t_ns: int
         code = "vcu_engaged_uncommanded"
         events.append(Event(t_ns, code, Severity.IMMEDIATE_DISABLE,
                             "the VCU reports ENGAGED while this host commands disengage"))
+        state, fault_code = S.FAULT, code
+    elif c.foreign_command and state is not S.FAULT:
+        code = "vcu_foreign_command"  # someone else commands the VCU: the alarm
+        events.append(Event(t_ns, code, Severity.IMMEDIATE_DISABLE,
+                            "another node sent the VCU a command"))
         state, fault_code = S.FAULT, code
     elif state is S.FAULT:
         if c.operator_engage:

@@ -357,6 +357,7 @@ def _run_over(run: SimRun) -> tuple[int, float | None]:
 ACK_TO_ENGAGE_S = 0.6  # the simulated operator's second press after acknowledging
 #: a stranger's engage: the host sees it at its next tick and commands the VCU off
 STRANGER_DEADLINE_S = 0.25
+STRANGER_SETTLE_S = 0.1  # the wheel's travel is counted this long after the VCU is off
 #: fault kind -> (expected reaction, deadline in s from the onset)
 REACTIONS: dict[str, tuple[str, float | None]] = {
     "vcu_loss": ("disengage", 0.3), "vcu_reboot": ("disengage", 0.3),
@@ -419,11 +420,18 @@ def _reaction(run: SimRun, f: Any) -> dict[str, Any]:
     host_engaged_after = first(lambda st, md: st == "ENGAGED")
     if expect == "uncommanded":
         # the VCU engaged by another node: off again, and the host's alarm up
-        off = next((tn for tn, st, _ in w.vcu.state_log if tn > onset and st != "ENGAGED"),
-                   None)
+        off = onset if vcu_engaged_after is None else next(
+            (tn for tn, st, _ in w.vcu.state_log if tn > vcu_engaged_after
+             and st != "ENGAGED"), None)
         alarm = first(lambda st, md: st == "FAULT")
         out["vcu_engaged_s"] = None if vcu_engaged_after is None else round(
             (vcu_engaged_after - onset) / NS_PER_S, 3)
+        if off is not None:  # how far the stranger turned the wheel before it was off
+            tr = w.truth
+            seg = [a for tn, a in zip(tr.t_ns, tr.wheel_deg, strict=True)
+                   if onset <= tn <= off + int(STRANGER_SETTLE_S * NS_PER_S)]
+            if seg:
+                out["wheel_moved_deg"] = round(max(abs(a - seg[0]) for a in seg), 3)
         if off is None or alarm is None:
             return done("not_noticed", None)
         return done("commanded_off_and_alarm", max(off, alarm))

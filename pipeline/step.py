@@ -32,6 +32,7 @@ __all__ = ["Health", "Inputs", "Outputs", "Pipeline", "State"]
 SEQ_MODULO = 256
 ACCEL_FILTER = 0.5  # first-order filter on the acceleration between fixes
 DUAL_ANTENNA_FORWARD_DEG = 90.0  # course within this of the antennas' heading: forward
+COURSE_FLIP_DEG = 120.0  # no vehicle turns this far between two fixes: the motion reversed
 
 
 def _wrap_deg(a: float) -> float:
@@ -58,6 +59,12 @@ class State:
     switch_armed: bool = False
     #: forward / reverse from the receiver's own heading (dual antenna), else unknown
     gnss_direction: str = "unknown"
+    #: the course over ground while moving, and whether it has turned round since the
+    #: machine last stood (the motion reversed without the selector: a wiring fault, or
+    #: rolling back): a plausibility check of the direction, never its source
+    course_ref_deg: float | None = None
+    motion_flipped: bool = False
+    last_selector: Direction = Direction.UNKNOWN  # the VCU's last direction reading
     fix_speed_mps: float | None = None  # the last fix's, signed
     fix_t_ns: int | None = None
     accel_mps2: float = 0.0
@@ -144,15 +151,28 @@ class Pipeline:
                             < DUAL_ANTENNA_FORWARD_DEG else "reverse")
             elif fix.speed_mps < sf.stop_speed_mps:
                 gnss_dir = "unknown"  # standing: the next motion may go either way
+        vcu_dir = vcu.direction if (vcu_alive and vcu is not None) else Direction.UNKNOWN
+        course_ref, flipped = state.course_ref_deg, state.motion_flipped
+        if vcu_dir is not state.last_selector:  # the lever moved: the motion may turn
+            course_ref, flipped = None, False
+        if new_fix and fix is not None and fix.speed_mps is not None:
+            if fix.speed_mps < sf.stop_speed_mps:
+                course_ref, flipped = None, False
+            elif fix.course_deg is not None and math.isfinite(fix.course_deg):
+                if (course_ref is not None
+                        and abs(_wrap_deg(fix.course_deg - course_ref)) > COURSE_FLIP_DEG):
+                    flipped = not flipped
+                course_ref = fix.course_deg
         if not health.gnss.alive:
             gnss_dir = "unknown"
-        vcu_dir = vcu.direction if (vcu_alive and vcu is not None) else Direction.UNKNOWN
         if vcu_dir is Direction.FORWARD:
             direction = "forward"
         elif vcu_dir is Direction.REVERSE:
             direction = "reverse"
         else:
             direction = gnss_dir
+        if flipped:
+            direction = "unknown"
 
         # speed: from a live fix, extrapolated to now with the acceleration between
         # fixes (the receiver's latency must not delay an overspeed); held briefly when
@@ -249,6 +269,7 @@ class Pipeline:
             vcu_host_alive=host_alive,
             direction=direction,
             confirm_ticks=ENGAGE_CONFIRM_TICKS,
+            foreign_command=vcu is not None and vcu.foreign_commands > 0,
         )
         smem, decision = supervise(state.supervisor, cond, now_ns)
 
@@ -271,7 +292,9 @@ class Pipeline:
         new_state = replace(
             state, seq=seq, tick=state.tick + 1, health=health, supervisor=smem,
             guidance=gmem, last_command=cmd, last_speed_mps=speed, switch_armed=armed,
-            gnss_direction=gnss_dir, fix_speed_mps=v_fix, fix_t_ns=t_fix,
+            gnss_direction=gnss_dir, course_ref_deg=course_ref, motion_flipped=flipped,
+            last_selector=vcu_dir,
+            fix_speed_mps=v_fix, fix_t_ns=t_fix,
             accel_mps2=accel,
         )
         out = Outputs(

@@ -99,10 +99,14 @@ def update(s: FilterState, z: np.ndarray, H: np.ndarray, R: np.ndarray, gate: fl
            ) -> tuple[FilterState, bool, float]:
     """One measurement: (state, accepted, normalised innovation squared).
 
-    A measurement that is not finite (value or noise), or a state that is not,
-    is not accepted (d2 is infinite); neither is one whose innovation is not
-    finite or fails the gate.
+    A measurement that is not a finite number (value or noise: None and NaN
+    alike), or a state that is not, is not accepted (d2 is infinite); neither is
+    one whose innovation is not finite or fails the gate.
     """
+    try:
+        z, H, R = (np.asarray(a, dtype=float) for a in (z, H, R))
+    except (TypeError, ValueError):
+        return s, False, math.inf
     if not (np.isfinite(z).all() and np.isfinite(R).all() and np.isfinite(H).all()
             and is_finite(s)):
         return s, False, math.inf
