@@ -34,6 +34,12 @@ from firmware_bridge.transport import SyncNetwork, open_bus, threaded_network
 log = logging.getLogger("rowpilot.vcu")
 
 BOOT_WAIT_S = 2.0  # how long bring-up waits for the VCU's first heartbeat
+#: a VCU heartbeat saying "not operational" is believed for this long, whatever other
+#: heartbeats say in between (a second node may send "operational" ones)
+NOT_OPERATIONAL_HOLD_S = 0.1  # five of its heartbeat periods (20 ms)
+#: the engage switch is reported only once its bit has held this long over the VCU's
+#: status frames: one forged frame between two real ones is no press nor release
+SWITCH_STABLE_S = 0.06
 BOOT_POLL_S = 0.005
 EMCY_KEEP = 32  # EMCY frames remembered for the status and the log
 
@@ -104,6 +110,10 @@ class CanopenVcu(SteeringVCU):
         self._needs_config = False
         self._config_thread: threading.Thread | None = None
         self._foreign = 0  # foreign command frames since the last status read
+        self._not_op_ns: int | None = None  # the last "not operational" VCU heartbeat
+        self._switch: bool | None = None  # the switch bit of the last status frame
+        self._switch_since_ns = 0  # since when the status frames have carried it
+        self._boot_generation = 0  # boot-ups seen: a configuration is for one of them
         self._last_seq = 0  # the counter of this host's last command
         self.configured_values: dict[tuple[int, int], int] = {}
 
@@ -163,6 +173,8 @@ class CanopenVcu(SteeringVCU):
         """
         node = self.node
         assert node is not None
+        with self._lock:
+            generation = self._boot_generation
         try:
             node.nmt.state = "PRE-OPERATIONAL"
             ident = {sub: int(node.sdo[0x1018][sub].raw) for sub in (1, 2, 3)}
@@ -189,7 +201,9 @@ class CanopenVcu(SteeringVCU):
             raise DriverProtocolError(f"vcu: the VCU refused a parameter: {exc}") from exc
         except canopen.SdoCommunicationError as exc:
             raise DriverTimeoutError(f"vcu: SDO: {exc}") from exc
-        self._needs_config = False
+        with self._lock:  # a boot-up meanwhile needs another configuration
+            if self._boot_generation == generation:
+                self._needs_config = False
         log.info("vcu %#x configured", self.settings.node_id)
 
     def _was_calibration(self) -> WasCalibration | None:
@@ -219,8 +233,11 @@ class CanopenVcu(SteeringVCU):
             state = data[0] & 0x7F
             if state == C.NMT_BOOTUP and self._hb_state is not None:
                 self.bootups += 1
+                self._boot_generation += 1
                 self._needs_config = True
                 self._tpdo1 = None
+            if state != C.NMT_OPERATIONAL:
+                self._not_op_ns = self._hb_ns
             self._hb_state = state
 
     def _on_foreign_command(self, can_id: int, data: bytearray, timestamp: float) -> None:
@@ -258,10 +275,13 @@ class CanopenVcu(SteeringVCU):
             self.counters["rejected:tpdo_length"] += 1
             return
         word, angle, pwm, fault = C.TPDO1.unpack(data)
+        switch = bool(C.decode_status(word)[1] & C.StatusBit.ENGAGE_SWITCH)
         with self._lock:
             self._tpdo1 = (word, angle, pwm, fault)
             self._tpdo_ns = self.clock.monotonic_ns()
             self._seq += 1
+            if switch is not self._switch:
+                self._switch, self._switch_since_ns = switch, self._tpdo_ns
 
     def _on_tpdo2(self, pdo: Any) -> None:
         data = bytes(pdo.data)
@@ -319,6 +339,10 @@ class CanopenVcu(SteeringVCU):
             hb_state = self._hb_state
             configuring = self._needs_config
             foreign, self._foreign = self._foreign, 0
+            not_op = (self._not_op_ns is not None
+                      and now - self._not_op_ns <= NOT_OPERATIONAL_HOLD_S * 1e9)
+            switch = (self._switch if now - self._switch_since_ns >= SWITCH_STABLE_S * 1e9
+                      else None)
         if hb is None:
             return None
         age = (now - hb) / 1e9
@@ -332,8 +356,9 @@ class CanopenVcu(SteeringVCU):
         vstate = VcuState(int(state))
         if age > self.settings.heartbeat_timeout_s:
             vstate = VcuState.OFFLINE
-        elif (hb_state == C.NMT_BOOTUP or configuring) and vstate is not VcuState.FAULT:
-            vstate = VcuState.BOOT
+        elif (hb_state != C.NMT_OPERATIONAL or not_op or configuring) \
+                and vstate is not VcuState.FAULT:
+            vstate = VcuState.BOOT  # a VCU that is not operational, or says so now and then
         counts = t2[0] if t2 is not None else 0
         inputs = C.Input(t2[3] & 0x3) if t2 is not None else C.Input(0)
         fwd, rev = bool(inputs & C.Input.FORWARD), bool(inputs & C.Input.REVERSE)
@@ -344,7 +369,7 @@ class CanopenVcu(SteeringVCU):
             was_raw_counts=counts, pwm_duty_pct=pwm / C.CENTI, fault_code=fault,
             heartbeat_age_s=age, valve_ready=bool(bits & C.StatusBit.VALVE_READY),
             override=bool(bits & C.StatusBit.OVERRIDE),
-            engage_switch=bool(bits & C.StatusBit.ENGAGE_SWITCH), emcy_code=last_emcy,
+            engage_switch=switch, emcy_code=last_emcy,
             echo_seq=echo, host_alive=bool(bits & C.StatusBit.HOST_ALIVE),
             direction=direction, foreign_commands=foreign)
 

@@ -268,8 +268,9 @@ def objects(node_id: int = DEFAULT_NODE_ID) -> tuple[Obj, ...]:
             Var("Maximum counts", UNSIGNED16, r, 2950, "counts"))),
         Obj(0x2500, "Supervision", subs=(
             Var("Command timeout", UNSIGNED16, r, 300, "ms", low=20, high=5000),
-            Var("Override torque threshold", UNSIGNED16, r, 300, "0.01 N m"),
-            Var("Override angle tolerance", UNSIGNED16, r, 300, "0.01 deg"),
+            Var("Override torque threshold", UNSIGNED16, r, 300, "0.01 N m", low=50, high=1000,
+                doc="bounded: a threshold no hand reaches would disable the override"),
+            Var("Override angle tolerance", UNSIGNED16, r, 300, "0.01 deg", low=50, high=1000),
             Var("Override time", UNSIGNED16, r, 30, "ms", high=1000),
             Var("WAS stuck time", UNSIGNED16, r, 80, "ms", low=10, high=5000,
                 doc="of hard driving (twice the minimum duty) without the sensor moving; "
@@ -382,15 +383,17 @@ def doc_text() -> str:
            "and in range, configured), and always to READY, never straight to ENGAGED (a new "
            "engage edge is needed); the VCU sends EMCY 0x0000 (error reset). An engage edge "
            "does not leave FAULT. FAULT survives NMT state changes (pre-operational at the "
-           "host's bring-up, stopped): only a reset node or a power cycle clears it. READY "
+           "host's bring-up, stopped) and an NMT reset communication (0x82, which any "
+           "master may broadcast): only a reset node (0x81) or a power cycle clears it. READY "
            "and ENGAGED drop to BOOT when the VCU is not operational (the valve neutral).", "",
            "## Commands and the sequence counter", "",
            "A valid command is an RPDO1 of 4 bytes, received while operational, whose "
            "sequence counter (control word bits 8-15) is the previous frame's + 1 (mod 256), "
-           "or the first frame since boot, with a target within the limits. While ENGAGED, a "
-           "command with the engage bit set whose counter is not + 1 (repeated, skipped, or a "
-           "stranger's) is a sequence error: valve neutral, EMCY 0xFF03, FAULT. Outside "
-           "ENGAGED such a frame is not valid (it gives no engage or reset edge) but "
+           "or the first frame since boot, with a target within the limits. A frame whose "
+           "counter is not + 1 (repeated, skipped, or a stranger's) within 0x2500:1 ms of "
+           "the previous command frame means two nodes are commanding the VCU: a sequence "
+           "error, in any state (valve neutral, EMCY 0xFF03, FAULT). After a silence of "
+           "0x2500:1 ms such a frame is not valid (it gives no engage or reset edge) but "
            "resynchronises: the next frame with its counter + 1 is valid again (a restarted "
            "host may count from anywhere); the edges then need two new valid frames. The "
            "status word's bits 8-15 echo the counter of the last valid command. No valid "
@@ -406,9 +409,11 @@ def doc_text() -> str:
            "(operational) is a live host. Any other payload (0x04 stopped, 0x7F "
            "pre-operational, 0x00 boot-up, empty, longer) means the host is not live, at "
            "once: while engaged that is a host heartbeat fault (EMCY 0x8130).", "",
-           "SDO writes: while ENGAGED every write to supervision or communication objects "
-           "(0x1016, 0x1017, 0x1400-0x1A01, 0x2200, 0x2300, 0x2400, 0x2500) is refused with "
-           "abort 0x08000022. The consumer heartbeat 0x1016:1 is always bounded: the host "
+           "SDO writes: every write to supervision or communication objects (0x1016, "
+           "0x1017, 0x1400-0x1A01, 0x2200, 0x2300, 0x2400, 0x2500) is refused with abort "
+           "0x08000022 while ENGAGED and while operational: parameters change only in a "
+           "configuration phase (pre-operational, the VCU in BOOT). The consumer heartbeat "
+           "0x1016:1 is always bounded: the host "
            f"node id must be {HOST_NODE_ID:#04x} (else abort 0x06090030) and the timeout "
            f"{HOST_TIMEOUT_MIN_MS}..{HOST_TIMEOUT_MAX_MS} ms (else 0x06090032 too low or "
            "0x06090031 too high).", "",

@@ -44,6 +44,7 @@ INNER_LOOP_HZ = 100
 SDO_VALUE_TOO_HIGH = 0x06090031
 SDO_VALUE_TOO_LOW = 0x06090032
 SDO_VALUE_RANGE = 0x06090030  # value range of parameter exceeded (a wrong host node id)
+NMT_RESET_NODE, NMT_RESET_COMMUNICATION = 0x81, 0x82
 SDO_STATE_REFUSED = 0x08000022  # data cannot be stored in the present device state
 STUCK_MIN_COUNTS = 2  # a driven wheel must move the sensor at least this much
 STUCK_DRIVE_FACTOR = 2.0  # "driving hard": this many times the minimum duty
@@ -157,6 +158,7 @@ class VcuFirmware:
         self.node.rpdo[1].add_callback(self._on_command)
         self.node.tpdo.read(from_od=True)
         network.subscribe(C.HEARTBEAT_BASE + C.HOST_NODE_ID, self._on_host_heartbeat)
+        network.subscribe(0x000, self._on_nmt)  # which reset it is (canopen does not say)
         self.emcy_sent: list[int] = []
         #: frames the firmware refused, by reason (kept across boots)
         self.rejected: collections.Counter[str] = collections.Counter()
@@ -166,15 +168,23 @@ class VcuFirmware:
 
     # ----------------------------------------------------------------- life cycle
 
-    def boot(self) -> None:
-        """Power-on or reset: defaults, BOOT, boot-up message, pre-operational."""
+    def boot(self, keep_fault: bool = False) -> None:
+        """Power-on or reset: defaults, BOOT, boot-up message, pre-operational.
+
+        :param keep_fault: an NMT reset communication: a latched FAULT stays latched
+            (only a power cycle or a reset node clears it; any node may send NMT).
+        """
         with self.lock:
+            latched = (keep_fault and getattr(self, "state", None) is C.State.FAULT)
+            fault = getattr(self, "fault", C.Fault.NONE)
             self.p = Params(**vars(self.defaults))
             self.node.data_store.clear()
             self.configured: set[int] = set()
-            self.state = C.State.BOOT
-            self.fault = C.Fault.NONE
-            self.last_fault = C.Fault.NONE
+            self.state = C.State.FAULT if latched else C.State.BOOT
+            self.fault = fault if latched else C.Fault.NONE
+            self.last_fault = self.fault
+            self.last_frame_ns: int | None = None  # any command frame, valid or not
+            self.nmt_reset_command = 0
             self.target_deg = 0.0
             self.target_rl_deg = 0.0
             self.engage_req = False
@@ -238,6 +248,11 @@ class VcuFirmware:
                 raise SdoAbortedError(SDO_VALUE_TOO_HIGH)
             if index in GUARDED_WHILE_ENGAGED and self.state is C.State.ENGAGED:
                 self.rejected["sdo_while_engaged"] += 1
+                raise SdoAbortedError(SDO_STATE_REFUSED)
+            if index in GUARDED_WHILE_ENGAGED and self.node.nmt.state == "OPERATIONAL":
+                # parameters change only in a configuration phase (pre-operational: the
+                # VCU is in BOOT and the host sees it), never behind an operational host
+                self.rejected["sdo_while_operational"] += 1
                 raise SdoAbortedError(SDO_STATE_REFUSED)
             if (index, subindex) == (0x1016, 1):
                 self._check_consumer_heartbeat(int(value))
@@ -309,14 +324,21 @@ class VcuFirmware:
                 self.rejected["rpdo_not_operational"] += 1
                 return
             engage, seq, fault_reset = C.decode_control(word)
+            now = self.clock.monotonic_ns()
             plus_one = self.last_seq is None or seq == (self.last_seq + 1) % 256
+            # a counter that breaks the chain while frames keep coming: two nodes command
+            # this VCU (a stranger, or a second host). Only after a silence of the command
+            # timeout may a new sender (a restarted host) start a chain of its own.
+            talking = (self.last_frame_ns is not None
+                       and now - self.last_frame_ns <= self.p.cmd_timeout_s * 1e9)
+            self.last_frame_ns = now
             self.last_seq = seq  # a valid frame, or a resynchronisation
             if not engage:
                 self._disengage()  # always accepted, whatever the counter
             if not plus_one:
                 self.rejected["sequence"] += 1
                 self._break_sequence()
-                if engage and self.state is C.State.ENGAGED:
+                if talking and self.state is not C.State.FAULT:
                     self._enter_fault(C.Fault.SEQUENCE_ERROR)
                 return
             target = raw_target / C.CENTI
@@ -358,6 +380,11 @@ class VcuFirmware:
         self.pwm = 0.0
         self.integrator = 0.0
         self.io.set_pwm(0.0)
+
+    def _on_nmt(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        if len(data) >= 2 and data[1] in (0, self.node_id) and data[0] in (
+                NMT_RESET_NODE, NMT_RESET_COMMUNICATION):
+            self.nmt_reset_command = data[0]
 
     def _on_host_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
         if not self.powered:
@@ -441,7 +468,7 @@ class VcuFirmware:
             dt = max(1e-4, (now - self.last_step_ns) / 1e9)
             self.last_step_ns = now
             if self.node.nmt.state == "INITIALISING":  # NMT reset node / communication
-                self.boot()
+                self.boot(keep_fault=self.nmt_reset_command == NMT_RESET_COMMUNICATION)
                 return
             self._sense(now, dt)
             self._supervise(now)

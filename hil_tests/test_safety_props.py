@@ -590,9 +590,11 @@ class SafetyMachine(RuleBasedStateMachine):
         h.plant.was_open = False
         h.plant.was_frozen_counts = None
         h.guide.target_deg = 0.0
-        h.gnss.velocity_mps = 2.0
         h.gnss.course = "cog"
         h.plant.direction = "forward"
+        h.gnss.velocity_mps = 0.0  # the machine stops, then drives forward again
+        self.tick()
+        h.gnss.velocity_mps = 2.0
         h.step_failures = 0
         h.vcu.fail_status = 0
         self.release_switch()

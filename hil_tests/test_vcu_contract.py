@@ -468,11 +468,24 @@ def test_a_counter_that_is_not_plus_one_while_engaged_latches_sequence_error(ski
     assert h.status()[0] is C.State.FAULT
 
 
-def test_a_non_plus_one_frame_outside_engaged_resynchronises() -> None:
+def test_a_non_plus_one_frame_while_commands_flow_latches_sequence_error() -> None:
+    """Two nodes commanding the VCU cannot both keep + 1: a counter that breaks the
+    chain within the command timeout of the last frame latches SEQUENCE_ERROR, in
+    READY as while engaged."""
+    h = ready_raw()
+    h.frame(False, (h.seq + 5) % 256, net=h.stranger)
+    assert h.fw.state is C.State.FAULT and h.fw.fault is C.Fault.SEQUENCE_ERROR
+    h.run(1.0)
+    assert h.fw.state is C.State.FAULT  # the host's frames do not clear it
+
+
+def test_a_non_plus_one_frame_after_a_silence_resynchronises() -> None:
     h = ready_raw()
     h.commanding = False
+    h.run(0.4)  # longer than the command timeout: a new sender may start its chain
     start = (h.seq + 57) % 256  # a restarted host counts from anywhere
     h.frame(False, start, target_deg=4.0)
+    assert h.fw.state is C.State.READY
     assert h.fw.rejected["sequence"] == 1
     assert h.fw.last_seq == start and h.fw.accepted_seq == h.seq  # resynchronised only
     assert h.fw.target_deg == 0.0  # not applied
@@ -490,9 +503,9 @@ def test_a_stranger_rpdo_does_not_engage_without_plus_one() -> None:
     for off in (0, 2, 77, 255):  # anything but + 1
         h.frame(True, (h.seq + off) % 256, net=h.stranger)
         h.run(0.05)
-        assert h.fw.state is C.State.READY, off
+        assert h.fw.state is not C.State.ENGAGED, off
     h.run(1.0)
-    assert h.fw.state is C.State.READY
+    assert h.fw.state is C.State.FAULT and h.fw.fault is C.Fault.SEQUENCE_ERROR
     assert h.fw.rejected["sequence"] >= 4
 
 
@@ -506,6 +519,7 @@ def test_engage_needs_a_rising_edge_between_two_consecutive_valid_frames() -> No
     h.run(0.05)
     assert h.fw.state is C.State.READY
     h.next_frame(False)
+    h.run(0.4)  # a silence, then
     h.frame(False, (h.seq + 5) % 256)  # the sequence breaks (resynchronised) ...
     h.seq = (h.seq + 5) % 256
     h.next_frame(True)  # ... so this is no edge between two consecutive valid frames
@@ -524,15 +538,13 @@ def test_a_disengage_is_accepted_whatever_its_counter(off: int) -> None:
     h.run(0.25)
     assert h.plant.pwm_cmd != 0.0
     h.frame(False, (h.seq + off) % 256)
-    assert h.fw.state is C.State.READY and h.plant.pwm_cmd == 0.0  # at once, no fault
-    assert h.fw.fault is C.Fault.NONE
-    h.run(1.0)  # the request is dropped: the held engage bit does not re-engage
-    assert h.fw.state is C.State.READY and h.plant.pwm_cmd == 0.0
-    h.engage = False
-    h.run(0.4)
-    h.engage = True  # a new edge does
-    h.run(0.4)
-    assert h.fw.state is C.State.ENGAGED
+    if off == 1:
+        h.seq = (h.seq + 1) % 256  # the host's own next command
+    assert h.fw.state is not C.State.ENGAGED and h.plant.pwm_cmd == 0.0  # at once
+    if off != 1:  # and a counter off the chain is a second sender
+        assert h.fw.fault is C.Fault.SEQUENCE_ERROR
+    else:  # the host's own disengage: READY, and its next engage is an edge again
+        assert h.fw.fault is C.Fault.NONE and h.fw.state is C.State.READY
 
 
 def test_fault_is_left_only_by_a_fault_reset_edge_and_goes_to_ready() -> None:
@@ -625,6 +637,7 @@ def test_a_stopped_heartbeat_while_engaged_faults_at_once() -> None:
 
 def test_host_timeout_of_65_s_is_refused() -> None:
     h = ready_raw()
+    h.node.nmt.state = "PRE-OPERATIONAL"  # where parameters may change at all
     var = h.node.sdo[0x1016][1]
     for value, code in (((C.HOST_NODE_ID << 16) | 65000, SDO_VALUE_TOO_HIGH),
                         ((C.HOST_NODE_ID << 16) | (C.HOST_TIMEOUT_MAX_MS + 1), SDO_VALUE_TOO_HIGH),
@@ -686,7 +699,11 @@ def test_sdo_writes_refused_while_engaged(index: int, sub: int, value: int) -> N
     assert h.fw.state is C.State.ENGAGED
     h.engage = False
     h.run(0.3)
-    var.raw = value  # accepted once not engaged
+    with pytest.raises(canopen.SdoAbortedError):
+        var.raw = value  # nor behind an operational host
+    assert h.fw.rejected["sdo_while_operational"] == 1
+    h.node.nmt.state = "PRE-OPERATIONAL"
+    var.raw = value  # accepted in a configuration phase
     assert int(var.raw) == value
 
 
@@ -723,4 +740,4 @@ def test_status_confirms_an_engage_with_the_hosts_counter_within_the_confirm_tic
     host_seq, stranger_seq = h.seq, (h.seq + 40) % 256
     h.frame(False, stranger_seq, net=h.stranger)  # not + 1: disengages, but is no echo
     h.run(0.03)
-    assert h.status()[0] is C.State.READY and h.status()[2] == host_seq
+    assert h.status()[0] is C.State.FAULT and h.status()[2] == host_seq

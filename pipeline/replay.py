@@ -153,7 +153,8 @@ def rebuild(rec: Recording, workdir: Path) -> tuple[MachineConfig, CameraCalibra
     return m, cal, meta.get("kernels", "auto")
 
 
-MALFORMED = (KeyError, TypeError, ValueError, AttributeError)  # a tick not as we write it
+#: a tick not as we write it
+MALFORMED = (KeyError, TypeError, ValueError, AttributeError, OverflowError, IndexError)
 
 
 def _ticks(rec: Recording) -> Iterator[tuple[dict[str, Any], dict[str, Any], Inputs]]:
@@ -207,8 +208,12 @@ def replay(paths: Sequence[Path], check: bool = True, kernels: str | None = None
         outs: list[dict[str, Any]] = []
         n = 0
         for msg, _named, inp in _ticks(rec):
-            state, out = pipe.step(state, inp, inp.t_ns)
-            got = json.loads(json.dumps(outputs_plain(out), allow_nan=False))
+            try:  # recorded samples skip the drivers' checks: a crafted one may break it
+                state, out = pipe.step(state, inp, inp.t_ns)
+                got = json.loads(json.dumps(outputs_plain(out), allow_nan=False))
+            except Exception as exc:
+                raise ReplayError(f"tick {msg.get('tick', n)}: the step failed on the "
+                                  f"recorded inputs: {type(exc).__name__}: {exc}") from exc
             outs.append(got)
             n += 1
             if check:

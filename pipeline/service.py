@@ -146,18 +146,24 @@ class Service:
                       overruns=overruns, errors=tuple(errors))
 
     def act(self, out: Outputs) -> None:
-        """Send the command and the heartbeat; a failure is counted."""
+        """Send the command and the heartbeat (the heartbeat even when the command
+        failed); a failure is counted and raised, so that the tick latches FAULT: a
+        command that did not go out leaves the VCU on an old one, and the next
+        counter would not be + 1 at the VCU."""
         vcu = self.devices.vcu
+        failed: DriverError | None = None
         try:
             vcu.send(out.command)
         except DriverError as exc:
             self.counters["command_error"] += 1
-            log.warning("command not sent: %s", exc)
+            failed = exc
         try:
             vcu.send_heartbeat()
         except DriverError as exc:
             self.counters["heartbeat_error"] += 1
-            log.warning("heartbeat not sent: %s", exc)
+            failed = failed or exc
+        if failed is not None:
+            raise failed
 
     def fail(self, code: str, exc: BaseException, now_ns: int) -> None:
         """An exception in the shell or the step: disengage now, latch FAULT (the

@@ -48,6 +48,7 @@ from yaml.nodes import MappingNode, Node, ScalarNode, SequenceNode
 T = TypeVar("T")
 
 DISCRIMINATORS = ("driver", "kind", "mode")
+MAX_NUMBER_CHARS = 40  # longer than any setting's digits (Python refuses 4300-digit ints)
 _INT_TAG = "tag:yaml.org,2002:int"
 _FLOAT_TAG = "tag:yaml.org,2002:float"
 _BOOL_TAG = "tag:yaml.org,2002:bool"
@@ -202,6 +203,32 @@ def _check_duplicates(node: Node, prefix: str, name: str, out: list[ConfigProble
             _check_duplicates(item, f"{prefix}[{i}]", name, out)
 
 
+def read_regular(path: Path, max_bytes: int) -> bytes:
+    """The bytes of a file from outside, read without ever blocking: opened
+    non-blocking (a FIFO does not wait for a writer), refused unless a regular
+    file, at most ``max_bytes`` (one more is read to tell).
+
+    :raises OSError: unreadable, not a regular file, or larger than ``max_bytes``.
+    """
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise OSError(f"{path}: not a regular file")
+        chunks: list[bytes] = []
+        size = 0
+        while size <= max_bytes:
+            b = os.read(fd, min(1 << 16, max_bytes + 1 - size))
+            if not b:
+                break
+            chunks.append(b)
+            size += len(b)
+    finally:
+        os.close(fd)
+    if size > max_bytes:
+        raise OSError(f"{path}: larger than {max_bytes} bytes")
+    return b"".join(chunks)
+
+
 def compose_file(path: Path) -> Node:
     """Read and parse a YAML file (see :func:`compose_text`): a regular file of at
     most :data:`MAX_FILE_BYTES` (not a device, a pipe or a folder)."""
@@ -209,15 +236,9 @@ def compose_file(path: Path) -> Node:
         return ConfigError([ConfigProblem(str(path), 1, "", message)])
 
     try:
-        with open(path, "rb") as f:
-            if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
-                raise refuse("cannot read: not a regular file")
-            data = f.read(MAX_FILE_BYTES + 1)
-        text = data.decode("utf-8")
+        text = read_regular(path, MAX_FILE_BYTES).decode("utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise refuse(f"cannot read: {exc}") from exc
-    if len(data) > MAX_FILE_BYTES:
-        raise refuse(f"larger than {MAX_FILE_BYTES} bytes: not a configuration file")
     return compose_text(text, str(path))
 
 
@@ -329,6 +350,9 @@ class _Builder:
             self.fail(node, key, f"expected {what}, got {_describe(node)}")
             return _BAD
         text = str(node.value).strip()
+        if len(text) > MAX_NUMBER_CHARS:
+            self.fail(node, key, f"a number of {len(text)} characters: not a setting")
+            return _BAD
         quirk = _number_quirk(text, integer)
         if quirk is not None:
             self.fail(node, key, f"{text}: {quirk}")
@@ -342,7 +366,10 @@ class _Builder:
             self.fail(node, key, f"{text} is not a finite number")
             return _BAD
         if node.tag == _FLOAT_TAG and not integer and _DEC_FLOAT.match(text):
-            f = float(text)
+            try:
+                f = float(text)
+            except (OverflowError, ValueError):
+                f = math.inf
             if not math.isfinite(f):
                 self.fail(node, key, f"{text} is not a finite number")
                 return _BAD

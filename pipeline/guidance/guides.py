@@ -19,13 +19,12 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
-import stat
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from pipeline import control
+from pipeline.config.loader import read_regular
 from pipeline.config.machine import MachineConfig
 from pipeline.guidance import fusion
 from pipeline.guidance.core import GuidanceEstimate, GuidanceMemory
@@ -190,13 +189,7 @@ def load_bias(path: Path | None, limit_m: float) -> tuple[float, float | None]:
         return 0.0, None
 
     try:
-        with open(path, "rb") as f:
-            if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
-                return refuse("not a regular file")
-            raw = f.read(MAX_BIAS_FILE_BYTES + 1)
-        if len(raw) > MAX_BIAS_FILE_BYTES:
-            return refuse(f"larger than {MAX_BIAS_FILE_BYTES} bytes")
-        d = json.loads(raw.decode("utf-8"))
+        d = json.loads(read_regular(path, MAX_BIAS_FILE_BYTES).decode("utf-8"))
     except (OSError, ValueError) as exc:
         return refuse(f"{type(exc).__name__}: {exc}")
     if not isinstance(d, dict) or "bias_m" not in d:

@@ -16,9 +16,8 @@ distinct points at least; otherwise :class:`LineError` names the file and why.
 from __future__ import annotations
 
 import csv
+import io
 import math
-import os
-import stat
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -27,6 +26,7 @@ import numpy as np
 import numpy.typing as npt
 
 from drivers.geodesy import TangentPlane
+from pipeline.config.loader import read_regular
 from pipeline.config.machine import MIN_AB_LENGTH_M, LineConfig
 
 EXTEND_M = 5000.0  # an AB line continues this far beyond A and B
@@ -148,22 +148,20 @@ def read_path_csv(path: Path) -> list[tuple[float, float]]:
     """``lat_deg,lon_deg`` rows (a header row is allowed); every point finite and
     on the globe, the file at most :data:`MAX_PATH_FILE_BYTES`."""
     out: list[tuple[float, float]] = []
-    with open(path, newline="") as f:
-        st = os.fstat(f.fileno())
-        if not stat.S_ISREG(st.st_mode):
-            raise ValueError("not a regular file")
-        if st.st_size > MAX_PATH_FILE_BYTES:
-            raise ValueError(f"larger than {MAX_PATH_FILE_BYTES} bytes")
-        for n, row in enumerate(csv.reader(f), start=1):
-            if not row or row[0].strip().startswith("#"):
-                continue
-            try:
-                lat, lon = float(row[0]), float(row[1])
-            except ValueError:
-                if out:  # only a header may fail to parse
-                    raise
-                continue
-            out.append(_geo_point(lat, lon, f"row {n}"))
+    try:
+        text = read_regular(path, MAX_PATH_FILE_BYTES).decode("utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(str(exc)) from exc
+    for n, row in enumerate(csv.reader(io.StringIO(text, newline="")), start=1):
+        if not row or row[0].strip().startswith("#"):
+            continue
+        try:
+            lat, lon = float(row[0]), float(row[1])
+        except ValueError:
+            if out:  # only a header may fail to parse
+                raise
+            continue
+        out.append(_geo_point(lat, lon, f"row {n}"))
     return out
 
 
