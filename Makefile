@@ -62,11 +62,13 @@ replay-fixture: $(VENV)/.runtime
 	  --record hil_tests/data/replay-fused.mcap
 	$(VENV)/bin/rowpilot replay hil_tests/data/replay-fused.mcap --check
 
-## bench: the timed figures (loop jitter, perception against its baseline, daemon/VCU loss)
+## bench: the timed figures (loop jitter, perception against its baseline, daemon/VCU loss,
+## the shutdown budget)
 bench: $(VENV)/.test system-deps
 	$(PY) bench/loop.py
 	$(PY) bench/perception.py
 	$(PY) bench/daemon_loss.py --runs 5
+	$(PY) bench/shutdown.py --runs 5
 
 clean:
 	rm -rf $(VENV) .mypy_cache .pytest_cache .ruff_cache

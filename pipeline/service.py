@@ -39,6 +39,7 @@ log = logging.getLogger("rowpilot.service")
 
 SHUTDOWN_BUDGET_S = 1.0  # SIGTERM to exit, including the disengage and the flush
 SHUTDOWN_CLOSE_RESERVE_S = 0.15  # of the budget kept for closing the devices at the end
+SHUTDOWN_RETURN_MARGIN_S = 0.02  # the shutdown returns this much before the budget ends
 COMPUTE_WINDOW_TICKS = 3000
 
 
@@ -306,7 +307,7 @@ class Service:
         worker = threading.Thread(target=self._finish, args=(end,), name="rowpilot-shutdown",
                                   daemon=True)
         worker.start()
-        worker.join(max(0.0, end - time.monotonic()))
+        worker.join(max(0.0, end - SHUTDOWN_RETURN_MARGIN_S - time.monotonic()))
         if worker.is_alive():
             self.counters["shutdown_budget_exceeded"] += 1
             log.error("shutdown: %.1f s budget exceeded; the rest is abandoned",
