@@ -15,6 +15,7 @@ only ever does bounded work: until it is done the VCU reads as BOOT.
 
 from __future__ import annotations
 
+import collections
 import logging
 import threading
 import time
@@ -40,6 +41,19 @@ NOT_OPERATIONAL_HOLD_S = 0.1  # five of its heartbeat periods (20 ms)
 #: the engage switch is reported only once its bit has held this long over the VCU's
 #: status frames: one forged frame between two real ones is no press nor release
 SWITCH_STABLE_S = 0.06
+SWITCH_STABLE_FRAMES = 3  # ... and over this many of its frames in a row
+#: more status frames than the VCU's period allows, between two reads: a second sender
+STATUS_RATE_FACTOR = 1.5
+STATUS_RATE_SLACK_FRAMES = 2
+#: a VCU that stays pre-operational outside this host's configuration is configured
+#: (and started) again, at most this often
+RESTART_PREOP_MIN_INTERVAL_S = 1.0
+#: the status a read reports is the worst of the VCU's frames over this window (one
+#: host tick): a forged frame after a real one cannot hide what the real one said
+STATUS_WORST_WINDOW_S = 0.2
+WORST_KEEP_FRAMES = 64  # frames kept for it (at the shortest status period, 5 ms)
+#: how bad a reported state is: over the window the worst frame wins
+_STATE_RANK = {C.State.ENGAGED: 0, C.State.READY: 1, C.State.BOOT: 2, C.State.FAULT: 3}
 BOOT_POLL_S = 0.005
 EMCY_KEEP = 32  # EMCY frames remembered for the status and the log
 
@@ -113,6 +127,17 @@ class CanopenVcu(SteeringVCU):
         self._not_op_ns: int | None = None  # the last "not operational" VCU heartbeat
         self._switch: bool | None = None  # the switch bit of the last status frame
         self._switch_since_ns = 0  # since when the status frames have carried it
+        self._switch_frames = 0  # ... in how many frames in a row
+        # the worst of the status frames since the last read (a forged frame after a
+        # real one cannot hide what the real one said): state, and the bits that are
+        # bad news when absent (host alive) or present (override)
+        self._recent: collections.deque[tuple[int, C.State, bool, bool, int]] = \
+            collections.deque(maxlen=WORST_KEEP_FRAMES)  # (t, state, alive, override, fault)
+        self._recent_inputs: collections.deque[tuple[int, int]] = collections.deque(
+            maxlen=WORST_KEEP_FRAMES)  # (t, TPDO2 inputs)
+        self._frames = 0  # status frames since the last read
+        self._last_read_ns: int | None = None
+        self._last_config_ns: int | None = None
         self._boot_generation = 0  # boot-ups seen: a configuration is for one of them
         self._last_seq = 0  # the counter of this host's last command
         self.configured_values: dict[tuple[int, int], int] = {}
@@ -146,6 +171,8 @@ class CanopenVcu(SteeringVCU):
         # this host is the only one that commands the VCU: a command frame heard on the
         # bus is someone else's (the bus does not echo our own)
         self.network.subscribe(C.RPDO1_BASE + s.node_id, self._on_foreign_command)
+        # nor does it echo our heartbeat: one heard is another node's, posing as this host
+        self.network.subscribe(C.HEARTBEAT_BASE + C.HOST_NODE_ID, self._on_foreign_heartbeat)
         self.node.tpdo.read(from_od=True)
         self.node.rpdo.read(from_od=True)
         self.node.tpdo[1].add_callback(self._on_tpdo1)
@@ -175,6 +202,7 @@ class CanopenVcu(SteeringVCU):
         assert node is not None
         with self._lock:
             generation = self._boot_generation
+            self._last_config_ns = self.clock.monotonic_ns()
         try:
             node.nmt.state = "PRE-OPERATIONAL"
             ident = {sub: int(node.sdo[0x1018][sub].raw) for sub in (1, 2, 3)}
@@ -259,6 +287,12 @@ class CanopenVcu(SteeringVCU):
                     log.exception("vcu: the disengage answering a foreign command failed")
         log.warning("vcu: a command frame from another node on 0x%03X", can_id)
 
+    def _on_foreign_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        with self._lock:
+            self._foreign += 1
+        self.counters["foreign_heartbeats"] += 1
+        log.warning("vcu: a heartbeat posing as this host on 0x%03X", can_id)
+
     def _on_emcy(self, can_id: int, data: bytearray, timestamp: float) -> None:
         if len(data) < 3:
             self.counters["rejected:emcy_short"] += 1
@@ -275,13 +309,20 @@ class CanopenVcu(SteeringVCU):
             self.counters["rejected:tpdo_length"] += 1
             return
         word, angle, pwm, fault = C.TPDO1.unpack(data)
-        switch = bool(C.decode_status(word)[1] & C.StatusBit.ENGAGE_SWITCH)
+        state, bits, _ = C.decode_status(word)
+        switch = bool(bits & C.StatusBit.ENGAGE_SWITCH)
+        host_alive = bool(bits & C.StatusBit.HOST_ALIVE)
+        override = bool(bits & C.StatusBit.OVERRIDE)
         with self._lock:
             self._tpdo1 = (word, angle, pwm, fault)
             self._tpdo_ns = self.clock.monotonic_ns()
             self._seq += 1
+            self._frames += 1
             if switch is not self._switch:
                 self._switch, self._switch_since_ns = switch, self._tpdo_ns
+                self._switch_frames = 0
+            self._switch_frames += 1
+            self._recent.append((self._tpdo_ns, state, host_alive, override, fault))
 
     def _on_tpdo2(self, pdo: Any) -> None:
         data = bytes(pdo.data)
@@ -291,6 +332,7 @@ class CanopenVcu(SteeringVCU):
         counts, torque, age, inputs = C.TPDO2.unpack(data)
         with self._lock:
             self._tpdo2 = (counts, torque, age, inputs)
+            self._recent_inputs.append((self.clock.monotonic_ns(), inputs & 0x3))
 
     # ----------------------------------------------------------------- the loop
 
@@ -341,8 +383,37 @@ class CanopenVcu(SteeringVCU):
             foreign, self._foreign = self._foreign, 0
             not_op = (self._not_op_ns is not None
                       and now - self._not_op_ns <= NOT_OPERATIONAL_HOLD_S * 1e9)
-            switch = (self._switch if now - self._switch_since_ns >= SWITCH_STABLE_S * 1e9
+            switch = (self._switch if (now - self._switch_since_ns >= SWITCH_STABLE_S * 1e9
+                                       and self._switch_frames >= SWITCH_STABLE_FRAMES)
                       else None)
+            t_win = now - int(STATUS_WORST_WINDOW_S * 1e9)
+            recent = [r for r in self._recent if r[0] >= t_win]
+            worst: tuple[C.State, bool, bool, int] | None = None
+            for _t, st_, alive_, over_, fault_ in recent:
+                worst = (st_, alive_, over_, fault_) if worst is None else (
+                    st_ if _STATE_RANK[st_] > _STATE_RANK[worst[0]] else worst[0],
+                    worst[1] and alive_, worst[2] or over_, worst[3] or fault_)
+            # an input word that does not say forward wins over the others of the window
+            not_fwd = [i for t_, i in self._recent_inputs
+                       if t_ >= t_win and i != int(C.Input.FORWARD)]
+            worst_inputs = not_fwd[-1] if not_fwd else None
+            frames, self._frames = self._frames, 0
+            since = self._last_read_ns
+            self._last_read_ns = now
+            last_config = self._last_config_ns
+        if since is not None:
+            expected = (now - since) / 1e9 / (self.settings.status_period_ms / 1000.0)
+            if frames > STATUS_RATE_FACTOR * expected + STATUS_RATE_SLACK_FRAMES:
+                foreign += 1  # more status than the VCU sends: a second sender
+                self.counters["status_rate_exceeded"] += 1
+        if (hb_state == C.NMT_PREOPERATIONAL and not configuring
+                and (last_config is None
+                     or now - last_config > RESTART_PREOP_MIN_INTERVAL_S * 1e9)):
+            # left pre-operational by someone else's NMT, or a boot-up this host missed
+            self.counters["restart_preoperational"] += 1
+            with self._lock:
+                self._needs_config = True
+            self._reconfigure()
         if hb is None:
             return None
         age = (now - hb) / 1e9
@@ -353,6 +424,12 @@ class CanopenVcu(SteeringVCU):
                              emcy_code=last_emcy, foreign_commands=foreign)
         word, angle, pwm, fault = t1
         state, bits, echo = C.decode_status(word)
+        host_alive = bool(bits & C.StatusBit.HOST_ALIVE)
+        override = bool(bits & C.StatusBit.OVERRIDE)
+        if worst is not None:  # the worst frame since the last read
+            state = worst[0] if _STATE_RANK[worst[0]] > _STATE_RANK[state] else state
+            host_alive, override, fault = host_alive and worst[1], override or worst[2], \
+                fault or worst[3]
         vstate = VcuState(int(state))
         if age > self.settings.heartbeat_timeout_s:
             vstate = VcuState.OFFLINE
@@ -360,7 +437,10 @@ class CanopenVcu(SteeringVCU):
                 and vstate is not VcuState.FAULT:
             vstate = VcuState.BOOT  # a VCU that is not operational, or says so now and then
         counts = t2[0] if t2 is not None else 0
-        inputs = C.Input(t2[3] & 0x3) if t2 is not None else C.Input(0)
+        raw_inputs = t2[3] & 0x3 if t2 is not None else 0
+        if worst_inputs is not None and worst_inputs != int(C.Input.FORWARD):
+            raw_inputs = worst_inputs
+        inputs = C.Input(raw_inputs)
         fwd, rev = bool(inputs & C.Input.FORWARD), bool(inputs & C.Input.REVERSE)
         direction = (Direction.FORWARD if fwd and not rev else
                      Direction.REVERSE if rev and not fwd else Direction.UNKNOWN)
@@ -368,9 +448,9 @@ class CanopenVcu(SteeringVCU):
             t_rx_ns=t_rx, seq=self._seq, state=vstate, actual_angle_deg=angle / C.CENTI,
             was_raw_counts=counts, pwm_duty_pct=pwm / C.CENTI, fault_code=fault,
             heartbeat_age_s=age, valve_ready=bool(bits & C.StatusBit.VALVE_READY),
-            override=bool(bits & C.StatusBit.OVERRIDE),
+            override=override,
             engage_switch=switch, emcy_code=last_emcy,
-            echo_seq=echo, host_alive=bool(bits & C.StatusBit.HOST_ALIVE),
+            echo_seq=echo, host_alive=host_alive,
             direction=direction, foreign_commands=foreign)
 
     def was_valid(self) -> bool:

@@ -99,6 +99,7 @@ class Fault(enum.IntEnum):
     WAS_STUCK = 0xFF11
     WAS_IMPLAUSIBLE_RATE = 0xFF12
     OPERATOR_OVERRIDE = 0xFF20  # disengaged by the operator (not latched)
+    NOT_FORWARD = 0xFF30  # the direction selector does not read forward (not latched)
     NOT_CONFIGURED = 0xFF40  # engage asked before limits, gains and calibration arrived
 
 
@@ -113,6 +114,7 @@ FAULT_TEXT = {
     Fault.WAS_STUCK: "wheel-angle sensor stuck while the valve drives",
     Fault.WAS_IMPLAUSIBLE_RATE: "wheel-angle sensor changes faster than the steering can",
     Fault.OPERATOR_OVERRIDE: "operator override: disengaged",
+    Fault.NOT_FORWARD: "direction selector not forward: engage refused or ended",
     Fault.NOT_CONFIGURED: "engage refused: not configured",
 }
 
@@ -420,7 +422,9 @@ def doc_text() -> str:
            "## Digital inputs", "",
            "TPDO2's fourth word (object 0x2107) carries the tractor's direction selector "
            f"(forward/reverse shuttle): bit 0 ({int(Input.FORWARD)}) forward selected, bit 1 "
-           f"({int(Input.REVERSE)}) reverse selected; both or neither: unknown.", "",
+           f"({int(Input.REVERSE)}) reverse selected; both or neither: unknown. The VCU "
+           "engages only while it reads forward and leaves ENGAGED for READY (EMCY 0xFF30) "
+           "when it does not, whatever the host commands.", "",
            "## Faults (EMCY codes)", "", "| code | name | latches | meaning |",
            "|---|---|---|---|"]
     for f in Fault:

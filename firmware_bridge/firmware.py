@@ -583,6 +583,9 @@ class VcuFirmware:
             self.override_since_ns = None
         if self.override and now > self.override_until_ns and not torque:
             self.override = False
+        # the direction selector the VCU reads itself: it steers only going forward,
+        # whatever the host (or a forged status frame) says
+        forward = (int(self.io.direction_input()) & 0x3) == int(C.Input.FORWARD)
         if self.state is C.State.ENGAGED:
             if hb_lost:
                 self._enter_fault(C.Fault.HOST_HEARTBEAT_LOST)
@@ -590,6 +593,10 @@ class VcuFirmware:
                 self._enter_fault(C.Fault.COMMAND_TIMEOUT)
             elif not self.engage_req:
                 self.state = C.State.READY
+            elif not forward:  # the selector left forward: the VCU's own interlock
+                self.state = C.State.READY
+                self.last_fault = C.Fault.NOT_FORWARD
+                self._emcy(C.Fault.NOT_FORWARD)
         elif self.state is C.State.FAULT:
             # left only by a fault reset edge once the cause is gone, to READY (an engage
             # edge in the same step is dropped: never straight to ENGAGED)
@@ -599,7 +606,7 @@ class VcuFirmware:
                 self._emcy(C.Fault.NONE)  # error reset
         elif self.state is C.State.READY and edge and self.engage_req:
             ok = (self.was_valid and not hb_lost and not cmd_lost and not self.override
-                  and not torque and self.is_configured)
+                  and not torque and self.is_configured and forward)
             if ok:
                 self.state = C.State.ENGAGED
                 self.target_rl_deg = self.angle_deg

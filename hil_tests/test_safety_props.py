@@ -591,8 +591,10 @@ class SafetyMachine(RuleBasedStateMachine):
         h.plant.was_frozen_counts = None
         h.guide.target_deg = 0.0
         h.gnss.course = "cog"
+        h.gnss.velocity_mps = 0.0  # the machine stops, the operator works the lever
+        h.plant.direction = "reverse"  # (a direction not believed is believed again
+        self.tick()  # only once the lever has moved: docs/safety.md)
         h.plant.direction = "forward"
-        h.gnss.velocity_mps = 0.0  # the machine stops, then drives forward again
         self.tick()
         h.gnss.velocity_mps = 2.0
         h.step_failures = 0

@@ -17,6 +17,7 @@ at once and the supervisor latches FAULT, keeping its memory
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import inspect
 import logging
 import signal
@@ -31,11 +32,21 @@ from typing import Any, Protocol
 from drivers.base import GnssReceiver, SteeringVCU, StereoCamera, WheelAngleSensor
 from drivers.clock import Clock
 from drivers.errors import DriverError
+from drivers.samples import SteeringCommand
 from pipeline.notify import Notifier
 from pipeline.ratekeeper import RateKeeper
+from pipeline.safety import SupervisorState
 from pipeline.step import Inputs, Outputs, Pipeline, State
 
 log = logging.getLogger("rowpilot.service")
+
+
+def _describe(exc: BaseException) -> str:
+    """``Type: message`` of an exception, even one whose ``str`` raises."""
+    try:
+        return f"{type(exc).__name__}: {exc}"
+    except Exception:
+        return type(exc).__name__
 
 SHUTDOWN_BUDGET_S = 1.0  # SIGTERM to exit, including the disengage and the flush
 SHUTDOWN_CLOSE_RESERVE_S = 0.15  # of the budget kept for closing the devices at the end
@@ -170,15 +181,21 @@ class Service:
         """An exception in the shell or the step: disengage now, latch FAULT (the
         supervisor's memory kept), count it; never raises."""
         self.counters[code] += 1
-        log.error("%s: %s: %s; disengaging", code, type(exc).__name__, exc, exc_info=exc)
+        what = _describe(exc)
+        with contextlib.suppress(Exception):
+            log.error("%s: %s; disengaging", code, what, exc_info=exc)
         try:
-            self.state = self.pipeline.after_failure(self.state, code,
-                                                     f"{type(exc).__name__}: {exc}", now_ns)
-        except Exception:  # the state cannot even be latched: a fresh one, in FAULT
-            log.exception("latching the fault failed")
-            fresh = self.pipeline.initial_state()
-            self.state = self.pipeline.after_failure(fresh, code, str(exc), now_ns)
-        self.devices.vcu.safe_state(self.state.last_command.seq)
+            self.state = self.pipeline.after_failure(self.state, code, what, now_ns)
+        except Exception:  # the state cannot be latched: FAULT by hand, counter kept
+            self.counters["latch_error"] += 1
+            st = self.state
+            seq = (st.seq + 1) % 256
+            self.state = dataclasses.replace(
+                st, seq=seq, switch_armed=False,
+                last_command=SteeringCommand(False, 0.0, seq),
+                supervisor=dataclasses.replace(st.supervisor, state=SupervisorState.FAULT,
+                                               fault_code=code))
+        self.devices.vcu.safe_state(self.state.last_command.seq)  # never raises
 
     def tick(self, now_ns: int) -> Outputs | None:
         """Collect, step, act, record. Returns the outputs (None if a part failed:

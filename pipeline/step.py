@@ -60,8 +60,8 @@ class State:
     #: forward / reverse from the receiver's own heading (dual antenna), else unknown
     gnss_direction: str = "unknown"
     #: the course over ground while moving, and whether it has turned round since the
-    #: machine last stood (the motion reversed without the selector: a wiring fault, or
-    #: rolling back): a plausibility check of the direction, never its source
+    #: selector last moved (the motion reversed without the lever: a wiring fault, a
+    #: forged selector, or rolling back): a plausibility check, never the source
     course_ref_deg: float | None = None
     motion_flipped: bool = False
     last_selector: Direction = Direction.UNKNOWN  # the VCU's last direction reading
@@ -155,14 +155,15 @@ class Pipeline:
         course_ref, flipped = state.course_ref_deg, state.motion_flipped
         if vcu_dir is not state.last_selector:  # the lever moved: the motion may turn
             course_ref, flipped = None, False
-        if new_fix and fix is not None and fix.speed_mps is not None:
-            if fix.speed_mps < sf.stop_speed_mps:
-                course_ref, flipped = None, False
-            elif fix.course_deg is not None and math.isfinite(fix.course_deg):
-                if (course_ref is not None
-                        and abs(_wrap_deg(fix.course_deg - course_ref)) > COURSE_FLIP_DEG):
-                    flipped = not flipped
-                course_ref = fix.course_deg
+        # the reference is kept across a stop (every real reversal passes through one;
+        # no tractor turns round on the spot): only the lever resets it
+        if (new_fix and fix is not None and fix.speed_mps is not None
+                and fix.speed_mps >= sf.stop_speed_mps and fix.course_deg is not None
+                and math.isfinite(fix.course_deg)):
+            if (course_ref is not None
+                    and abs(_wrap_deg(fix.course_deg - course_ref)) > COURSE_FLIP_DEG):
+                flipped = not flipped
+            course_ref = fix.course_deg
         if not health.gnss.alive:
             gnss_dir = "unknown"
         if vcu_dir is Direction.FORWARD:
@@ -171,6 +172,8 @@ class Pipeline:
             direction = "reverse"
         else:
             direction = gnss_dir
+        if gnss_dir != "unknown" and direction != gnss_dir:
+            direction = "unknown"  # the selector and the antennas disagree: believe neither
         if flipped:
             direction = "unknown"
 
