@@ -114,6 +114,15 @@ class CanRig:
             self.outs.append(out)
         return out
 
+    def engage_by_switch(self) -> None:
+        """Settle, then the operator presses and releases the cab's switch."""
+        self.tick(8)
+        self.plant.switch_pressed = True
+        self.tick()
+        self.plant.switch_pressed = False
+        self.tick(2)
+        assert self.state is S.ENGAGED and self.fw.state is C.State.ENGAGED
+
     def real_status_word(self) -> int:
         return self.fw._status_word()
 
@@ -217,12 +226,7 @@ def test_the_host_is_not_engaged_while_the_vcu_is_in_boot_under_forged_status() 
     last = {"seq": None}  # the host's last counter, read off the bus
     r.attacker.subscribe(C.RPDO1_BASE + nid, lambda _c, d, _t: last.update(
         seq=C.decode_control(C.RPDO1.unpack(bytes(d))[1])[1]))
-    r.tick(8)
-    r.plant.switch_pressed = True
-    r.tick()
-    r.plant.switch_pressed = False
-    r.tick(2)
-    assert r.state is S.ENGAGED and r.fw.state is C.State.ENGAGED
+    r.engage_by_switch()
 
     def forge(_now: int) -> None:
         if last["seq"] is None:

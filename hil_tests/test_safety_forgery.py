@@ -27,12 +27,7 @@ def test_forged_status_cannot_keep_the_host_engaged_while_the_vcu_is_in_fault() 
     r = CanRig()
     nid = r.fw.node_id
     try:
-        r.tick(8)
-        r.plant.switch_pressed = True
-        r.tick()
-        r.plant.switch_pressed = False
-        r.tick(2)
-        assert r.state is S.ENGAGED and r.fw.state is C.State.ENGAGED
+        r.engage_by_switch()
 
         def forge(word: int) -> int:  # the real frame's echo, but ENGAGED and host alive
             _state, bits, echo = C.decode_status(word)
