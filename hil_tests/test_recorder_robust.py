@@ -147,7 +147,7 @@ def test_a_writer_error_stops_the_recording_counted_and_keeps_the_file(
         t0 = time.monotonic()
         r.write_tick(inputs, outputs)
         worst = max(worst, time.monotonic() - t0)
-    assert worst < 0.05  # the loop only queues (0.1 ms), never waits
+    assert worst < MARGIN_S  # the loop only queues (0.1 ms), never waits for the writer
     assert r.stats.stopped_ticks == len(ticks[FAIL_AT:]) * 10
     assert r._queue.qsize() == 0  # nothing piles up for a writer that is gone
     took = _within(2.0, r.close)
@@ -191,7 +191,7 @@ def test_close_gives_up_on_a_stuck_writer_within_its_timeout(
     t0 = time.monotonic()
     for _ in range(rc.QUEUE_TICKS + 10):  # the queue fills: the loop drops, never waits
         r.write_tick(*ticks[1])
-    assert time.monotonic() - t0 < 0.1
+    assert time.monotonic() - t0 < MARGIN_S
     assert r.stats.dropped_ticks == 10
     monkeypatch.setattr(rc, "RECORDER_STALL_S", 0.0)
     assert not r.healthy and r.failed_reason is None  # stuck, not (yet) stopped
@@ -202,7 +202,7 @@ def test_close_gives_up_on_a_stuck_writer_within_its_timeout(
     assert r.failed and (r.failed_reason or "").startswith("writer stuck")
     t0 = time.monotonic()
     r.write_tick(*ticks[3])  # after close: counted, not queued
-    assert time.monotonic() - t0 < 0.05 and r.stats.stopped_ticks == 1
+    assert time.monotonic() - t0 < MARGIN_S and r.stats.stopped_ticks == 1
     release.set()  # the disk comes back: the writer finishes the file on its own
     thread = r._thread
     assert thread is not None
@@ -228,7 +228,7 @@ def test_a_blocking_recorder_waits_for_a_stuck_writer_only_so_long(
     took = _within(3.0, lambda: r.write_tick(*ticks[2]))  # no room: waits, then gives up
     assert 0.29 <= took < 0.3 + MARGIN_S
     assert r.failed and (r.failed_reason or "").startswith("writer stuck")
-    assert _within(1.0, lambda: r.write_tick(*ticks[3])) < 0.05
+    assert _within(1.0, lambda: r.write_tick(*ticks[3])) < MARGIN_S
     took = _within(3.0, r.close)  # the blocking default: RECORDER_BLOCKING_TIMEOUT_S
     assert took < 0.3 + MARGIN_S and r.stats.close_timeouts == 1
 
@@ -272,7 +272,7 @@ def test_path_recorder_close_gives_up_on_a_stuck_fsync(
     assert entered.wait(3)
     t0 = time.monotonic()
     _path_tick(p, 2, 40.1001, 6.0)  # the loop goes on: no second sync over a stuck one
-    assert time.monotonic() - t0 < 0.05 and p.rows == 2
+    assert time.monotonic() - t0 < MARGIN_S and p.rows == 2
     limit = pr.PATH_CLOSE_TIMEOUT_S if timeout_s is None else timeout_s
     took = _within(limit + 2.0, lambda: p.close(timeout_s))
     assert limit - 0.01 <= took < limit + MARGIN_S
