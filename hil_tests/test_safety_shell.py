@@ -108,6 +108,19 @@ def test_a_held_switch_never_engages_without_a_release_first() -> None:
     assert rig.state is S.ENGAGED
 
 
+def test_a_status_without_the_switch_is_not_a_release() -> None:
+    """A VCU still booting reports no switch (None): that arms nothing, so the held
+    switch is no press once the switch is reported again."""
+    rig = Rig()
+    rig.vcu.engage_switch = True  # held since before the start
+    rig.tick(3)
+    rig.vcu.engage_switch = None  # type: ignore[assignment]
+    rig.tick(2)
+    rig.vcu.engage_switch = True
+    rig.tick(3)
+    assert rig.state is not S.ENGAGED and rig.vcu.state is not VcuState.ENGAGED
+
+
 def test_a_failed_status_read_is_not_a_release() -> None:
     rig = Rig()
     rig.engage()
