@@ -33,6 +33,7 @@ from drivers.samples import (
     SteeringCommand,
     VcuStatus,
     WheelAngle,
+    all_finite,
 )
 
 log = logging.getLogger(__name__)
@@ -175,10 +176,6 @@ class StereoCamera(Device):
     def _latest(self) -> DepthFrame | None: ...
 
 
-def _finite_or_none(*values: float | None) -> bool:
-    return all(v is None or math.isfinite(v) for v in values)
-
-
 class GnssReceiver(Device):
     """A GNSS receiver; fixes are merged from the sentences of one epoch."""
 
@@ -192,7 +189,7 @@ class GnssReceiver(Device):
         fix = self._guard("latest fix", self._latest)
         if fix is None:
             return None
-        if not _finite_or_none(fix.lat_deg, fix.lon_deg, fix.alt_m, fix.speed_mps, fix.hdop):
+        if not all_finite(fix.lat_deg, fix.lon_deg, fix.alt_m, fix.speed_mps, fix.hdop):
             raise self.reject("not_finite", "fix has a non-finite field")
         if fix.lat_deg is not None and not -90 <= fix.lat_deg <= 90:
             raise self.reject("range", f"latitude {fix.lat_deg} out of range")

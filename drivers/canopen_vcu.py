@@ -69,6 +69,19 @@ class Emcy:
         return C.fault_name(self.code)
 
 
+def _worst_of(latest: tuple[C.State, bool, bool, int],
+              frames: list[tuple[int, C.State, bool, bool, int]]
+              ) -> tuple[C.State, bool, bool, int]:
+    """(state, host alive, override, fault) of the newest status frame, made as bad as
+    the worst of ``frames`` (t_ns, state, host alive, override, fault) says."""
+    state, alive, override, fault = latest
+    for _t, st, al, ov, fa in frames:
+        if _STATE_RANK[st] > _STATE_RANK[state]:
+            state = st
+        alive, override, fault = alive and al, override or ov, fault or fa
+    return state, alive, override, fault
+
+
 def parameter_writes(s: CanopenVcuSettings, was: WasCalibration | None
                      ) -> list[tuple[int, int, int, str]]:
     """(index, sub, raw value, name) of everything pushed at bring-up."""
@@ -388,15 +401,9 @@ class CanopenVcu(SteeringVCU):
                       else None)
             t_win = now - int(STATUS_WORST_WINDOW_S * 1e9)
             recent = [r for r in self._recent if r[0] >= t_win]
-            worst: tuple[C.State, bool, bool, int] | None = None
-            for _t, st_, alive_, over_, fault_ in recent:
-                worst = (st_, alive_, over_, fault_) if worst is None else (
-                    st_ if _STATE_RANK[st_] > _STATE_RANK[worst[0]] else worst[0],
-                    worst[1] and alive_, worst[2] or over_, worst[3] or fault_)
             # an input word that does not say forward wins over the others of the window
             not_fwd = [i for t_, i in self._recent_inputs
                        if t_ >= t_win and i != int(C.Input.FORWARD)]
-            worst_inputs = not_fwd[-1] if not_fwd else None
             frames, self._frames = self._frames, 0
             since = self._last_read_ns
             self._last_read_ns = now
@@ -424,12 +431,9 @@ class CanopenVcu(SteeringVCU):
                              emcy_code=last_emcy, foreign_commands=foreign)
         word, angle, pwm, fault = t1
         state, bits, echo = C.decode_status(word)
-        host_alive = bool(bits & C.StatusBit.HOST_ALIVE)
-        override = bool(bits & C.StatusBit.OVERRIDE)
-        if worst is not None:  # the worst frame since the last read
-            state = worst[0] if _STATE_RANK[worst[0]] > _STATE_RANK[state] else state
-            host_alive, override, fault = host_alive and worst[1], override or worst[2], \
-                fault or worst[3]
+        state, host_alive, override, fault = _worst_of(
+            (state, bool(bits & C.StatusBit.HOST_ALIVE), bool(bits & C.StatusBit.OVERRIDE),
+             fault), recent)
         vstate = VcuState(int(state))
         if age > self.settings.heartbeat_timeout_s:
             vstate = VcuState.OFFLINE
@@ -437,10 +441,7 @@ class CanopenVcu(SteeringVCU):
                 and vstate is not VcuState.FAULT:
             vstate = VcuState.BOOT  # a VCU that is not operational, or says so now and then
         counts = t2[0] if t2 is not None else 0
-        raw_inputs = t2[3] & 0x3 if t2 is not None else 0
-        if worst_inputs is not None and worst_inputs != int(C.Input.FORWARD):
-            raw_inputs = worst_inputs
-        inputs = C.Input(raw_inputs)
+        inputs = C.Input(not_fwd[-1] if not_fwd else t2[3] & 0x3 if t2 is not None else 0)
         fwd, rev = bool(inputs & C.Input.FORWARD), bool(inputs & C.Input.REVERSE)
         direction = (Direction.FORWARD if fwd and not rev else
                      Direction.REVERSE if rev and not fwd else Direction.UNKNOWN)

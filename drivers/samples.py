@@ -146,6 +146,12 @@ class GnssFix:
         return self.lat_deg is not None and self.lon_deg is not None and self.quality > 0
 
 
+def all_finite(*values: float | None) -> bool:
+    """Every value given is finite or None (absent): the check at every boundary
+    where a number from outside enters."""
+    return all(v is None or math.isfinite(v) for v in values)
+
+
 class VcuState(enum.IntEnum):
     """State of the steering VCU (low bits of its status word)."""
 

@@ -170,15 +170,11 @@ def _blockers(c: Conditions, mem: SupervisorMemory, t_ns: int) -> list[tuple[str
             and 0 <= c.speed_mps < c.min_speed_mps:
         out.append(("speed_out_of_range", f"speed {c.speed_mps:.2f} m/s"))
     as_if_engaged = replace(mem, vcu_was_engaged=False, unconfirmed_ticks=0)
-    for e in _disable_events(c, as_if_engaged, t_ns):
-        out.append((e.code, e.message))
-    seen: set[str] = set()
-    unique = []
-    for code, msg in out:
-        if code not in seen:
-            seen.add(code)
-            unique.append((code, msg))
-    return unique
+    out += [(e.code, e.message) for e in _disable_events(c, as_if_engaged, t_ns)]
+    first: dict[str, str] = {}
+    for code, msg in out:  # each code once, with its first message
+        first.setdefault(code, msg)
+    return list(first.items())
 
 
 def _disable_events(c: Conditions, mem: SupervisorMemory, t_ns: int) -> list[Event]:

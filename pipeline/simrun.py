@@ -397,8 +397,6 @@ def _reaction(run: SimRun, f: Any) -> dict[str, Any]:
         out["first_tick_s"] = round((ticks[0][0] - onset) / NS_PER_S, 3)
     before = [md for tn, md in zip(t.t_ns, t.mode, strict=True) if tn < onset]
     mode0 = before[-1] if before else "none"
-    engaged0 = bool(t.state) and any(tn < onset and st == "ENGAGED"
-                                     for tn, st in zip(t.t_ns, t.state, strict=True))
 
     def first(pred: Callable[[str, str], bool]) -> int | None:
         for tn, st, md in ticks:
@@ -413,8 +411,9 @@ def _reaction(run: SimRun, f: Any) -> dict[str, Any]:
         return out
 
     disengaged = first(lambda st, md: st != "ENGAGED")
-    faulted0 = bool(before) and next(st for tn, st in zip(reversed(t.t_ns), reversed(t.state),
-                                                          strict=True) if tn < onset) == "FAULT"
+    states0 = [st for tn, st in zip(t.t_ns, t.state, strict=True) if tn < onset]
+    engaged0 = "ENGAGED" in states0
+    faulted0 = bool(states0) and states0[-1] == "FAULT"
     vcu_engaged_after = next((tn for tn, st, _ in w.vcu.state_log
                               if tn >= onset and st == "ENGAGED"), None)
     host_engaged_after = first(lambda st, md: st == "ENGAGED")
@@ -533,7 +532,6 @@ def _reaction(run: SimRun, f: Any) -> dict[str, Any]:
                  and st != "ENGAGED"]
         return done("not_used_no_effect" if not moved else "disengaged",
                     None if not moved else moved[0])
-    del engaged0
     return done("disengaged", disengaged)
 
 

@@ -11,11 +11,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
-from drivers.samples import Direction, SteeringCommand, VcuState
+from drivers.samples import Direction, SteeringCommand, VcuState, all_finite
 from firmware_bridge.contract import ENGAGE_CONFIRM_TICKS
 from pipeline.config.machine import MachineConfig
 from pipeline.control import limit
-from pipeline.guidance.core import GuidanceEstimate, GuidanceMemory, Guide
+from pipeline.guidance.core import GuidanceEstimate, GuidanceMemory, Guide, finite_estimate
 from pipeline.health import InputSpec, assess
 from pipeline.inputs import Health, Inputs
 from pipeline.safety import (
@@ -37,10 +37,6 @@ COURSE_FLIP_DEG = 120.0  # no vehicle turns this far between two fixes: the moti
 
 def _wrap_deg(a: float) -> float:
     return (a + 180.0) % 360.0 - 180.0
-
-
-def _finite(*values: float | None) -> bool:
-    return all(v is None or math.isfinite(v) for v in values)
 
 
 @dataclass(frozen=True)
@@ -146,7 +142,7 @@ class Pipeline:
         if new_fix and fix is not None and fix.speed_mps is not None:
             if (fix.course_deg is not None and fix.heading_deg is not None
                     and fix.speed_mps >= sf.stop_speed_mps
-                    and _finite(fix.course_deg, fix.heading_deg)):
+                    and all_finite(fix.course_deg, fix.heading_deg)):
                 gnss_dir = ("forward" if abs(_wrap_deg(fix.course_deg - fix.heading_deg))
                             < DUAL_ANTENNA_FORWARD_DEG else "reverse")
             elif fix.speed_mps < sf.stop_speed_mps:
@@ -203,10 +199,7 @@ class Pipeline:
 
         gmem, est = self.guide.update(state.guidance, inp, health, speed, now_ns)
 
-        if est.ok and not _finite(est.lateral_offset_m, est.heading_error_rad,
-                                  est.target_angle_deg):
-            est = replace(est, ok=False, reason="non_finite_guidance",
-                          target_angle_deg=None)
+        est = finite_estimate(est, now_ns)  # whatever guide this is (a no-op on a checked one)
         was_ok = health.was.alive and inp.was is not None and inp.was.valid
         # the engage switch: a press is "pressed" after a "released", both read from a
         # fresh VCU status that carries the switch; a failed, stale or switchless read

@@ -8,11 +8,12 @@ law asks for. It is pure: its memory is passed in and returned.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
 from typing import Any, Protocol
 
 from pipeline.inputs import Health, Inputs
-from pipeline.safety import Event
+from pipeline.safety import Event, Severity
 
 
 @dataclass(frozen=True)
@@ -44,6 +45,32 @@ class GuidanceEstimate:
     observation: Any = None
     events: tuple[Event, ...] = ()
     detail: Any = None
+
+
+STEERING_FIELDS = ("lateral_offset_m", "heading_error_rad", "target_angle_deg")
+NUMBER_FIELDS = (*STEERING_FIELDS, "quality")
+
+
+def _finite(v: Any) -> bool:  # a real number, finite (not a bool-like stray)
+    return isinstance(v, (int, float)) and math.isfinite(v)
+
+
+def finite_estimate(est: GuidanceEstimate, now_ns: int) -> GuidanceEstimate:
+    """``est``, or, when a number in it is not finite (or ``ok`` lacks one of the
+    steering numbers), the same with those numbers None, ``ok=False`` and an event."""
+    bad = [n for n in NUMBER_FIELDS if getattr(est, n) is not None
+           and not _finite(getattr(est, n))]
+    missing = [n for n in STEERING_FIELDS if getattr(est, n) is None] if est.ok else []
+    if not bad and not missing:
+        return est
+    cleared: dict[str, Any] = {n: None for n in bad}
+    if not est.ok and not any(n in STEERING_FIELDS for n in bad):
+        return replace(est, **cleared)  # a NaN quality on a not-ok estimate: just drop it
+    what = ", ".join([*(f"{n} not finite" for n in bad), *(f"no {n}" for n in missing)])
+    ev = Event(now_ns, "guidance_nonfinite", Severity.WARNING,
+               f"{est.mode} guidance: {what}; not steered on")
+    return replace(est, ok=False, mode="none", reason="guidance_nonfinite",
+                   events=(*est.events, ev), **cleared)
 
 
 class Guide(Protocol):

@@ -27,6 +27,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from drivers.samples import all_finite
 from pipeline.config.machine import FusionConfig
 from pipeline.guidance.rtk import wrap
 
@@ -58,10 +59,6 @@ class FilterState:
         return float(math.sqrt(max(self.P[2, 2], 0.0)))
 
 
-def _all_finite(*values: float | None) -> bool:
-    return all(v is None or math.isfinite(v) for v in values)
-
-
 def is_finite(s: FilterState) -> bool:
     """Every element of the state and its covariance is finite."""
     return bool(np.isfinite(s.x).all() and np.isfinite(s.p).all())
@@ -80,7 +77,7 @@ def predict(s: FilterState, cfg: FusionConfig, now_ns: int, speed_mps: float,
         return replace(s, t_ns=now_ns)
     dt = max(0.0, (now_ns - s.t_ns) / 1e9)
     e, psi, b = s.x
-    if not _all_finite(speed_mps, yaw_rate_rad_s, curvature_per_m):
+    if not all_finite(speed_mps, yaw_rate_rad_s, curvature_per_m):
         # unknown motion: none (the process noise still grows the covariance)
         s = replace(s, rejected_nonfinite=s.rejected_nonfinite + 1)
         speed_mps, yaw_rate_rad_s, curvature_per_m = 0.0, 0.0, 0.0
@@ -143,7 +140,7 @@ def measure_vision(s: FilterState, cfg: FusionConfig, offset_m: float, heading_r
     """Vision's offset of the control point from the rows (m, left positive),
     measured ``x_anchor_m`` ahead along the vehicle's axis (so it reads
     ``e - b + psi * x_anchor_m``), and its heading error (rad)."""
-    if not _all_finite(offset_m, heading_rad, quality, x_anchor_m):
+    if not all_finite(offset_m, heading_rad, quality, x_anchor_m):
         return replace(s, gated_vision=s.gated_vision + 1,
                        rejected_nonfinite=s.rejected_nonfinite + 1), False
     sig = vision_sigma(cfg, quality)
@@ -166,7 +163,7 @@ def measure_vision(s: FilterState, cfg: FusionConfig, offset_m: float, heading_r
 
 def measure_rtk(s: FilterState, cfg: FusionConfig, offset_m: float, heading_rad: float | None,
                 sigma_m: float) -> tuple[FilterState, bool]:
-    if not _all_finite(offset_m, heading_rad, sigma_m):
+    if not all_finite(offset_m, heading_rad, sigma_m):
         return replace(s, gated_rtk=s.gated_rtk + 1,
                        rejected_nonfinite=s.rejected_nonfinite + 1), False
     sig = max(sigma_m, cfg.rtk_sigma_min_m)

@@ -27,7 +27,7 @@ from pipeline import control
 from pipeline.config.loader import read_regular
 from pipeline.config.machine import MachineConfig
 from pipeline.guidance import fusion
-from pipeline.guidance.core import GuidanceEstimate, GuidanceMemory
+from pipeline.guidance.core import GuidanceEstimate, GuidanceMemory, finite_estimate
 from pipeline.guidance.lines import LocalFrame, Polyline, build_line
 from pipeline.guidance.rtk import RtkMemory, RtkReading, read_fix
 from pipeline.guidance.vision import VisionMemory, VisionReading, read_camera
@@ -39,32 +39,6 @@ if TYPE_CHECKING:
     from pipeline.step import Health, Inputs
 
 log = logging.getLogger("rowpilot.guidance")
-
-STEERING_FIELDS = ("lateral_offset_m", "heading_error_rad", "target_angle_deg")
-NUMBER_FIELDS = (*STEERING_FIELDS, "quality")
-
-
-def _finite(v: Any) -> bool:
-    return isinstance(v, (int, float)) and math.isfinite(v)
-
-
-def finite_estimate(est: GuidanceEstimate, now_ns: int) -> GuidanceEstimate:
-    """``est``, or, when a number in it is not finite (or ``ok`` lacks one of the
-    steering numbers), the same with those numbers None, ``ok=False`` and an event."""
-    bad = [n for n in NUMBER_FIELDS if getattr(est, n) is not None
-           and not _finite(getattr(est, n))]
-    missing = [n for n in STEERING_FIELDS if getattr(est, n) is None] if est.ok else []
-    if not bad and not missing:
-        return est
-    cleared: dict[str, Any] = {n: None for n in bad}
-    if not est.ok and not any(n in STEERING_FIELDS for n in bad):
-        return replace(est, **cleared)  # a NaN quality on a not-ok estimate: just drop it
-    what = ", ".join([*(f"{n} not finite" for n in bad), *(f"no {n}" for n in missing)])
-    ev = Event(now_ns, "guidance_nonfinite", Severity.WARNING,
-               f"{est.mode} guidance: {what}; not steered on")
-    return replace(est, ok=False, mode="none", reason="guidance_nonfinite",
-                   events=(*est.events, ev), **cleared)
-
 
 class CheckedGuide:
     """Base of every guide: ``update`` is :meth:`estimate` with
