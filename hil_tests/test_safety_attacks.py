@@ -317,3 +317,41 @@ def test_second_reboot_during_reconfiguration_is_configured_again(monkeypatch) -
         assert st.state is VcuState.READY, "never reconfigured after the second reboot"
     finally:
         close_all()
+
+
+# ------------------------------------------------ the driver's view of the VCU's frames
+
+
+def _ready_rig() -> CanRig:
+    r = CanRig()
+    r.tick(8)
+    assert r.state is S.READY
+    return r
+
+
+def test_a_fault_frame_is_not_hidden_by_the_frames_after_it() -> None:
+    """Over a tick the worst status frame wins: a FAULT report followed by READY ones
+    reads FAULT (one forged frame at most makes the host give up, never go on)."""
+    r = _ready_rig()
+    r.fake_tpdo1(C.status_word(C.State.FAULT, C.StatusBit.VALVE_READY, 0))
+    r.clock.advance(0.05)  # two or more of the VCU's own READY frames after it
+    st = r.vcu.status()
+    assert st is not None and st.state is VcuState.FAULT
+
+
+def test_a_not_operational_heartbeat_is_believed_over_the_ones_after_it() -> None:
+    r = _ready_rig()
+    r.attacker.send_message(C.HEARTBEAT_BASE + r.fw.node_id, bytes([C.NMT_PREOPERATIONAL]))
+    r.clock.advance(0.05)  # the VCU's own operational heartbeats since
+    st = r.vcu.status()
+    assert st is not None and st.state is VcuState.BOOT
+
+
+def test_status_frames_beyond_the_vcu_s_rate_are_another_node() -> None:
+    """A copy of every real status frame, word for word: nothing in the content is
+    wrong, only the count; the host raises FAULT."""
+    r = _ready_rig()
+    r.shadow = lambda w: w
+    r.tick(2)
+    assert r.state is S.FAULT
+    assert r.svc.state.supervisor.fault_code == "vcu_foreign_command"

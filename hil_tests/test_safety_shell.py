@@ -365,3 +365,27 @@ def test_the_shutdown_budget_holds_with_a_hung_recorder() -> None:
     assert took < SHUTDOWN_BUDGET_S + 1.0
     vcu = svc.devices.vcu
     assert isinstance(vcu, MockVcu) and vcu.sent[-1].engage is False
+
+
+def test_a_fresh_state_is_disarmed_so_a_held_switch_is_no_press() -> None:
+    """What a restart starts from: the switch not armed, whatever else is ready."""
+    from pipeline.step import State
+
+    rig = Rig()
+    rig.tick(3)
+    rig.vcu.engage_switch = True  # held through the restart
+    rig.svc.state = dataclasses.replace(rig.svc.state, switch_armed=State().switch_armed)
+    rig.tick(3)
+    assert rig.state is not S.ENGAGED and rig.vcu.state is not VcuState.ENGAGED
+
+
+def test_a_guide_that_is_not_checked_is_checked_by_the_step() -> None:
+    """The step applies the guides' final finiteness check to whatever guide it has:
+    a NaN offset with a valid angle is no guidance."""
+    rig = Rig()
+    rig.guide.offset = math.nan
+    rig.tick(3)
+    rig.press()
+    rig.tick()
+    assert rig.state is not S.ENGAGED and rig.vcu.state is not VcuState.ENGAGED
+    assert "no_guidance" in rig.svc.state.supervisor.last_blockers

@@ -741,3 +741,25 @@ def test_status_confirms_an_engage_with_the_hosts_counter_within_the_confirm_tic
     h.frame(False, stranger_seq, net=h.stranger)  # not + 1: disengages, but is no echo
     h.run(0.03)
     assert h.status()[0] is C.State.FAULT and h.status()[2] == host_seq
+
+
+def test_the_vcu_steers_only_while_its_own_selector_reads_forward() -> None:
+    """Whatever the host commands (or a forged status tells the host): no engage while
+    the selector is not forward, and an engagement ends when it leaves forward."""
+    h = ready_raw()
+    h.plant.direction = "reverse"
+    seen: list[C.State] = []
+    watch = h.clock.every(0.001, lambda _now: seen.append(h.fw.state), "watch")
+    h.engage = True
+    h.run(0.6)
+    watch.active = False
+    assert C.State.ENGAGED not in seen and h.fw.rejected["sequence"] == 0
+    h.plant.direction = "forward"
+    h.engage = False
+    h.run(0.4)
+    h.engage = True
+    h.run(0.4)
+    assert h.fw.state is C.State.ENGAGED
+    h.plant.direction = "unknown"
+    h.run(0.05)
+    assert h.fw.state is C.State.READY and h.fw.last_fault is C.Fault.NOT_FORWARD
