@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 PIP := $(PY) -m pip --disable-pip-version-check -q
 
-.PHONY: demo test lint typecheck unit bench system-deps clean replay-fixture opencv-samples
+.PHONY: demo test lint typecheck unit bench mutation system-deps clean replay-fixture opencv-samples
 
 $(VENV)/.runtime: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -61,6 +61,13 @@ replay-fixture: $(VENV)/.runtime
 	$(VENV)/bin/rowpilot sim --scenario config/scenarios/replay-fixture.yaml --kernels numpy \
 	  --record hil_tests/data/replay-fused.mcap
 	$(VENV)/bin/rowpilot replay hil_tests/data/replay-fused.mcap --check
+
+## mutation: mutation testing of the safety-critical modules (bench/mutation.toml); a
+## table of killed and surviving mutants and every survivor with file and line. Bench
+## time (about an hour on 2 cores), not CI's: CI runs the fixed sample
+## (hil_tests/test_mutation_sample.py).
+mutation: $(VENV)/.test
+	$(PY) bench/mutation.py
 
 ## bench: the timed figures (loop jitter, perception against its baseline, daemon/VCU loss,
 ## the shutdown budget)

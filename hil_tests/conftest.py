@@ -10,6 +10,15 @@ import os
 from pathlib import Path
 
 import pytest
+from hypothesis import Phase, settings
+
+if os.environ.get("ROWPILOT_MUTATION"):
+    # bench/mutation.py: every mutant sees the same examples (derandomised, no database)
+    # and a failing one is a kill at once (no shrinking), so that a run is repeatable
+    # and a mutant that breaks a property costs seconds, not minutes.
+    settings.register_profile("mutation", derandomize=True, database=None,
+                              phases=[Phase.explicit, Phase.generate])
+    settings.load_profile("mutation")
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "config"

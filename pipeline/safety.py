@@ -139,8 +139,8 @@ def latch_fault(mem: SupervisorMemory, code: str, message: str, t_ns: int
         return replace(mem, pending=(*mem.pending, Event(t_ns, code, Severity.WARNING,
                                                          message)))
     alarm = Event(t_ns, "alarm", Severity.WARNING, f"disengaged: {code}")
+    # (the engaged-only counters need no reset: the next tick in FAULT clears them)
     return replace(mem, state=SupervisorState.FAULT, since_ns=t_ns, fault_code=code,
-                   vcu_was_engaged=False, unconfirmed_ticks=0,
                    pending=(*mem.pending,
                             Event(t_ns, code, Severity.IMMEDIATE_DISABLE, message), alarm))
 
@@ -169,7 +169,9 @@ def _blockers(c: Conditions, mem: SupervisorMemory, t_ns: int) -> list[tuple[str
     if c.speed_mps is not None and math.isfinite(c.speed_mps) \
             and 0 <= c.speed_mps < c.min_speed_mps:
         out.append(("speed_out_of_range", f"speed {c.speed_mps:.2f} m/s"))
-    as_if_engaged = replace(mem, vcu_was_engaged=False, unconfirmed_ticks=0)
+    # not "left ENGAGED on its own": that is no reason against engaging. (The stored
+    # unconfirmed count is always below confirm_ticks: reaching it is a FAULT.)
+    as_if_engaged = replace(mem, vcu_was_engaged=False)
     out += [(e.code, e.message) for e in _disable_events(c, as_if_engaged, t_ns)]
     first: dict[str, str] = {}
     for code, msg in out:  # each code once, with its first message
@@ -312,7 +314,6 @@ def supervise(mem: SupervisorMemory, c: Conditions, t_ns: int
         last_blockers=blocker_codes,
         unconfirmed_ticks=unconfirmed if engaged else 0,
         uncommanded_ticks=uncommanded,
-        pending=(),
     )
     return new, Decision(state, engaged, hold_last, hold_straight, tuple(events),
                          blocker_codes, fault_reset)
