@@ -367,7 +367,7 @@ def test_off_the_line_disengages_at_once_and_blocks_engaging() -> None:
     """The step reports the vehicle more than ``safety.max_offset_m`` off the line
     (or ``max_heading_error_deg`` across it) as ``off_line``: a wrong or broken line
     is not steered to."""
-    from drivers.samples import VcuState
+    from drivers.samples import Direction, VcuState
     from pipeline.safety import Conditions, Severity, SupervisorMemory, SupervisorState, supervise
 
     def cond(off_line: str = "", engage: bool = False) -> Conditions:
@@ -376,7 +376,9 @@ def test_off_the_line_disengages_at_once_and_blocks_engaging() -> None:
             was_ok=True, speed_mps=2.0, min_speed_mps=0.5, max_speed_mps=4.0,
             stop_speed_mps=0.2, guidance_ok=True, guidance_reason="ok", overruns=0,
             max_overruns=2, operator_engage=engage, operator_disengage=False,
-            off_line=off_line)
+            off_line=off_line, command_ok=True, extra=(), vcu_confirms=True, vcu_echo_ok=True,
+            vcu_host_alive=True, direction=Direction.FORWARD, confirm_ticks=2,
+            foreign_command=False)
 
     engaged = SupervisorMemory(state=SupervisorState.ENGAGED, vcu_was_engaged=True)
     mem, d = supervise(engaged, cond(), 0)

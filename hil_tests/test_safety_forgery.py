@@ -73,7 +73,7 @@ def test_no_engage_when_the_antennas_say_reverse_and_the_selector_forward() -> N
     rig.tick()
     print("\nhost", rig.state.name, "blockers", rig.svc.state.supervisor.last_blockers,
           "gnss_direction", rig.svc.state.gnss_direction)
-    assert rig.svc.state.gnss_direction == "reverse"  # the receiver knows
+    assert rig.svc.state.gnss_direction is Direction.REVERSE  # the receiver knows
     assert rig.state is not S.ENGAGED, "engaged while the dual antenna says reversing"
 
 

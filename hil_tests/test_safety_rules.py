@@ -12,7 +12,7 @@ from typing import Any
 
 import pytest
 
-from drivers.samples import VcuState
+from drivers.samples import Direction, VcuState
 from pipeline.safety import (
     UNCOMMANDED_TICKS,
     Conditions,
@@ -36,7 +36,9 @@ def good(**kw: Any) -> Conditions:
         vcu_alive=True, vcu_state=VcuState.READY, vcu_fault_code=0, vcu_override=False,
         was_ok=True, speed_mps=2.0, min_speed_mps=0.5, max_speed_mps=4.0,
         stop_speed_mps=0.2, guidance_ok=True, guidance_reason="rtk_fixed", overruns=0,
-        max_overruns=3, operator_engage=False, operator_disengage=False,
+        max_overruns=3, operator_engage=False, operator_disengage=False, command_ok=True,
+        extra=(), off_line="", vcu_confirms=True, vcu_echo_ok=True, vcu_host_alive=True,
+        direction=Direction.FORWARD, confirm_ticks=2, foreign_command=False,
     )
     base.update(kw)
     return Conditions(**base)
@@ -153,19 +155,18 @@ def test_engaging_with_a_negative_speed_is_refused_as_reverse() -> None:
 
 
 @pytest.mark.parametrize(("direction", "code", "message"), [
-    ("reverse", "reverse", "reversing"),
-    ("unknown", "direction_unknown", "direction of travel unknown"),
-    ("sideways", "direction_unknown", "direction of travel unknown"),
+    (Direction.REVERSE, "reverse", "reversing"),
+    (Direction.UNKNOWN, "direction_unknown", "direction of travel unknown"),
 ])
 def test_engaging_is_refused_unless_the_direction_is_known_forward(
-        direction: str, code: str, message: str) -> None:
+        direction: Direction, code: str, message: str) -> None:
     d = refused(good(direction=direction))
     assert d.blockers == (code,)
     assert event(d, code).message == message
 
 
 def test_reversing_with_a_negative_speed_is_one_reverse_blocker_not_two() -> None:
-    d = refused(good(direction="reverse", speed_mps=-1.0))
+    d = refused(good(direction=Direction.REVERSE, speed_mps=-1.0))
     assert d.blockers == ("reverse",)
     assert codes(d).count("reverse") == 1
 
@@ -261,8 +262,8 @@ def test_engaged_and_confirmed_the_supervisor_keeps_steering() -> None:
     (dict(vcu_state=VcuState.READY), "vcu_disengaged", "VCU left ENGAGED on its own"),
     (dict(was_ok=False), "was_invalid", "wheel-angle sensor not valid"),
     (dict(overruns=3), "loop_overrun", "3 deadlines missed in a row"),
-    (dict(direction="reverse"), "reverse", "reversing"),
-    (dict(direction="unknown"), "direction_unknown", "direction of travel unknown"),
+    (dict(direction=Direction.REVERSE), "reverse", "reversing"),
+    (dict(direction=Direction.UNKNOWN), "direction_unknown", "direction of travel unknown"),
     (dict(speed_mps=None), "no_speed", "speed unknown"),
     (dict(speed_mps=-0.5), "reverse", "reversing"),
     (dict(speed_mps=4.5), "overspeed", "speed 4.50 m/s"),
@@ -322,7 +323,8 @@ def test_engaged_the_supervisor_passes_on_the_guide_s_and_latched_events() -> No
 
 
 def test_reversing_while_engaged_is_one_reverse_event() -> None:
-    _, d = engaged_then(good(vcu_state=VcuState.ENGAGED, direction="reverse", speed_mps=-1.0))
+    _, d = engaged_then(good(vcu_state=VcuState.ENGAGED, direction=Direction.REVERSE,
+                             speed_mps=-1.0))
     assert codes(d).count("reverse") == 1
 
 

@@ -440,7 +440,7 @@ def test_standing_the_antennas_say_nothing_about_the_next_motion() -> None:
     rig.tick(2)
     rig.speed = 0.0
     rig.tick()
-    assert rig.state.gnss_direction == "unknown"
+    assert rig.state.gnss_direction is Direction.UNKNOWN
 
 
 def test_the_antennas_direction_is_forgotten_when_the_fix_is_lost() -> None:
@@ -448,10 +448,10 @@ def test_the_antennas_direction_is_forgotten_when_the_fix_is_lost() -> None:
     rig.selector = Direction.UNKNOWN
     rig.course, rig.heading = 90.0, 90.0
     rig.tick(2)
-    assert rig.state.gnss_direction == "forward"
+    assert rig.state.gnss_direction is Direction.FORWARD
     rig.gnss_on = False
     rig.tick(3)
-    assert rig.state.gnss_direction == "unknown"
+    assert rig.state.gnss_direction is Direction.UNKNOWN
 
 
 def test_a_course_that_turns_round_without_the_lever_is_direction_unknown() -> None:
@@ -569,3 +569,208 @@ def test_outputs_report_which_inputs_are_alive() -> None:
     rig.gnss_on = False
     out = rig.tick(3)
     assert out.inputs_alive == (False, False, True, True)
+
+
+# ------------------------------------------------------------------ more rules
+
+
+@pytest.mark.parametrize(("a", "want"), [(0.0, 0.0), (179.0, 179.0), (180.0, -180.0),
+                                         (-180.0, -180.0), (190.0, -170.0), (-190.0, 170.0),
+                                         (725.0, 5.0)])
+def test_angle_differences_are_wrapped_into_minus_180_to_180(a: float, want: float) -> None:
+    from pipeline.step import _wrap_deg
+    assert _wrap_deg(a) == pytest.approx(want)
+
+
+def test_an_input_that_raised_is_counted_against_that_input_only() -> None:
+    rig = Rig()
+    rig.tick(errors=("gnss:DriverTimeoutError: no data: port /dev/ttyACM0",))
+    h = rig.state.health
+    assert (h.camera.errors, h.gnss.errors, h.vcu.errors, h.was.errors) == (0, 1, 0, 0)
+    rig.tick(errors=("camera:X", "vcu:Y", "was:Z"))
+    h = rig.state.health
+    assert (h.camera.errors, h.gnss.errors, h.vcu.errors, h.was.errors) == (1, 1, 1, 1)
+
+
+def test_a_receiver_repeating_its_last_fix_with_fresh_stamps_loses_the_speed() -> None:
+    """A frozen receiver (same sentence, new receive times) is no speed once its last
+    new fix is older than speed_hold_s, whatever the stamps say."""
+    rig = Rig()
+    rig.tick(2)
+    frozen = rig.n
+    speeds = []
+    for _ in range(4):
+        rig.t += TICK_NS
+        inp = rig.inputs()
+        assert inp.fix is not None
+        inp = dataclasses.replace(inp, fix=dataclasses.replace(inp.fix, seq=frozen))
+        rig.state, out = rig.p.step(rig.state, inp, rig.t)
+        speeds.append(out.speed_mps)
+    assert speeds[0] == pytest.approx(2.0)  # 0.2 s since the last new fix: held
+    assert speeds[1:] == [None, None, None]
+
+
+def test_two_fixes_stamped_at_the_same_instant_are_one_speed_sample() -> None:
+    rig = Rig()
+    rig.tick(2)
+    rig.t += TICK_NS // 2
+    inp = rig.inputs()
+    assert inp.fix is not None
+    same_t = dataclasses.replace(inp.fix, t_rx_ns=rig.state.fix_t_ns)
+    rig.state, out = rig.p.step(rig.state, dataclasses.replace(inp, fix=same_t), rig.t)
+    assert out.speed_mps == pytest.approx(2.0) and rig.state.accel_mps2 == 0.0
+
+
+def test_the_acceleration_is_a_first_order_filter_of_the_fix_to_fix_acceleration() -> None:
+    rig = Rig()
+    rig.tick(2)
+    rig.speed = 2.2  # +1 m/s2
+    rig.tick()
+    rig.speed = 2.2  # 0 m/s2: the filter halves what it had
+    rig.tick()
+    assert rig.state.accel_mps2 == pytest.approx(0.25)
+    rig.speed = 2.1  # -0.5 m/s2
+    rig.tick()
+    assert rig.state.accel_mps2 == pytest.approx(0.5 * (0.25 - 0.5))
+
+
+def test_from_a_standstill_an_accelerating_machine_is_extrapolated_forward() -> None:
+    rig = Rig()
+    rig.speed = 0.0
+    rig.tick(2)
+    rig.state = dataclasses.replace(rig.state, accel_mps2=1.0)
+    out = rig.tick()
+    # the new fix says 0 again: the filter halves the 1 m/s2, over the fix's 10 ms age
+    assert out.speed_mps == pytest.approx(0.5 * 0.01)
+
+
+def test_an_extrapolation_that_would_reverse_the_machine_stops_it_at_zero() -> None:
+    rig = Rig(dataclasses.replace(machine(), safety=dataclasses.replace(
+        machine().safety, speed_hold_s=0.5)))
+    rig.tick(2)
+    rig.speed = 0.05
+    rig.tick()  # -9.75 m/s2 between the fixes, bounded to -3 and filtered
+    rig.gnss_on = False
+    out = rig.tick()  # 0.05 m/s extrapolated over 0.21 s at about -3 m/s2
+    assert out.speed_mps == 0.0
+
+
+def test_the_guide_is_given_the_step_s_speed_and_its_memory_back() -> None:
+    @dataclasses.dataclass(frozen=True)
+    class Counted(GuidanceMemory):
+        n: int = 0
+
+    rig = Rig()
+    seen: list[Any] = []
+    update = rig.guide.update
+
+    def spy(mem: Any, inp: Any, health: Any, speed: float | None,
+            now_ns: int) -> tuple[GuidanceMemory, GuidanceEstimate]:
+        seen.append((getattr(mem, "n", None), speed))
+        _, est = update(mem, inp, health, speed, now_ns)
+        return Counted(len(seen)), est
+
+    rig.guide.update = spy  # type: ignore[method-assign]
+    rig.tick(3)
+    assert [s for _, s in seen][1:] == [pytest.approx(2.0), pytest.approx(2.0)]
+    assert [n for n, _ in seen] == [None, 1, 2]
+
+
+def test_at_exactly_the_offset_and_heading_limits_the_step_still_steers() -> None:
+    rig = Rig()
+    rig.guide.offset = rig.m.safety.max_offset_m
+    rig.engage()
+    rig2 = Rig()
+    rig2.guide.heading = math.radians(rig2.m.safety.max_heading_error_deg)
+    rig2.engage()
+
+
+def test_at_exactly_the_stop_speed_the_antennas_and_the_course_count() -> None:
+    rig = Rig()
+    rig.selector = Direction.UNKNOWN
+    rig.speed = rig.m.safety.stop_speed_mps
+    rig.course, rig.heading = 90.0, 90.0
+    rig.tick(2)
+    assert rig.state.gnss_direction is Direction.FORWARD
+    assert rig.state.course_ref_deg == 90.0
+
+
+def test_at_exactly_the_dual_antenna_limit_the_antennas_say_reverse() -> None:
+    rig = Rig()
+    rig.selector = Direction.UNKNOWN
+    rig.course, rig.heading = 90.0, 90.0 + DUAL_ANTENNA_FORWARD_DEG
+    rig.tick(2)
+    assert rig.state.gnss_direction is Direction.REVERSE
+
+
+def test_a_turn_of_exactly_the_flip_limit_is_still_a_turn() -> None:
+    rig = Rig()
+    rig.tick(2)
+    rig.course = 90.0 + COURSE_FLIP_DEG
+    rig.tick()
+    assert not rig.state.motion_flipped
+
+
+@pytest.mark.parametrize(("course", "heading"), [(float("nan"), 90.0), (90.0, float("nan"))])
+def test_a_non_finite_course_or_heading_says_nothing_about_the_direction(
+        course: float, heading: float) -> None:
+    rig = Rig()
+    rig.selector = Direction.UNKNOWN
+    rig.course, rig.heading = 90.0, 90.0
+    rig.tick(2)
+    rig.course, rig.heading = course, heading
+    rig.tick()
+    assert rig.state.gnss_direction is Direction.FORWARD
+
+
+def test_the_vcu_s_fault_code_reaches_the_operator() -> None:
+    rig = Rig()
+    rig.vcu_follows = False
+    rig.vcu_state = VcuState.FAULT
+    rig.tick(2)
+    rig.t += TICK_NS
+    inp = rig.inputs()
+    assert inp.vcu is not None
+    vcu = dataclasses.replace(inp.vcu, fault_code=0xFF03, engage_switch=True)
+    rig.state, out = rig.p.step(rig.state, dataclasses.replace(inp, vcu=vcu), rig.t)
+    assert [e.message for e in out.events if e.code == "fault_acknowledged"] == [
+        "VCU fault 0xFF03"]
+
+
+def test_the_guide_s_events_reach_the_outputs() -> None:
+    from pipeline.safety import Event, Severity
+    rig = Rig()
+    ev = Event(0, "rtk_float", Severity.WARNING, "RTK float")
+    update = rig.guide.update
+
+    def with_event(*a: Any) -> tuple[GuidanceMemory, GuidanceEstimate]:
+        m, est = update(*a)
+        return m, dataclasses.replace(est, events=(ev,))
+
+    rig.guide.update = with_event  # type: ignore[method-assign]
+    assert ev in rig.tick().events
+
+
+def test_a_vcu_that_does_not_see_this_host_blocks_engaging() -> None:
+    rig = Rig()
+    rig.host_alive = False
+    assert "vcu_host_not_alive" in rig.tick(2).decision.blockers
+
+
+def test_a_non_finite_angle_never_reaches_the_vcu_whatever_path_made_it() -> None:
+    """The last-resort check: a corrupt held angle (one overrun repeats it) is not
+    sent; the step disengages and latches bad_command."""
+    rig = Rig()
+    rig.engage()
+    # a corrupt memory: the held angle NaN, the rate limit starting from the sensor
+    bad = dataclasses.replace(rig.state.last_command, engage=False,
+                              target_angle_deg=float("nan"))
+    rig.state = dataclasses.replace(rig.state, last_command=bad)
+    rig.vcu_follows = False  # the VCU still engaged from the last real command
+    out = rig.tick(overruns=1)
+    assert out.command.engage is False and out.command.target_angle_deg == 0.0
+    sup = rig.state.supervisor
+    assert sup.state is S.FAULT and sup.fault_code == "bad_command"
+    nxt = rig.tick()
+    assert [e.message for e in nxt.events if e.code == "bad_command"] == [
+        "a non-finite angle reached the command"]

@@ -25,7 +25,7 @@ import enum
 import math
 from dataclasses import dataclass, field, replace
 
-from drivers.samples import VcuState
+from drivers.samples import Direction, VcuState
 
 UNCOMMANDED_TICKS = 1  # ticks the VCU may report ENGAGED after the host stopped asking
 
@@ -65,7 +65,11 @@ class Conditions:
         host's last command and sees the host alive.
     :ivar vcu_echo_ok: the VCU's echoed counter is the host's own (or it has
         none yet): nobody else is commanding it.
-    :ivar direction_ok: the direction of travel is known and forward.
+    :ivar direction: the direction of travel (UNKNOWN blocks, REVERSE disengages).
+    :ivar off_line: why the vehicle is not where the line is (offset or heading), or "".
+
+    Every field is required: a check the step forgets to fill must not default to
+    "all is well".
     """
 
     vcu_alive: bool
@@ -83,15 +87,15 @@ class Conditions:
     max_overruns: int
     operator_engage: bool
     operator_disengage: bool
-    command_ok: bool = True
-    extra: tuple[Event, ...] = ()
-    off_line: str = ""  # why the vehicle is not where the line is (offset or heading)
-    vcu_confirms: bool = True
-    vcu_echo_ok: bool = True
-    vcu_host_alive: bool = True
-    direction: str = "forward"  # forward | reverse | unknown
-    confirm_ticks: int = 2
-    foreign_command: bool = False  # another node's command frame heard on the bus
+    command_ok: bool
+    extra: tuple[Event, ...]
+    off_line: str
+    vcu_confirms: bool
+    vcu_echo_ok: bool
+    vcu_host_alive: bool
+    direction: Direction
+    confirm_ticks: int
+    foreign_command: bool  # another node's command frame heard on the bus
 
 
 @dataclass(frozen=True)
@@ -203,14 +207,14 @@ def _disable_events(c: Conditions, mem: SupervisorMemory, t_ns: int) -> list[Eve
         ev.append(Event(t_ns, "was_invalid", imm, "wheel-angle sensor not valid"))
     if c.overruns >= c.max_overruns:
         ev.append(Event(t_ns, "loop_overrun", imm, f"{c.overruns} deadlines missed in a row"))
-    if c.direction == "reverse":
+    if c.direction is Direction.REVERSE:
         ev.append(Event(t_ns, "reverse", imm, "reversing"))
-    elif c.direction != "forward":
+    elif c.direction is not Direction.FORWARD:
         ev.append(Event(t_ns, "direction_unknown", imm, "direction of travel unknown"))
     if c.speed_mps is None or not math.isfinite(c.speed_mps):
         ev.append(Event(t_ns, "no_speed", imm, "speed unknown"))
     elif c.speed_mps < 0:
-        if c.direction != "reverse":
+        if c.direction is not Direction.REVERSE:
             ev.append(Event(t_ns, "reverse", imm, "reversing"))
     elif c.speed_mps < c.stop_speed_mps:
         # stopping: the next motion may be backwards

@@ -33,6 +33,7 @@ SEQ_MODULO = 256
 ACCEL_FILTER = 0.5  # first-order filter on the acceleration between fixes
 DUAL_ANTENNA_FORWARD_DEG = 90.0  # course within this of the antennas' heading: forward
 COURSE_FLIP_DEG = 120.0  # no vehicle turns this far between two fixes: the motion reversed
+NS_PER_S = 1_000_000_000
 
 
 def _wrap_deg(a: float) -> float:
@@ -49,12 +50,11 @@ class State:
     supervisor: SupervisorMemory = field(default_factory=SupervisorMemory)
     guidance: GuidanceMemory = field(default_factory=GuidanceMemory)
     last_command: SteeringCommand = SteeringCommand(False, 0.0, 0)
-    last_speed_mps: float | None = None
     #: the engage switch was seen released (by a fresh VCU status) since its last
     #: press: only then is the next "pressed" a press. Unknown readings never arm it.
     switch_armed: bool = False
     #: forward / reverse from the receiver's own heading (dual antenna), else unknown
-    gnss_direction: str = "unknown"
+    gnss_direction: Direction = Direction.UNKNOWN
     #: the course over ground while moving, and whether it has turned round since the
     #: selector last moved (the motion reversed without the lever: a wiring fault, a
     #: forged selector, or rolling back): a plausibility check, never the source
@@ -118,7 +118,7 @@ class Pipeline:
         new = [
             assess(spec, old, None if s is None else s.seq, None if s is None else s.t_rx_ns,
                    now, spec.name in errs)
-            for spec, old, s in zip(self.specs, olds, samples, strict=False)
+            for spec, old, s in zip(self.specs, olds, samples, strict=True)
         ]
         return Health(*new)
 
@@ -143,10 +143,11 @@ class Pipeline:
             if (fix.course_deg is not None and fix.heading_deg is not None
                     and fix.speed_mps >= sf.stop_speed_mps
                     and all_finite(fix.course_deg, fix.heading_deg)):
-                gnss_dir = ("forward" if abs(_wrap_deg(fix.course_deg - fix.heading_deg))
-                            < DUAL_ANTENNA_FORWARD_DEG else "reverse")
+                gnss_dir = (Direction.FORWARD
+                            if abs(_wrap_deg(fix.course_deg - fix.heading_deg))
+                            < DUAL_ANTENNA_FORWARD_DEG else Direction.REVERSE)
             elif fix.speed_mps < sf.stop_speed_mps:
-                gnss_dir = "unknown"  # standing: the next motion may go either way
+                gnss_dir = Direction.UNKNOWN  # standing: the next motion may go either way
         vcu_dir = vcu.direction if (vcu_alive and vcu is not None) else Direction.UNKNOWN
         course_ref, flipped = state.course_ref_deg, state.motion_flipped
         if vcu_dir is not state.last_selector:  # the lever moved: the motion may turn
@@ -161,34 +162,31 @@ class Pipeline:
                 flipped = not flipped
             course_ref = fix.course_deg
         if not health.gnss.alive:
-            gnss_dir = "unknown"
-        if vcu_dir is Direction.FORWARD:
-            direction = "forward"
-        elif vcu_dir is Direction.REVERSE:
-            direction = "reverse"
-        else:
-            direction = gnss_dir
-        if gnss_dir != "unknown" and direction != gnss_dir:
-            direction = "unknown"  # the selector and the antennas disagree: believe neither
+            gnss_dir = Direction.UNKNOWN
+        direction = vcu_dir if vcu_dir is not Direction.UNKNOWN else gnss_dir
+        if gnss_dir is not Direction.UNKNOWN and direction is not gnss_dir:
+            direction = Direction.UNKNOWN  # the selector and the antennas disagree
         if flipped:
-            direction = "unknown"
+            direction = Direction.UNKNOWN
 
         # speed: from a live fix, extrapolated to now with the acceleration between
         # fixes (the receiver's latency must not delay an overspeed); held briefly when
         # the fix drops; negative when reversing
         v_fix, t_fix, accel = state.fix_speed_mps, state.fix_t_ns, state.accel_mps2
         if new_fix and fix is not None and fix.speed_mps is not None:
-            v_new = -fix.speed_mps if direction == "reverse" else fix.speed_mps
+            v_new = -fix.speed_mps if direction is Direction.REVERSE else fix.speed_mps
             if v_fix is not None and t_fix is not None and fix.t_rx_ns > t_fix:
-                a = (v_new - v_fix) / ((fix.t_rx_ns - t_fix) / 1e9)
+                a = (v_new - v_fix) / ((fix.t_rx_ns - t_fix) / NS_PER_S)
                 a = max(-sf.max_accel_mps2, min(sf.max_accel_mps2, a))
                 accel += ACCEL_FILTER * (a - accel)
             v_fix, t_fix = v_new, fix.t_rx_ns
+        # (held from the last *new* fix: a receiver repeating its last sentence with
+        # fresh stamps is no speed after the hold)
         speed: float | None
         if v_fix is None or t_fix is None:
             speed = None
-        elif health.gnss.alive or health.gnss.age_s <= sf.speed_hold_s:
-            ahead = min(max(0.0, (now_ns - t_fix) / 1e9), sf.speed_hold_s)
+        elif health.gnss.alive or (now_ns - t_fix) / NS_PER_S <= sf.speed_hold_s:
+            ahead = min(max(0.0, (now_ns - t_fix) / NS_PER_S), sf.speed_hold_s)
             speed = v_fix + accel * ahead
             if (speed < 0) != (v_fix < 0):  # extrapolation never reverses the machine
                 speed = 0.0
@@ -287,7 +285,7 @@ class Pipeline:
                               fault_reset=decision.fault_reset)
         new_state = replace(
             state, seq=seq, tick=state.tick + 1, health=health, supervisor=smem,
-            guidance=gmem, last_command=cmd, last_speed_mps=speed, switch_armed=armed,
+            guidance=gmem, last_command=cmd, switch_armed=armed,
             gnss_direction=gnss_dir, course_ref_deg=course_ref, motion_flipped=flipped,
             last_selector=vcu_dir,
             fix_speed_mps=v_fix, fix_t_ns=t_fix,
