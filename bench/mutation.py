@@ -94,7 +94,7 @@ def mutmut_section(modules: list[str], tests: list[str]) -> str:
         f"only_mutate = {arr(modules)}\n"
         f"pytest_add_cli_args_test_selection = {arr(tests)}\n"
         'pytest_add_cli_args = ["-p", "no:cacheprovider", "-x", "-q"]\n'
-        'also_copy = ["hil_tests", "config", "bench"]\n'
+        'also_copy = ["hil_tests", "config", "bench", "docs", "systemd"]\n'
         "use_git_change_detection = false\n"
         # mypy --strict is part of `make test`: a mutant it rejects cannot reach main
         f"type_check_command = {arr(mypy)}\n"
@@ -240,6 +240,18 @@ def survivors(mutants: list[Mutant], equiv: set[tuple[str, str, str, str]]) -> l
                   key=lambda m: (m.module, m.line, m.name))
 
 
+def report(mutants: list[Mutant], cfg: dict[str, Any]) -> None:
+    """The table, then every survivor with file, line and the change."""
+    equiv = equivalents(cfg)
+    print(table(mutants, equiv))
+    alive = survivors(mutants, equiv)
+    if alive:
+        print(f"\nsurvivors ({len(alive)}):")
+        for s in alive:
+            print(f"  {s.module}:{s.line}  {s.function.split(chr(0x1c1))[-1]}  [{s.status}]")
+            print(f"      - {s.old}\n      + {s.new}")
+
+
 def full_run(cfg: dict[str, Any], only: list[str], jobs: int) -> int:
     mods = [m for m in cfg["module"] if not only or m["path"] in only]
     REPORT.mkdir(parents=True, exist_ok=True)
@@ -261,15 +273,8 @@ def full_run(cfg: dict[str, Any], only: list[str], jobs: int) -> int:
         got = collect(work, [m["path"]])
         everything += got
         print(f"  {len(got)} mutants in {time.monotonic() - t0:.0f} s", flush=True)
-    equiv = equivalents(cfg)
     print()
-    print(table(everything, equiv))
-    alive = survivors(everything, equiv)
-    if alive:
-        print(f"\nsurvivors ({len(alive)}):")
-        for s in alive:
-            print(f"  {s.module}:{s.line}  {s.function.split(chr(0x1c1))[-1]}  [{s.status}]")
-            print(f"      - {s.old}\n      + {s.new}")
+    report(everything, cfg)
     (REPORT / "mutants.json").write_text(json.dumps([asdict(x) for x in everything], indent=1))
     print(f"\nall mutants: {REPORT / 'mutants.json'}")
     unchecked = sum(1 for m in everything if m.status == "not checked")
@@ -280,10 +285,8 @@ def full_run(cfg: dict[str, Any], only: list[str], jobs: int) -> int:
     return 0
 
 
-def write_sample(cfg: dict[str, Any], per_module: int) -> int:
-    """Pick CI's sample from the last full run: killed mutants, fast, spread over functions."""
-    data = json.loads((REPORT / "mutants.json").read_text())
-    mutants = [Mutant(**d) for d in data]
+def write_sample(cfg: dict[str, Any], per_module: int, mutants: list[Mutant]) -> int:
+    """Pick CI's sample from a full run: killed mutants, fast, spread over functions."""
     lines = ["# CI's fixed sample of mutants (bench/mutation.py --sample): each was killed",
              "# by the full run; CI fails if one survives. Regenerate after a full run with",
              "# `python bench/mutation.py --write-sample N`.", ""]
@@ -354,17 +357,31 @@ def run_sample(cfg: dict[str, Any], jobs: int) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    global REPORT
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--module", action="append", default=[], help="only this module (repeatable)")
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 2)
     ap.add_argument("--sample", action="store_true", help="run CI's fixed sample")
     ap.add_argument("--write-sample", type=int, metavar="N", help="pick N per module for CI")
+    ap.add_argument("--out", type=Path, default=None, help="report folder (out/mutation)")
+    ap.add_argument("--from-json", type=Path, action="append", default=[], metavar="FILE",
+                    help="print the report of saved runs' mutants.json (latest module wins)")
     a = ap.parse_args(argv)
+    if a.out is not None:
+        REPORT = a.out
     cfg = load_config()
+    merged: list[Mutant] = []
+    for path in a.from_json or ([REPORT / "mutants.json"] if a.write_sample else []):
+        got = [Mutant(**d) for d in json.loads(path.read_text())]
+        mods = {m.module for m in got}  # a later file's module replaces an earlier one's
+        merged = [m for m in merged if m.module not in mods] + got
+    if a.write_sample:
+        return write_sample(cfg, a.write_sample, merged)
+    if a.from_json:
+        report(merged, cfg)
+        return 0
     if a.sample:
         return run_sample(cfg, a.jobs)
-    if a.write_sample:
-        return write_sample(cfg, a.write_sample)
     return full_run(cfg, a.module, a.jobs)
 
 

@@ -79,7 +79,8 @@ GUARDED_WHILE_ENGAGED = (frozenset({0x1016, 0x1017, 0x2200, 0x2300, 0x2400, 0x25
 
 @dataclass
 class Params:
-    """Contract parameters in engineering units."""
+    """Contract parameters in engineering units. The defaults here are the contract's
+    (the EDS defaults, ``contract.py``); the firmware boots from the EDS."""
 
     max_angle_deg: float = 35.0
     max_rate_deg_s: float = 30.0
@@ -97,7 +98,7 @@ class Params:
     override_torque_nm: float = 3.0
     override_tol_deg: float = 3.0
     override_time_s: float = 0.03
-    stuck_time_s: float = 0.4
+    stuck_time_s: float = 0.08
     rate_margin: float = 1.5
     host_timeout_s: float = 0.3
     heartbeat_period_s: float = 0.02

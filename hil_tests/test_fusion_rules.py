@@ -277,3 +277,45 @@ def test_a_state_with_a_nan_anywhere_is_not_finite() -> None:
     p = list(state().p)
     p[4] = float("inf")
     assert not fusion.is_finite(dataclasses.replace(state(), p=tuple(p)))
+
+
+def test_the_prior_covariance_is_diagonal() -> None:
+    s = fusion.initial(CFG, bias_sigma_m=0.2)
+    np.testing.assert_array_equal(s.P, np.diag([BIG, BIG, 0.2 * 0.2]))
+
+
+def test_the_state_holds_plain_floats() -> None:
+    s = fusion.predict(state(), CFG, T0 + 200_000_000, 2.0, 0.0, 0.0)
+    s, _, _ = fusion.update(s, np.array([0.1]), np.array([[1.0, 0.0, 0.0]]),
+                            np.array([[1e-4]]), 100.0)
+    assert all(type(v) is float for v in (*s.x, *s.p)) and len(s.p) == 9
+
+
+def test_a_reading_exactly_at_the_gate_is_accepted() -> None:
+    s = state()
+    H, R = np.array([[1.0, 0.0, 0.0]]), np.array([[0.0004]])
+    z = np.array([s.x[0] + 0.7])
+    _, _, d2 = fusion.update(s, z, H, R, 1e9)
+    assert fusion.update(s, z, H, R, d2)[1]
+    assert not fusion.update(s, z, H, R, math.nextafter(d2, 0.0))[1]
+
+
+def test_only_a_heading_row_is_wrapped() -> None:
+    """A second row that measures the bias (metres) is not an angle."""
+    s = state(x=(0.0, 0.0, 0.0))
+    H = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    R = np.diag([1e-4, 1e-4])
+    _, ok, d2 = fusion.update(s, np.array([0.0, 4.0]), H, R, 1e12)
+    S = H @ s.P @ H.T + R
+    nu = np.array([0.0, 4.0])
+    assert ok and d2 == pytest.approx(float(nu @ np.linalg.inv(S) @ nu), rel=1e-9)
+
+
+def test_an_rtk_offset_alone_is_gated_at_half_the_two_dof_gate() -> None:
+    s = state()
+    sig = 0.02
+    S = s.P[0, 0] + sig * sig
+    inside = s.x[0] + math.sqrt(0.95 * CFG.gate_chi2 / 2 * S)
+    outside = s.x[0] + math.sqrt(1.05 * CFG.gate_chi2 / 2 * S)
+    assert fusion.measure_rtk(s, CFG, inside, None, sig)[1]
+    assert not fusion.measure_rtk(s, CFG, outside, None, sig)[1]

@@ -276,3 +276,52 @@ def test_every_guide_goes_through_the_final_check() -> None:
             mem, est = guide.update(mem, inp, health(), 2.0, seq * NS // 5)
         assert not est.ok and est.reason == "guidance_nonfinite", (guide, est)
         assert est.target_angle_deg is None
+
+
+# ------------------------------------------------------------------ finite_estimate's rules
+
+
+def test_a_not_ok_estimate_without_numbers_passes_unchanged() -> None:
+    from pipeline.guidance.core import finite_estimate
+    est = GuidanceEstimate(ok=False, mode="rtk", reason="rtk_lost")
+    assert finite_estimate(est, 5) is est
+
+
+def test_a_nan_quality_on_a_not_ok_estimate_is_dropped_quietly() -> None:
+    from pipeline.guidance.core import finite_estimate
+    est = GuidanceEstimate(ok=False, mode="vision", reason="vision_low_quality",
+                           quality=float("nan"))
+    got = finite_estimate(est, 5)
+    assert got.quality is None and got.events == () and got.mode == "vision"
+    assert got.reason == "vision_low_quality"
+
+
+def test_a_nan_steering_number_on_a_not_ok_estimate_is_cleared_and_reported() -> None:
+    from pipeline.guidance.core import finite_estimate
+    est = GuidanceEstimate(ok=False, mode="vision", reason="x",
+                           lateral_offset_m=float("nan"))
+    got = finite_estimate(est, 5)
+    assert got.lateral_offset_m is None and got.mode == "none"
+    assert [e.code for e in got.events] == ["guidance_nonfinite"]
+
+
+def test_a_broken_ok_estimate_says_what_is_wrong_and_is_not_steered_on() -> None:
+    from pipeline.guidance.core import finite_estimate
+    from pipeline.safety import Event, Severity
+    est = GuidanceEstimate(ok=True, mode="rtk", reason="rtk_fixed", lateral_offset_m=0.1,
+                           heading_error_rad=None, target_angle_deg=float("inf"))
+    got = finite_estimate(est, 5)
+    assert (got.ok, got.mode, got.reason) == (False, "none", "guidance_nonfinite")
+    assert got.target_angle_deg is None and got.lateral_offset_m == 0.1
+    assert got.events == (Event(5, "guidance_nonfinite", Severity.WARNING,
+                                "rtk guidance: target_angle_deg not finite, "
+                                "no heading_error_rad; not steered on"),)
+
+
+def test_no_guide_never_steers_and_says_why() -> None:
+    from pipeline.guidance.core import GuidanceMemory, NoGuide
+    mem = GuidanceMemory()
+    got_mem, est = NoGuide().update(mem, None, None, 2.0, 0)  # type: ignore[arg-type]
+    assert got_mem is mem
+    assert est == GuidanceEstimate(ok=False, mode="none", reason="no_guidance_source")
+    assert NoGuide().initial() == GuidanceMemory()

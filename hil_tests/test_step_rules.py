@@ -774,3 +774,59 @@ def test_a_non_finite_angle_never_reaches_the_vcu_whatever_path_made_it() -> Non
     nxt = rig.tick()
     assert [e.message for e in nxt.events if e.code == "bad_command"] == [
         "a non-finite angle reached the command"]
+
+
+def test_the_speed_is_held_for_exactly_speed_hold_s() -> None:
+    rig = Rig()
+    rig.tick(2)
+    rig.t += TICK_NS
+    inp = rig.inputs()
+    assert inp.fix is not None
+    fresh = dataclasses.replace(inp.fix, t_rx_ns=rig.t)  # received at the tick itself
+    rig.state, _ = rig.p.step(rig.state, dataclasses.replace(inp, fix=fresh), rig.t)
+    rig.gnss_on = False
+    out = rig.tick()  # exactly speed_hold_s (0.2 s) later, the receiver silent
+    assert out.speed_mps == pytest.approx(2.0)
+
+
+def test_a_frozen_receiver_is_no_speed_after_a_longer_hold_too() -> None:
+    m = machine()
+    rig = Rig(dataclasses.replace(m, safety=dataclasses.replace(m.safety, speed_hold_s=0.3)))
+    rig.tick(2)
+    frozen = rig.n
+    speeds = []
+    for _ in range(3):
+        rig.t += TICK_NS
+        inp = rig.inputs()
+        assert inp.fix is not None
+        inp = dataclasses.replace(inp, fix=dataclasses.replace(inp.fix, seq=frozen))
+        rig.state, out = rig.p.step(rig.state, inp, rig.t)
+        speeds.append(out.speed_mps)
+    assert speeds[0] == pytest.approx(2.0) and speeds[1:] == [None, None]
+
+
+def test_at_exactly_the_stop_speed_a_fix_without_a_heading_keeps_the_direction() -> None:
+    rig = Rig()
+    rig.selector = Direction.UNKNOWN
+    rig.course, rig.heading = 90.0, 90.0
+    rig.tick(2)
+    rig.heading = None
+    rig.speed = rig.m.safety.stop_speed_mps
+    rig.tick()
+    assert rig.state.gnss_direction is Direction.FORWARD
+    rig.speed = 0.0
+    rig.tick()
+    assert rig.state.gnss_direction is Direction.UNKNOWN
+
+
+def test_at_exactly_the_heading_limit_the_step_still_steers() -> None:
+    """(45 deg: a limit some double's degrees equal exactly.)"""
+    m = machine()
+    rig = Rig(dataclasses.replace(m, safety=dataclasses.replace(
+        m.safety, max_heading_error_deg=45.0)))
+    h = math.radians(45.0)
+    while math.degrees(h) < 45.0:
+        h = math.nextafter(h, 1.0)
+    assert math.degrees(h) == 45.0
+    rig.guide.heading = h
+    rig.engage()

@@ -89,7 +89,7 @@ def predict(s: FilterState, cfg: FusionConfig, now_ns: int, speed_mps: float,
                  (math.radians(cfg.process_heading_deg_s) ** 2) * dt,
                  (cfg.bias_walk_m_per_s ** 2) * dt])
     P = F @ s.P @ F.T + q
-    return replace(s, x=(e2, psi2, b), p=tuple(P.reshape(-1)), t_ns=now_ns)
+    return replace(s, x=(e2, psi2, b), p=tuple(P.ravel().tolist()), t_ns=now_ns)
 
 
 def update(s: FilterState, z: np.ndarray, H: np.ndarray, R: np.ndarray, gate: float
@@ -125,7 +125,7 @@ def update(s: FilterState, z: np.ndarray, H: np.ndarray, R: np.ndarray, gate: fl
     P2 = (np.eye(N) - K @ H) @ P
     P2 = 0.5 * (P2 + P2.T)
     return replace(s, x=(float(x2[0]), float(x2[1]), float(x2[2])),
-                   p=tuple(P2.reshape(-1)), initialised=True), True, d2
+                   p=tuple(P2.ravel().tolist()), initialised=True), True, d2
 
 
 def vision_sigma(cfg: FusionConfig, quality: float) -> float:
