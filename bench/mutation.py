@@ -81,7 +81,8 @@ def tracked_files() -> list[str]:
     return [p for p in out.split("\0") if p and (ROOT / p).is_file()]
 
 
-def mutmut_section(modules: list[str], tests: list[str]) -> str:
+def mutmut_section(modules: list[str], tests: list[str], skip: list[str] | None = None
+                   ) -> str:
     def arr(xs: list[str]) -> str:
         return "[" + ", ".join(json.dumps(x) for x in xs) + "]"
 
@@ -98,10 +99,12 @@ def mutmut_section(modules: list[str], tests: list[str]) -> str:
         "use_git_change_detection = false\n"
         # mypy --strict is part of `make test`: a mutant it rejects cannot reach main
         f"type_check_command = {arr(mypy)}\n"
+        f"do_not_mutate_patterns = {arr(skip or [])}\n"
     )
 
 
-def prepare(work: Path, modules: list[str], tests: list[str]) -> None:
+def prepare(work: Path, modules: list[str], tests: list[str], skip: list[str] | None = None
+            ) -> None:
     """A fresh scratch copy of the tracked tree, with mutmut's section appended."""
     if work.exists():
         shutil.rmtree(work)
@@ -111,7 +114,7 @@ def prepare(work: Path, modules: list[str], tests: list[str]) -> None:
         dst.parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(ROOT / rel, dst)
     py = work / "pyproject.toml"
-    py.write_text(py.read_text() + mutmut_section(modules, tests))
+    py.write_text(py.read_text() + mutmut_section(modules, tests, skip))
 
 
 def mutmut_bin() -> str:
@@ -213,7 +216,7 @@ def table(mutants: list[Mutant], equiv: set[tuple[str, str, str, str]]) -> str:
     tot = [0, 0, 0, 0, 0, 0]
     for module in sorted({m.module for m in mutants}, key=lambda s: s):
         ms = [m for m in mutants if m.module == module]
-        eq = sum(1 for m in ms if m.key() in equiv)
+        eq = sum(1 for m in ms if m.key() in equiv and m.status in SURVIVED)
         k = sum(1 for m in ms if m.status in KILLED)
         ty = sum(1 for m in ms if m.status == TYPED)
         t = sum(1 for m in ms if m.status in TIMEOUT)
@@ -241,9 +244,17 @@ def survivors(mutants: list[Mutant], equiv: set[tuple[str, str, str, str]]) -> l
 
 
 def report(mutants: list[Mutant], cfg: dict[str, Any]) -> None:
-    """The table, then every survivor with file, line and the change."""
+    """The table, then every survivor with file, line and the change, and the declared
+    equivalents that a test killed (not equivalent) or that are gone from the code."""
     equiv = equivalents(cfg)
     print(table(mutants, equiv))
+    seen = {m.key(): m for m in mutants}
+    run = {m.module for m in mutants}
+    for k in sorted(equiv):
+        if k[0] in run and k not in seen:
+            print(f"declared equivalent, no longer in the code: {k[0]} {k[1]}: {k[3]}")
+        elif k in seen and seen[k].status not in SURVIVED:
+            print(f"declared equivalent, but {seen[k].status}: {k[0]}:{seen[k].line}: {k[3]}")
     alive = survivors(mutants, equiv)
     if alive:
         print(f"\nsurvivors ({len(alive)}):")
@@ -260,11 +271,11 @@ def full_run(cfg: dict[str, Any], only: list[str], jobs: int) -> int:
     for m in mods:
         tests = [t for t in m["tests"] if (ROOT / t).is_file()]
         slug = m["path"].replace("/", "_").removesuffix(".py")
-        work = SCRATCH / slug
+        work = SCRATCH / REPORT.name / slug  # runs with different --out never share one
         t0 = time.monotonic()
         print(f"{m['path']}: mutating, tests {', '.join(Path(t).name for t in tests)}",
               flush=True)
-        prepare(work, [m["path"]], tests)
+        prepare(work, [m["path"]], tests, cfg.get("do_not_mutate_patterns"))
         rc = run_mutmut(work, jobs, int(cfg.get("props_examples", 30)), [],
                         REPORT / f"{slug}.log")
         if rc != 0:
@@ -323,7 +334,7 @@ def run_sample(cfg: dict[str, Any], jobs: int) -> int:
             tests += [t for t in m["tests"] if (ROOT / t).is_file() and t not in tests]
     work = SCRATCH / "sample"
     REPORT.mkdir(parents=True, exist_ok=True)
-    prepare(work, modules, tests)
+    prepare(work, modules, tests, cfg.get("do_not_mutate_patterns"))
     examples = int(cfg.get("props_examples", 30))
     # mutmut's names as the sample was written; a name whose change is no longer the
     # same (the code moved) is found again by its change and run in a second pass

@@ -368,18 +368,16 @@ class FixAssembler:
     _roll: float | None = None
     _heading_epoch: str | None = None
     _roll_epoch: str | None = None
-    _motion: Decoded | None = None
 
     def _new_fix(self, d: Decoded, t_rx_ns: int) -> GnssFix:
         self.seq += 1
         gst = self._gst if self._gst is not None and self._gst.time_utc == d.time_utc else None
-        motion = self._motion if self._motion is not None else d
+        # (a VTG joins the epoch it comes in: one from before this epoch is not used)
         return GnssFix(
             t_rx_ns=t_rx_ns, seq=self.seq, time_utc=d.time_utc, lat_deg=d.lat_deg,
             lon_deg=d.lon_deg, alt_m=d.alt_m, quality=d.quality or 0, satellites=d.satellites,
             hdop=d.hdop, age_s=d.age_s,
-            speed_mps=d.speed_mps if d.kind == "RMC" else motion.speed_mps,
-            course_deg=d.course_deg if d.kind == "RMC" else motion.course_deg,
+            speed_mps=d.speed_mps, course_deg=d.course_deg,
             heading_deg=self._heading,
             sigma_lat_m=gst.sigma_lat_m if gst else None,
             sigma_lon_m=gst.sigma_lon_m if gst else None,
@@ -402,7 +400,6 @@ class FixAssembler:
                 if self._roll_epoch != self._epoch:
                     self._roll = None
                 self._epoch = d.time_utc
-                self._motion = None
                 if d.kind == "RMC" and not d.valid:
                     self._fix = None
                     return None, completed
@@ -420,7 +417,6 @@ class FixAssembler:
         if d.kind == "VTG":
             if not d.valid:
                 return None, None
-            self._motion = d
             if self._fix is not None:
                 self._fix = replace(self._fix, speed_mps=d.speed_mps, course_deg=d.course_deg)
                 return self._fix, None

@@ -41,6 +41,7 @@ from firmware_bridge import contract as C
 log = logging.getLogger("rowpilot.vcu_firmware")
 
 INNER_LOOP_HZ = 100
+NS_PER_S = 1_000_000_000
 SDO_VALUE_TOO_HIGH = 0x06090031
 SDO_VALUE_TOO_LOW = 0x06090032
 SDO_VALUE_RANGE = 0x06090030  # value range of parameter exceeded (a wrong host node id)
@@ -331,7 +332,7 @@ class VcuFirmware:
             # this VCU (a stranger, or a second host). Only after a silence of the command
             # timeout may a new sender (a restarted host) start a chain of its own.
             talking = (self.last_frame_ns is not None
-                       and now - self.last_frame_ns <= self.p.cmd_timeout_s * 1e9)
+                       and now - self.last_frame_ns <= self.p.cmd_timeout_s * NS_PER_S)
             self.last_frame_ns = now
             self.last_seq = seq  # a valid frame, or a resynchronisation
             if not engage:
@@ -448,9 +449,9 @@ class VcuFirmware:
     def _host_alive(self, now: int) -> bool:
         p = self.p
         hb_ok = (self.last_host_hb_ns is not None
-                 and now - self.last_host_hb_ns <= p.host_timeout_s * 1e9)
+                 and now - self.last_host_hb_ns <= p.host_timeout_s * NS_PER_S)
         cmd_ok = (self.last_valid_cmd_ns is not None
-                  and now - self.last_valid_cmd_ns <= p.cmd_timeout_s * 1e9)
+                  and now - self.last_valid_cmd_ns <= p.cmd_timeout_s * NS_PER_S)
         return hb_ok and cmd_ok
 
     def _enter_fault(self, code: C.Fault) -> None:
@@ -466,7 +467,7 @@ class VcuFirmware:
             return
         with self.lock:
             now = self.clock.monotonic_ns()
-            dt = max(1e-4, (now - self.last_step_ns) / 1e9)
+            dt = max(1e-4, (now - self.last_step_ns) / NS_PER_S)
             self.last_step_ns = now
             if self.node.nmt.state == "INITIALISING":  # NMT reset node / communication
                 self.boot(keep_fault=self.nmt_reset_command == NMT_RESET_COMMUNICATION)
@@ -560,9 +561,9 @@ class VcuFirmware:
             self.state = C.State.BOOT  # FAULT stays FAULT: only a reset node clears it
             self._neutral()
         hb_lost = (self.last_host_hb_ns is None
-                   or now - self.last_host_hb_ns > p.host_timeout_s * 1e9)
+                   or now - self.last_host_hb_ns > p.host_timeout_s * NS_PER_S)
         cmd_lost = (self.last_valid_cmd_ns is None
-                    or now - self.last_valid_cmd_ns > p.cmd_timeout_s * 1e9)
+                    or now - self.last_valid_cmd_ns > p.cmd_timeout_s * NS_PER_S)
         edge, self.rising_edge = self.rising_edge, False
         reset, self.reset_edge = self.reset_edge, False
         # operator: torque on the wheel, or the wheel away from the target and moving
@@ -574,10 +575,10 @@ class VcuFirmware:
         if self.state is C.State.ENGAGED and (torque or dev):
             if self.override_since_ns is None:
                 self.override_since_ns = now
-            if now - self.override_since_ns >= p.override_time_s * 1e9:
+            if now - self.override_since_ns >= p.override_time_s * NS_PER_S:
                 self.state = C.State.READY
                 self.override = True
-                self.override_until_ns = now + int(OVERRIDE_HOLD_S * 1e9)
+                self.override_until_ns = now + int(OVERRIDE_HOLD_S * NS_PER_S)
                 self.last_fault = C.Fault.OPERATOR_OVERRIDE
                 self._emcy(C.Fault.OPERATOR_OVERRIDE)
         else:
@@ -644,8 +645,8 @@ class VcuFirmware:
             code = {"OPERATIONAL": C.NMT_OPERATIONAL, "STOPPED": C.NMT_STOPPED}.get(
                 nmt.state, C.NMT_PREOPERATIONAL)
             self.network.send_message(C.HEARTBEAT_BASE + self.node_id, bytes([code]))
-            self.next_hb_ns = max(self.next_hb_ns + int(self.p.heartbeat_period_s * 1e9),
-                                  now - int(self.p.heartbeat_period_s * 1e9))
+            self.next_hb_ns = max(self.next_hb_ns + int(self.p.heartbeat_period_s * NS_PER_S),
+                                  now - int(self.p.heartbeat_period_s * NS_PER_S))
         if nmt.state == "OPERATIONAL" and now >= self.next_tpdo_ns:
             pwm = round(self.pwm * C.CENTI) if self.state is C.State.ENGAGED else 0
             t1 = C.TPDO1.pack(self._status_word(), _i16(self.angle_deg * C.CENTI), _i16(pwm),
@@ -654,5 +655,5 @@ class VcuFirmware:
                               self._cmd_age_ms(), self._digital_inputs())
             self.network.send_message(C.TPDO1_BASE + self.node_id, t1)
             self.network.send_message(C.TPDO2_BASE + self.node_id, t2)
-            period = int(self.p.status_period_s * 1e9)
+            period = int(self.p.status_period_s * NS_PER_S)
             self.next_tpdo_ns = max(self.next_tpdo_ns + period, now - period)

@@ -301,3 +301,80 @@ def test_the_model_s_travel_at_exactly_the_limit_is_was_stuck() -> None:
     fw.pwm_history = type(fw.pwm_history)([0.0] * len(fw.pwm_history))
     drive(fw, 0.0, 1)
     assert fw.state is C.State.FAULT and fw.fault is C.Fault.WAS_STUCK
+
+
+# ------------------------------------------------------------------ status and liveness
+
+
+def test_a_held_wheel_sets_the_override_bit_at_the_threshold_torque_even_in_ready() -> None:
+    h = ready_raw()
+    fw = h.fw
+    fw.override = False
+    fw.torque_nm = fw.p.override_torque_nm  # exactly the threshold
+    b = fw._status_bits()
+    assert C.StatusBit.OVERRIDE in b and C.StatusBit.VALVE_READY in b
+    fw.torque_nm = 0.0
+    assert C.StatusBit.OVERRIDE not in fw._status_bits()
+
+
+def test_the_switch_bit_keeps_the_other_bits() -> None:
+    h = ready_raw()
+    fw = h.fw
+    fw.io.engage_switch = lambda: True  # type: ignore[method-assign]
+    b = fw._status_bits()
+    assert C.StatusBit.ENGAGE_SWITCH in b and C.StatusBit.VALVE_READY in b
+    assert C.StatusBit.CONFIGURED in b
+
+
+def test_before_any_command_the_vcu_echoes_counter_zero() -> None:
+    h = RawHost(commanding=False)
+    h.run(0.3)
+    assert h.fw.accepted_seq is None
+    assert h.status()[2] == 0
+
+
+def test_the_command_age_is_in_whole_milliseconds_and_capped() -> None:
+    h = ready_raw()
+    fw = h.fw
+    now = fw.clock.monotonic_ns()
+    fw.last_valid_cmd_ns = now - 50 * 1_000_000
+    assert fw._cmd_age_ms() == 50
+    fw.last_valid_cmd_ns = now - 70 * NS
+    assert fw._cmd_age_ms() == 0xFFFF
+    fw.last_valid_cmd_ns = None
+    assert fw._cmd_age_ms() == 0xFFFF
+
+
+NS = 1_000_000_000
+
+
+def test_the_host_is_alive_up_to_exactly_its_timeouts() -> None:
+    h = ready_raw()
+    fw = h.fw
+    now = fw.clock.monotonic_ns()
+    fw.last_host_hb_ns = now - round(fw.p.host_timeout_s * NS)
+    fw.last_valid_cmd_ns = now - round(fw.p.cmd_timeout_s * NS)
+    assert fw._host_alive(now)
+    assert not fw._host_alive(now + 1)
+    fw.last_host_hb_ns = now
+    assert not fw._host_alive(now + 1)  # the command is now too old
+    fw.last_valid_cmd_ns = now
+    assert fw._host_alive(now + 1)
+    fw.last_host_hb_ns = None
+    assert not fw._host_alive(now)
+
+
+def test_every_refused_consumer_heartbeat_is_counted() -> None:
+    h = RawHost()
+    node = preop(h)
+    for _ in range(2):
+        with pytest.raises(canopen.SdoAbortedError):
+            node.sdo[0x1016][1].raw = (0x33 << 16) | 300  # not this host
+    assert h.fw.rejected["sdo_consumer_node"] == 2
+
+
+def test_a_window_with_both_signs_moves_nothing_even_at_tiny_duties() -> None:
+    fw = stuck_rig(min_pwm=0.0)
+    for i in range(20):
+        drive(fw, 0.5 if i % 2 else -0.5, 1, dt=0.01)
+    assert fw.stuck_travel_deg == 0.0

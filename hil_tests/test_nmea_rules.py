@@ -152,3 +152,451 @@ def test_an_rmc_status_other_than_a_v_or_empty_is_refused() -> None:
 def test_the_error_carries_its_reason_and_message() -> None:
     e = NmeaError("field", "date 'x' is not ddmmyy")
     assert e.reason == "field" and str(e) == "date 'x' is not ddmmyy"
+
+
+# ------------------------------------------------------------------ every field, golden
+
+
+def test_gga_fields_land_where_they_belong() -> None:
+    d = dec("GNGGA,123519.25,4807.0380,N,01131.5000,W,4,12,0.9,545.4,M,46.9,M,1.5,0000")
+    assert d == Decoded("GN", "GGA", time_utc="12:35:19.250", lat_deg=48 + 7.038 / 60,
+                        lon_deg=-(11 + 31.5 / 60), quality=4, satellites=12, hdop=0.9,
+                        alt_m=545.4, age_s=1.5)
+
+
+def test_gga_without_quality_is_quality_zero() -> None:
+    d = dec("GPGGA,123519,,,,,,,,,M,,M,,")
+    assert d is not None and d.quality == 0 and d.lat_deg is None and d.satellites is None
+
+
+def test_rmc_fields_land_where_they_belong() -> None:
+    d = dec("GPRMC,123519,A,4807.038,S,01131.000,E,010.0,084.4,150626,003.1,W,D")
+    assert d == Decoded("GP", "RMC", time_utc="12:35:19.000", date="2026-06-15",
+                        lat_deg=-(48 + 7.038 / 60), lon_deg=11 + 31.0 / 60,
+                        speed_mps=10.0 * 1852 / 3600, course_deg=84.4, quality=2, valid=True)
+
+
+@pytest.mark.parametrize(("mode", "quality"), [("A", 1), ("D", 2), ("R", 4), ("F", 5),
+                                               ("N", 0), ("", None), ("E", 6)])
+def test_rmc_mode_gives_the_quality(mode: str, quality: int | None) -> None:
+    d = dec(f"GPRMC,123519,A,4807.038,N,01131.000,E,010.0,084.4,150626,003.1,W,{mode}")
+    assert d is not None and d.quality == quality
+
+
+def test_a_void_rmc_decodes_with_quality_zero_and_not_valid() -> None:
+    d = dec("GPRMC,123519,V,4807.038,N,01131.000,E,010.0,084.4,150626,003.1,W,A")
+    assert d is not None and d.quality == 0 and d.valid is False
+
+
+def test_vtg_fields_land_where_they_belong() -> None:
+    d = dec("GPVTG,054.7,T,034.4,M,005.5,N,010.2,K,A")
+    assert d == Decoded("GP", "VTG", speed_mps=5.5 * 1852 / 3600, course_deg=54.7, valid=True)
+
+
+def test_vtg_falls_back_to_km_per_hour_and_mode_n_is_not_valid() -> None:
+    d = dec("GPVTG,054.7,T,034.4,M,,N,036.0,K,A")
+    assert d is not None and d.speed_mps == pytest.approx(10.0)
+    d = dec("GPVTG,054.7,T,034.4,M,005.5,N,010.2,K,N")
+    assert d is not None and d.valid is False
+    d = dec("GPVTG,054.7,T,034.4,M,005.5,N,010.2,K")
+    assert d is not None and d.valid is True and d.speed_mps == pytest.approx(5.5 * 1852 / 3600)
+    d = dec("GPVTG,,T,,M,,N,,K,A")
+    assert d is not None and d.speed_mps is None and d.course_deg is None
+
+
+def test_gst_fields_land_where_they_belong() -> None:
+    d = dec("GPGST,172814.0,0.006,0.023,0.020,273.6,0.011,0.012,0.031")
+    assert d == Decoded("GP", "GST", time_utc="17:28:14.000", sigma_lat_m=0.011,
+                        sigma_lon_m=0.012, sigma_alt_m=0.031)
+
+
+def test_hdt_and_ths_give_the_heading() -> None:
+    assert dec("GPHDT,274.07,T") == Decoded("GP", "HDT", heading_deg=274.07)
+    assert dec("GNTHS,77.52,A") == Decoded("GN", "THS", heading_deg=77.52, valid=True)
+    assert dec("GNTHS,77.52,E") == Decoded("GN", "THS", heading_deg=77.52, valid=True)
+    for mode in ("V", "M", "S", ""):
+        assert dec(f"GNTHS,77.52,{mode}") == Decoded("GN", "THS", heading_deg=None, valid=False)
+
+
+@pytest.mark.parametrize(("body", "n"), [
+    ("GPGGA,123519,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,", 13),
+    ("GPRMC,123519,A,4807.038,N,01131.000,E,022.4,084.4,150626", 9),
+    ("GPVTG,054.7,T,034.4,M,005.5,N,010.2", 7),
+    ("GPGST,172814.0,0.006,0.023,0.020,273.6,0.011,0.012", 7),
+    ("GPHDT,274.07", 1), ("GNTHS,77.52", 1),
+])
+def test_a_sentence_short_of_its_fields_is_truncated(body: str, n: int) -> None:
+    with pytest.raises(NmeaError) as e:
+        dec(body)
+    assert e.value.reason == "truncated" and f"has {n} fields" in str(e.value)
+
+
+def test_unknown_and_proprietary_kinds_are_ignored() -> None:
+    assert dec("GPGSV,3,1,11,03,03,111,00,04,15,270,00,06,01,010,00,13,06,292,00") is None
+    assert dec("PUBX,00,081350.00,4717.113210,N") is None
+    assert dec("GYOACC,1,2") is None
+
+
+# field bounds: (sentence with {} in the field, field label, values accepted, refused)
+BOUNDS = [
+    ("GPGGA,123519,4807.038,N,01131.000,E,{},08,0.9,545.4,M,46.9,M,1.0,0000", "quality",
+     ["0", "8"], ["9", "x"]),
+    ("GPGGA,123519,4807.038,N,01131.000,E,1,{},0.9,545.4,M,46.9,M,1.0,0000", "satellites",
+     ["0", "255"], ["256", "-1"]),
+    ("GPGGA,123519,4807.038,N,01131.000,E,1,08,{},545.4,M,46.9,M,1.0,0000", "hdop",
+     ["0", "100"], ["100.01", "-0.1"]),
+    ("GPGGA,123519,4807.038,N,01131.000,E,1,08,0.9,{},M,46.9,M,1.0,0000", "altitude",
+     ["-2000", "100000"], ["-2000.1", "100000.1"]),
+    ("GPGGA,123519,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,{},0000", "age",
+     ["0", "1000000"], ["-1", "1000001", "nan"]),
+    ("GPRMC,123519,A,4807.038,N,01131.000,E,{},084.4,150626,003.1,W", "speed",
+     ["0", "1000"], ["1000.1", "-1"]),
+    ("GPRMC,123519,A,4807.038,N,01131.000,E,022.4,{},150626,003.1,W", "course",
+     ["0", "360"], ["360.1", "-0.1"]),
+    ("GPVTG,054.7,T,034.4,M,{},N,010.2,K,A", "speed", ["0", "1000"], ["1000.5"]),
+    ("GPVTG,054.7,T,034.4,M,,N,{},K,A", "speed", ["0", "2000"], ["2000.5"]),
+    ("GPVTG,{},T,034.4,M,005.5,N,010.2,K,A", "course", ["0", "360"], ["361"]),
+    ("GPGST,172814.0,0.006,0.023,0.020,273.6,{},0.012,0.031", "sigma lat",
+     ["0", "1000000"], ["-0.1", "1000001"]),
+    ("GPGST,172814.0,0.006,0.023,0.020,273.6,0.011,{},0.031", "sigma lon",
+     ["0", "1000000"], ["-0.1", "1000001"]),
+    ("GPGST,172814.0,0.006,0.023,0.020,273.6,0.011,0.012,{}", "sigma alt",
+     ["0", "1000000"], ["-0.1", "1000001"]),
+    ("GPHDT,{},T", "heading", ["0", "360"], ["360.5", "-1"]),
+    ("GNTHS,{},A", "heading", ["0", "360"], ["360.5"]),
+]
+
+
+@pytest.mark.parametrize(("template", "label", "ok", "bad"), BOUNDS)
+def test_every_number_is_range_checked_and_the_error_names_its_field(
+        template: str, label: str, ok: list[str], bad: list[str]) -> None:
+    for v in ok:
+        assert dec(template.format(v)) is not None
+    for v in bad:
+        with pytest.raises(NmeaError) as e:
+            dec(template.format(v))
+        assert e.value.reason == "field"
+        assert str(e.value).startswith(f"{label}: "), str(e.value)
+
+
+@pytest.mark.parametrize(("template", "label", "ok", "bad"), BOUNDS)
+def test_the_bounds_are_passed_on_exactly(template: str, label: str, ok: list[str],
+                                          bad: list[str]) -> None:
+    values = set()
+    for v in ok:
+        d = dec(template.format(v))
+        assert d is not None
+        values |= {getattr(d, f) for f in ("quality", "satellites", "hdop", "alt_m", "age_s",
+                                           "course_deg", "sigma_lat_m", "sigma_lon_m",
+                                           "sigma_alt_m", "heading_deg")}
+        values.add(None if d.speed_mps is None else round(d.speed_mps, 9))
+    for v in ok:
+        num = float(v)
+        as_speed = {round(num * 1852 / 3600, 9), round(num * 1000 / 3600, 9)}
+        assert num in values or values & as_speed, (v, values)
+
+
+@pytest.mark.parametrize(("value", "what"), [("x", "quality: 'x' is not an integer"),
+                                             ("9", "quality: 9 out of range")])
+def test_integer_errors_say_what_and_why(value: str, what: str) -> None:
+    with pytest.raises(NmeaError) as e:
+        dec(f"GPGGA,123519,4807.038,N,01131.000,E,{value},08,0.9,545.4,M,46.9,M,1.0,0000")
+    assert str(e.value) == what
+
+
+def test_number_errors_say_what_and_why() -> None:
+    with pytest.raises(NmeaError) as e:
+        dec("GPHDT,abc,T")
+    assert str(e.value) == "heading: 'abc' is not a number"
+    with pytest.raises(NmeaError) as e:
+        dec("GPHDT,400,T")
+    assert str(e.value) == "heading: '400' out of range"
+    with pytest.raises(NmeaError) as e:
+        dec("GPHDT,inf,T")
+    assert str(e.value) == "heading: 'inf' out of range"
+
+
+# ------------------------------------------------------------------ angles and times
+
+
+@pytest.mark.parametrize(("value", "hemi", "want"), [
+    ("4807.038", "N", 48 + 7.038 / 60), ("4807.038", "S", -(48 + 7.038 / 60)),
+    ("9000.000", "N", 90.0), ("0000.000", "S", -0.0), ("4807", "N", 48 + 7 / 60),
+    ("4859.9999", "N", 48 + 59.9999 / 60),
+])
+def test_latitudes_are_ddmm_mmm_with_their_hemisphere(value: str, hemi: str, want: float
+                                                      ) -> None:
+    d = dec(f"GPGGA,123519,{value},{hemi},01131.000,E,1,08,0.9,545.4,M,46.9,M,1.0,0000")
+    assert d is not None and d.lat_deg == pytest.approx(want, abs=1e-12)
+
+
+@pytest.mark.parametrize(("value", "hemi", "msg"), [
+    ("4860.000", "N", "latitude: 60.0 minutes"), ("9000.001", "N", "latitude: 90.0000"),
+    ("4807.038", "E", "latitude: hemisphere 'E'"), ("4807.038", "", "latitude: value and"),
+    ("", "N", "latitude: value and"), ("480.7038", "N", "latitude: '480.7038' is not ddmm"),
+    ("48a7.038", "N", "latitude: '48a7.038' is not"), ("4807.03x", "N", "latitude: '4807.03x'"),
+])
+def test_bad_latitudes_are_refused_saying_why(value: str, hemi: str, msg: str) -> None:
+    with pytest.raises(NmeaError) as e:
+        dec(f"GPGGA,123519,{value},{hemi},01131.000,E,1,08,0.9,545.4,M,46.9,M,1.0,0000")
+    assert e.value.reason == "field" and str(e.value).startswith(msg), str(e.value)
+
+
+@pytest.mark.parametrize(("value", "hemi", "want"), [
+    ("18000.000", "E", 180.0), ("18000.000", "W", -180.0), ("00130.000", "W", -1.5),
+])
+def test_longitudes_are_dddmm_mmm_to_180(value: str, hemi: str, want: float) -> None:
+    d = dec(f"GPGGA,123519,4807.038,N,{value},{hemi},1,08,0.9,545.4,M,46.9,M,1.0,0000")
+    assert d is not None and d.lon_deg == pytest.approx(want)
+
+
+@pytest.mark.parametrize(("value", "hemi"), [("18000.001", "E"), ("1130.000", "E"),
+                                             ("01131.000", "N")])
+def test_bad_longitudes_are_refused(value: str, hemi: str) -> None:
+    with pytest.raises(NmeaError) as e:
+        dec(f"GPGGA,123519,4807.038,N,{value},{hemi},1,08,0.9,545.4,M,46.9,M,1.0,0000")
+    assert e.value.reason == "field" and str(e.value).startswith("longitude: ")
+
+
+@pytest.mark.parametrize(("value", "want"), [
+    ("000000", "00:00:00.000"), ("235960", "23:59:60.000"), ("123519.5", "12:35:19.500"),
+    ("123519.9996", "12:35:19.999"), ("123519.0004", "12:35:19.000"), ("", None),
+])
+def test_times_are_hhmmss_with_leap_seconds_and_milliseconds(value: str, want: str | None
+                                                             ) -> None:
+    d = dec(f"GPGST,{value},0.006,0.023,0.020,273.6,0.011,0.012,0.031")
+    assert d is not None and d.time_utc == want
+
+
+@pytest.mark.parametrize("value", ["240000", "236000", "235961", "12351", "1235190",
+                                   "12351a", "123519.x"])
+def test_bad_times_are_refused(value: str) -> None:
+    with pytest.raises(NmeaError) as e:
+        dec(f"GPGST,{value},0.006,0.023,0.020,273.6,0.011,0.012,0.031")
+    assert e.value.reason == "field" and str(e.value).startswith("time ")
+
+
+# ------------------------------------------------------------------ sentences
+
+
+@pytest.mark.parametrize(("line", "reason"), [
+    (b"GPHDT,1,T*00", "format"), (b"$GPHDT,1,T", "no_checksum"), (b"$GPHDT,1,T*0", "checksum"),
+    (b"$GPHDT,1,T*0G", "checksum"), (b"$GPHDT,1,T*000", "checksum"),
+    (b"$GPHDT,1,T*FF", "checksum"), (b"$GP\xffHDT,1,T*00", "charset"),
+    (b"$GPHDT,1\x07,T*00", "charset"), (format_sentence(",1,T").encode(), "format"),
+    (format_sentence("gphdt,1,T").encode(), "format"),
+    (format_sentence("GP-DT,1,T").encode(), "format"),
+])
+def test_a_sentence_that_is_not_well_formed_is_refused_saying_why(line: bytes, reason: str
+                                                                  ) -> None:
+    with pytest.raises(NmeaError) as e:
+        split(line)
+    assert e.value.reason == reason
+
+
+def test_checksums_are_read_in_either_case_and_lines_end_in_crlf() -> None:
+    body = "GPHDT,274.07,T"
+    ck = f"{__import__('drivers.nmea', fromlist=['checksum']).checksum(body):02x}"
+    assert split(f"${body}*{ck}\r\n".encode()).fields == ("274.07", "T")
+    assert split(f"${body}*{ck.upper()}").kind == "HDT"
+
+
+def test_the_address_gives_talker_and_kind_or_a_vendor_sentence() -> None:
+    s = split(format_sentence("GNGGA,1"))
+    assert (s.talker, s.kind, s.fields) == ("GN", "GGA", ("1",))
+    s = split(format_sentence("PTNL,AVR,1"))
+    assert (s.talker, s.kind, s.fields) == ("P", "TNL", ("AVR", "1"))
+    s = split(format_sentence("GYOACC,1"))
+    assert (s.talker, s.kind) == ("", "GYOACC")
+
+
+def test_the_checksum_is_the_xor_of_the_body() -> None:
+    from drivers.nmea import checksum
+    assert checksum("") == 0 and checksum("A") == 0x41 and checksum("AB") == 0x41 ^ 0x42
+    assert format_sentence("GPHDT,274.07,T") == "$GPHDT,274.07,T*03\r\n"
+
+
+# ------------------------------------------------------------------ the byte stream
+
+
+def test_the_splitter_cuts_lines_skips_noise_and_counts_it() -> None:
+    from drivers.nmea import LineSplitter
+    sp = LineSplitter()
+    out = list(sp.feed(b"\xb5b\x01$GPHDT,1,T*00\r\n$GP"))
+    # the noise, and the LF after the CR that ended the line
+    assert out == [b"$GPHDT,1,T*00"] and sp.counters["skipped_bytes"] == 4
+    assert sp.bytes_in == 21
+    out = list(sp.feed(b"VTG$GPHDT,2,T*00\n"))
+    assert out == [b"$GPHDT,2,T*00"] and sp.counters["rejected:truncated"] == 1
+    sp.feed(b"")
+    list(sp.feed(b"$GPHDT"))
+    sp.flush()
+    assert sp.counters["rejected:truncated"] == 2
+    sp.flush()
+    assert sp.counters["rejected:truncated"] == 2  # nothing left to count
+    assert list(sp.feed(b"\r\n")) == []  # the partial line was dropped
+
+
+def test_a_line_longer_than_any_sentence_is_dropped_and_counted() -> None:
+    from drivers.nmea import MAX_LINE_BYTES, LineSplitter
+    sp = LineSplitter()
+    line = b"$" + b"A" * (MAX_LINE_BYTES - 1)
+    assert list(sp.feed(line + b"\r\n")) == [line]
+    assert list(sp.feed(b"$" + b"A" * MAX_LINE_BYTES + b"\r\n")) == []
+    assert sp.counters["rejected:too_long"] == 1
+    assert list(sp.feed(b"$GPHDT,1,T*00\r\n")) == [b"$GPHDT,1,T*00"]
+
+
+def test_the_reader_counts_what_it_accepts_ignores_and_rejects() -> None:
+    r = NmeaReader(accepted=[])
+    gga = format_sentence("GPGGA,123519,4807.038,N,01131.000,E,4,08,0.9,545.4,M,46.9,M,1.0,0")
+    gsv = format_sentence("GPGSV,1,1,00")
+    r.feed((gga + gsv + "$GPHDT,1,T*00\r\n").encode(), 5)
+    c = r.counters
+    assert (c["sentences"], c["ignored"], c["rejected:checksum"]) == (1, 1, 1)
+    assert r.accepted == [gga.strip().encode()]
+    assert r.latest is not None and r.latest.t_rx_ns == 5 and c["fixes"] == 0
+    gga2 = gga.replace("123519", "123520")
+    done = r.feed(format_sentence(gga2[1:gga2.index("*")]).encode(), 6)
+    assert len(done) == 1 and done[0].time_utc == "12:35:19.000" and c["fixes"] == 1
+    last = r.finish()
+    assert [f.time_utc for f in last] == ["12:35:20.000"] and c["fixes"] == 2
+    assert r.finish() == []
+
+
+# ------------------------------------------------------------------ epochs
+
+
+def sentence(body: str) -> Decoded:
+    d = dec(body)
+    assert d is not None
+    return d
+
+
+GGA = "GNGGA,{t},4807.0380,N,01131.5000,E,4,12,0.9,545.4,M,46.9,M,1.5,0000"
+RMC = "GNRMC,{t},A,4807.0390,N,01131.5010,E,010.0,084.4,150626,003.1,W,R"
+GST = "GNGST,{t},0.006,0.023,0.020,273.6,0.011,0.012,0.031"
+
+
+def test_gga_starts_the_epoch_and_rmc_of_the_same_epoch_adds_the_motion() -> None:
+    a = FixAssembler()
+    fix, done = a.add(sentence(GGA.format(t="120000")), 7)
+    assert done is None and fix is not None and fix.seq == 1 and fix.t_rx_ns == 7
+    assert (fix.quality, fix.satellites, fix.hdop, fix.age_s, fix.alt_m) == (4, 12, 0.9, 1.5,
+                                                                             545.4)
+    assert fix.speed_mps is None and fix.talker == "GN"
+    fix, done = a.add(sentence(RMC.format(t="120000")), 8)
+    assert done is None and fix is not None and fix.seq == 1 and fix.t_rx_ns == 7
+    assert fix.speed_mps == pytest.approx(10.0 * 1852 / 3600) and fix.course_deg == 84.4
+    assert fix.lat_deg == pytest.approx(48 + 7.038 / 60)  # GGA's position stays
+    assert fix.quality == 4
+
+
+def test_rmc_starts_the_epoch_and_gga_of_the_same_epoch_takes_over_the_position() -> None:
+    a = FixAssembler()
+    fix, _ = a.add(sentence(RMC.format(t="120000")), 1)
+    assert fix is not None and fix.quality == 4 and fix.course_deg == 84.4
+    assert fix.lat_deg == pytest.approx(48 + 7.039 / 60) and fix.satellites is None
+    fix, _ = a.add(sentence(GGA.format(t="120000").replace("GNGGA", "GPGGA")), 2)
+    assert fix is not None and fix.lat_deg == pytest.approx(48 + 7.038 / 60)
+    assert (fix.satellites, fix.hdop, fix.age_s, fix.alt_m, fix.talker) == (12, 0.9, 1.5,
+                                                                            545.4, "GP")
+    assert fix.course_deg == 84.4  # RMC's motion stays
+
+
+def test_a_void_rmc_in_the_epoch_leaves_the_motion_alone() -> None:
+    a = FixAssembler()
+    a.add(sentence(RMC.format(t="120000")), 1)
+    fix, _ = a.add(sentence(RMC.format(t="120000").replace(",A,", ",V,")
+                            .replace("084.4", "184.4")), 2)
+    assert fix is not None and fix.course_deg == 84.4
+
+
+def test_the_next_epoch_completes_the_last_one_with_a_new_sequence_number() -> None:
+    a = FixAssembler()
+    a.add(sentence(GGA.format(t="120000")), 1)
+    a.add(sentence(RMC.format(t="120000")), 2)
+    fix, done = a.add(sentence(GGA.format(t="120001")), 3)
+    assert done is not None and done.time_utc == "12:00:00.000" and done.course_deg == 84.4
+    assert fix is not None and fix.seq == 2 and fix.time_utc == "12:00:01.000"
+    assert fix.speed_mps is None  # the last epoch's motion does not carry over
+    assert a.finish() is fix and a.finish() is None
+
+
+def test_a_void_rmc_opening_an_epoch_is_no_fix_but_completes_the_last() -> None:
+    a = FixAssembler()
+    a.add(sentence(GGA.format(t="120000")), 1)
+    fix, done = a.add(sentence(RMC.format(t="120001").replace(",A,", ",V,")), 2)
+    assert fix is None and done is not None and done.time_utc == "12:00:00.000"
+    assert a.finish() is None
+
+
+def test_vtg_gives_the_motion_to_the_epoch_it_is_in_only() -> None:
+    a = FixAssembler()
+    vtg = sentence("GNVTG,054.7,T,034.4,M,005.5,N,010.2,K,A")
+    assert a.add(vtg, 1) == (None, None)
+    fix, _ = a.add(sentence(GGA.format(t="120000")), 2)
+    assert fix is not None and fix.course_deg is None and fix.speed_mps is None
+    fix, _ = a.add(sentence("GNVTG,060.0,T,034.4,M,006.0,N,010.2,K,A"), 3)
+    assert fix is not None and fix.course_deg == 60.0
+    assert fix.speed_mps == pytest.approx(6.0 * 1852 / 3600)
+    assert a.add(sentence("GNVTG,070.0,T,034.4,M,006.0,N,010.2,K,N"), 4) == (None, None)
+    assert a.finish() is not None
+
+
+def test_an_rmc_opening_an_epoch_keeps_its_own_motion_over_an_earlier_vtg() -> None:
+    a = FixAssembler()
+    a.add(sentence("GNVTG,054.7,T,034.4,M,005.5,N,010.2,K,A"), 1)
+    fix, _ = a.add(sentence(RMC.format(t="120000")), 2)
+    assert fix is not None and fix.course_deg == 84.4
+
+
+def test_gst_joins_the_epoch_of_its_time_tag_only() -> None:
+    a = FixAssembler()
+    assert a.add(sentence(GST.format(t="120000")), 1) == (None, None)
+    fix, _ = a.add(sentence(GGA.format(t="120000")), 2)
+    assert fix is not None and (fix.sigma_lat_m, fix.sigma_lon_m, fix.sigma_alt_m) == (
+        0.011, 0.012, 0.031)
+    a2 = FixAssembler()
+    a2.add(sentence(GGA.format(t="120001")), 1)
+    assert a2.add(sentence(GST.format(t="120000")), 2) == (None, None)
+    fix, _ = a2.add(sentence(GST.format(t="120001")), 3)
+    assert fix is not None and fix.sigma_alt_m == 0.031
+    fix, _ = a2.add(sentence(GGA.format(t="120002")), 4)
+    assert fix is not None and fix.sigma_lat_m is None
+
+
+def test_a_heading_joins_its_epoch_and_the_next_then_is_gone() -> None:
+    a = FixAssembler()
+    a.add(sentence(GGA.format(t="120000")), 1)
+    fix, _ = a.add(sentence("GNHDT,274.07,T"), 2)
+    assert fix is not None and fix.heading_deg == 274.07
+    fix, _ = a.add(sentence(GGA.format(t="120001")), 3)
+    assert fix is not None and fix.heading_deg == 274.07
+    fix, _ = a.add(sentence(GGA.format(t="120002")), 4)
+    assert fix is not None and fix.heading_deg is None
+    fix, _ = a.add(sentence("GNTHS,10.0,V"), 5)
+    assert fix is not None and fix.heading_deg is None
+    assert a.add(sentence("GNHDT,1.0,T"), 6)[0] is not None
+
+
+def test_a_heading_before_any_fix_waits_for_it() -> None:
+    a = FixAssembler()
+    assert a.add(sentence("GNHDT,274.07,T"), 1) == (None, None)
+    fix, _ = a.add(sentence(GGA.format(t="120000")), 2)
+    assert fix is not None and fix.heading_deg == 274.07
+
+
+def test_a_roll_joins_its_epoch_and_the_next_then_is_gone() -> None:
+    a = FixAssembler()
+    assert a.add(sentence(avr()), 1) == (None, None)
+    fix, _ = a.add(sentence(GGA.format(t="120000")), 2)
+    assert fix is not None and fix.roll_deg == -0.1519
+    fix, _ = a.add(sentence(avr(roll="2.5")), 3)
+    assert fix is not None and fix.roll_deg == 2.5
+    fix, _ = a.add(sentence(GGA.format(t="120001")), 4)
+    assert fix is not None and fix.roll_deg == 2.5
+    fix, _ = a.add(sentence(GGA.format(t="120002")), 5)
+    assert fix is not None and fix.roll_deg is None
+    fix, _ = a.add(sentence(avr(quality="1")), 6)
+    assert fix is not None and fix.roll_deg is None

@@ -1,0 +1,235 @@
+"""The host VCU driver's rules (drivers/canopen_vcu.py), one test each: what bring-up
+pushes to the VCU, and how a tick's status frames fold into one status (the worst
+of them). The attacks on it are in test_safety_attacks.py and test_safety_forgery.py;
+the contract's round trips in test_vcu_contract.py."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import pytest
+
+from drivers.canopen_vcu import _worst_of, parameter_writes
+from drivers.settings import CanopenVcuSettings
+from firmware_bridge import contract as C
+
+from .vcu_rig import close_all, make_rig
+
+S = C.State
+
+
+@pytest.fixture(autouse=True)
+def _close() -> Iterator[None]:
+    yield
+    close_all()
+
+
+def test_bring_up_pushes_every_machine_parameter_in_the_contract_s_units() -> None:
+    rig = make_rig()
+    m = rig.machine
+    s = m.vcu
+    assert isinstance(s, CanopenVcuSettings)
+    cal = m.wheel_angle.calibration
+    p = rig.fw.p
+    assert p.max_angle_deg == pytest.approx(s.limits.max_angle_deg)
+    assert p.max_rate_deg_s == pytest.approx(s.limits.max_angle_rate_deg_s)
+    assert p.kp == pytest.approx(s.gains.kp_pct_per_deg)
+    assert p.ki == pytest.approx(s.gains.ki_pct_per_deg_s)
+    assert p.min_pwm == pytest.approx(s.gains.min_pwm_pct)
+    assert p.max_pwm == pytest.approx(s.gains.max_pwm_pct)
+    assert p.deadband_deg == pytest.approx(s.gains.deadband_deg)
+    assert p.cmd_timeout_s == pytest.approx(s.host_timeout_ms / 1000)
+    assert p.host_timeout_s == pytest.approx(s.host_timeout_ms / 1000)
+    assert p.status_period_s == pytest.approx(s.status_period_ms / 1000)
+    assert p.counts_per_deg == pytest.approx(cal.counts_per_deg, abs=1e-3)
+    assert p.zero_counts == pytest.approx(cal.zero_counts, abs=1e-2)
+    assert p.ackermann == pytest.approx(cal.ackermann_gain, abs=1 / C.ACKERMANN_SCALE)
+    assert (p.min_counts, p.max_counts) == (cal.min_counts, cal.max_counts)
+    assert rig.vcu.node is not None  # the second status PDO's period, read back
+    assert rig.vcu.node.sdo[0x1801][5].raw == s.status_period_ms
+
+
+def test_without_a_calibration_bring_up_pushes_no_sensor_parameters() -> None:
+    rig = make_rig()
+    s = rig.machine.vcu
+    assert isinstance(s, CanopenVcuSettings)
+    names = [w[3] for w in parameter_writes(s, None)]
+    assert not any(n.startswith("WAS") or n.startswith("Ackermann") for n in names)
+    assert len(parameter_writes(s, rig.machine.wheel_angle.calibration)) == len(names) + 5
+
+
+def test_the_consumer_heartbeat_names_this_host_and_its_timeout() -> None:
+    rig = make_rig()
+    s = rig.machine.vcu
+    assert isinstance(s, CanopenVcuSettings)
+    w = {(i, sub): raw for i, sub, raw, _ in parameter_writes(s, None)}
+    assert w[(0x1016, 1)] == (C.HOST_NODE_ID << 16) | s.host_timeout_ms
+
+
+# ------------------------------------------------------------------ the worst frame
+
+
+def test_the_folded_status_is_the_newest_when_nothing_was_worse() -> None:
+    assert _worst_of((S.ENGAGED, True, False, 0), []) == (S.ENGAGED, True, False, 0)
+    frames = [(1, S.ENGAGED, True, False, 0), (2, S.ENGAGED, True, False, 0)]
+    assert _worst_of((S.ENGAGED, True, False, 0), frames) == (S.ENGAGED, True, False, 0)
+
+
+@pytest.mark.parametrize(("older", "want"), [
+    (S.READY, S.READY), (S.BOOT, S.BOOT), (S.FAULT, S.FAULT), (S.ENGAGED, S.ENGAGED),
+])
+def test_a_worse_state_in_the_window_wins_over_a_better_newest(older: C.State,
+                                                               want: C.State) -> None:
+    got = _worst_of((S.ENGAGED, True, False, 0), [(1, older, True, False, 0)])
+    assert got[0] is want
+
+
+def test_the_state_ranks_are_engaged_ready_boot_fault() -> None:
+    assert _worst_of((S.FAULT, True, False, 0), [(1, S.BOOT, True, False, 0)])[0] is S.FAULT
+    assert _worst_of((S.BOOT, True, False, 0), [(1, S.READY, True, False, 0)])[0] is S.BOOT
+    assert _worst_of((S.READY, True, False, 0), [(1, S.BOOT, True, False, 0)])[0] is S.BOOT
+
+
+def test_one_frame_without_host_alive_or_with_override_or_a_fault_counts() -> None:
+    ok = (1, S.ENGAGED, True, False, 0)
+    assert _worst_of((S.ENGAGED, True, False, 0), [ok, (2, S.ENGAGED, False, False, 0)])[1] \
+        is False
+    assert _worst_of((S.ENGAGED, True, False, 0), [ok, (2, S.ENGAGED, True, True, 0)])[2] \
+        is True
+    assert _worst_of((S.ENGAGED, True, False, 0), [(2, S.ENGAGED, True, False, 0xFF03), ok]
+                     )[3] == 0xFF03
+    assert _worst_of((S.ENGAGED, True, False, 0x1234), [(2, S.ENGAGED, True, False, 0xFF03)]
+                     )[3] == 0x1234
+
+
+# ------------------------------------------------------------------ frames from others
+
+
+def listener(rig):  # type: ignore[no-untyped-def]
+    """Every frame on the VCU's command COB-ID, as another node on the bus sees it."""
+    got: list[bytes] = []
+    net = rig.sim.hub.network()
+    net.subscribe(C.RPDO1_BASE + rig.fw.node_id, lambda _c, d, _t: got.append(bytes(d)))
+    return net, got
+
+
+def test_a_foreign_engage_frame_is_answered_at_once_with_a_disengage() -> None:
+    rig = make_rig()
+    rig.run(0.5)
+    stranger, got = listener(rig)
+    seq = rig.vcu._last_seq
+    stranger.send_message(C.RPDO1_BASE + rig.fw.node_id,
+                          C.RPDO1.pack(500, C.control_word(True, (seq + 1) % 256)))
+    answer = C.RPDO1.pack(0, C.control_word(False, seq))
+    assert got[-1] == answer
+    assert rig.vcu.counters["foreign_commands"] == 1
+
+
+def test_a_foreign_disengage_or_short_frame_is_counted_not_answered() -> None:
+    rig = make_rig()
+    rig.run(0.5)
+    stranger, got = listener(rig)
+    cob = C.RPDO1_BASE + rig.fw.node_id
+    stranger.send_message(cob, C.RPDO1.pack(0, C.control_word(False, 9)))
+    stranger.send_message(cob, bytes([1, 2, 1]))  # shorter than a command
+    assert got == []  # no answer
+    assert rig.vcu.counters["foreign_commands"] == 2
+    assert rig.vcu.status().foreign_commands == 2
+    assert rig.vcu.status().foreign_commands == 0  # counted once, in the next status
+
+
+def test_every_heartbeat_posing_as_this_host_is_counted() -> None:
+    rig = make_rig()
+    rig.run(0.5)
+    stranger = rig.sim.hub.network()
+    for _ in range(3):
+        stranger.send_message(C.HEARTBEAT_BASE + C.HOST_NODE_ID, bytes([C.NMT_OPERATIONAL]))
+    assert rig.vcu.counters["foreign_heartbeats"] == 3
+    assert rig.vcu.status().foreign_commands == 3
+
+
+def test_an_emcy_needs_its_code_and_error_register() -> None:
+    rig = make_rig()
+    rig.run(0.5)
+    stranger = rig.sim.hub.network()
+    cob = 0x80 + rig.fw.node_id
+    before = len(rig.vcu.emcy)
+    stranger.send_message(cob, bytes([0x03, 0xFF]))
+    stranger.send_message(cob, bytes([0x03]))
+    assert rig.vcu.counters["rejected:emcy_short"] == 2 and len(rig.vcu.emcy) == before
+    stranger.send_message(cob, bytes([0x03, 0xFF, 0x11]))
+    e = rig.vcu.emcy[-1]
+    assert (e.code, e.register) == (0xFF03, 0x11)
+    stranger.send_message(cob, bytes([0x30, 0xFF, 0x81, 0x22, 0, 0, 0, 0]))
+    e = rig.vcu.emcy[-1]
+    assert (e.code, e.register) == (0xFF30, 0x81)
+
+
+def test_closing_the_driver_shuts_its_network_down() -> None:
+    rig = make_rig()
+    net = rig.vcu.network
+    assert net is not None
+    rig.vcu.close()
+    assert rig.vcu.network is None
+    assert net.alive is False and net.bus is None  # type: ignore[attr-defined]
+
+
+def test_the_sensor_verdict_and_the_torque_come_from_the_vcu_s_status() -> None:
+    rig = make_rig()
+    rig.run(0.5)
+    assert rig.vcu.was_valid() is True
+    rig.plant.torque_nm = 2.5
+    rig.run(0.1)
+    assert rig.vcu.torque_nm() == pytest.approx(2.5, abs=0.01)
+    rig.fw.p.max_counts = 1  # the VCU calls every reading out of range
+    rig.run(0.1)
+    assert rig.vcu.was_valid() is False
+
+
+# ------------------------------------------------------------------ reconfiguration
+
+
+class _Net:
+    """Not the simulator's synchronous hub: the driver reconfigures on a thread."""
+
+
+def test_on_a_real_bus_a_rebooted_vcu_is_configured_on_one_daemon_thread() -> None:
+    import threading
+
+    rig = make_rig()
+    vcu = rig.vcu
+    real_net = vcu.network
+    release = threading.Event()
+    calls: list[int] = []
+
+    def slow_configure() -> None:
+        calls.append(1)
+        release.wait(5.0)
+
+    vcu.network = _Net()  # type: ignore[assignment]
+    vcu.configure = slow_configure  # type: ignore[method-assign]
+    try:
+        vcu._reconfigure()
+        t = vcu._config_thread
+        assert t is not None and t.daemon  # never holds up the daemon's exit
+        vcu._reconfigure()  # still running: not a second one
+        assert vcu._config_thread is t
+        release.set()
+        t.join(5.0)
+        assert calls == [1]
+    finally:
+        release.set()
+        vcu.network = real_net
+
+
+def test_a_failed_reconfiguration_is_counted_and_retried_not_raised() -> None:
+    rig = make_rig()
+    vcu = rig.vcu
+
+    def broken() -> None:
+        raise OSError("bus off")
+
+    vcu.configure = broken  # type: ignore[method-assign]
+    vcu._configure_logged()
+    vcu._configure_logged()
+    assert vcu.counters["reconfigure_failed"] == 2
