@@ -81,8 +81,8 @@ def tracked_files() -> list[str]:
     return [p for p in out.split("\0") if p and (ROOT / p).is_file()]
 
 
-def mutmut_section(modules: list[str], tests: list[str], skip: list[str] | None = None
-                   ) -> str:
+def mutmut_section(modules: list[str], tests: list[str], skip: list[str] | None = None,
+                   type_check: bool = True) -> str:
     def arr(xs: list[str]) -> str:
         return "[" + ", ".join(json.dumps(x) for x in xs) + "]"
 
@@ -98,13 +98,13 @@ def mutmut_section(modules: list[str], tests: list[str], skip: list[str] | None 
         'also_copy = ["hil_tests", "config", "bench", "docs", "systemd"]\n'
         "use_git_change_detection = false\n"
         # mypy --strict is part of `make test`: a mutant it rejects cannot reach main
-        f"type_check_command = {arr(mypy)}\n"
+        f"type_check_command = {arr(mypy if type_check else [])}\n"
         f"do_not_mutate_patterns = {arr(skip or [])}\n"
     )
 
 
-def prepare(work: Path, modules: list[str], tests: list[str], skip: list[str] | None = None
-            ) -> None:
+def prepare(work: Path, modules: list[str], tests: list[str], skip: list[str] | None = None,
+            type_check: bool = True) -> None:
     """A fresh scratch copy of the tracked tree, with mutmut's section appended."""
     if work.exists():
         shutil.rmtree(work)
@@ -114,7 +114,7 @@ def prepare(work: Path, modules: list[str], tests: list[str], skip: list[str] | 
         dst.parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(ROOT / rel, dst)
     py = work / "pyproject.toml"
-    py.write_text(py.read_text() + mutmut_section(modules, tests, skip))
+    py.write_text(py.read_text() + mutmut_section(modules, tests, skip, type_check))
 
 
 def mutmut_bin() -> str:
@@ -334,7 +334,8 @@ def run_sample(cfg: dict[str, Any], jobs: int) -> int:
             tests += [t for t in m["tests"] if (ROOT / t).is_file() and t not in tests]
     work = SCRATCH / "sample"
     REPORT.mkdir(parents=True, exist_ok=True)
-    prepare(work, modules, tests, cfg.get("do_not_mutate_patterns"))
+    # (the sample holds mutants the tests killed: no type check needed, a minute saved)
+    prepare(work, modules, tests, cfg.get("do_not_mutate_patterns"), type_check=False)
     examples = int(cfg.get("props_examples", 30))
     # mutmut's names as the sample was written; a name whose change is no longer the
     # same (the code moved) is found again by its change and run in a second pass

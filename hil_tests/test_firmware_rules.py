@@ -378,3 +378,65 @@ def test_a_window_with_both_signs_moves_nothing_even_at_tiny_duties() -> None:
     for i in range(20):
         drive(fw, 0.5 if i % 2 else -0.5, 1, dt=0.01)
     assert fw.stuck_travel_deg == 0.0
+
+
+# ------------------------------------------------------------------ command frames
+
+
+def test_every_refused_command_frame_is_counted_by_reason() -> None:
+    h = engaged_raw()
+    cob = C.RPDO1_BASE + NID
+    for _ in range(2):
+        h.net.send_message(cob, bytes([0, 0, 1]))  # not a command's length
+    assert h.fw.rejected["rpdo_length"] == 2
+    for _ in range(2):
+        h.seq = (h.seq + 1) % 256
+        h.frame(True, h.seq, target_deg=h.fw.p.max_angle_deg + 1.0)
+    assert h.fw.rejected["out_of_limits"] == 2
+    h.node.nmt.state = "PRE-OPERATIONAL"
+    h.commanding = False
+    for _ in range(3):
+        h.next_frame(False)
+    assert h.fw.rejected["rpdo_not_operational"] == 3
+
+
+def test_the_last_command_is_readable_from_the_dictionary() -> None:
+    """LocalNode does not copy RPDO data into its dictionary; the firmware does."""
+    h = engaged_raw(target=12.34)
+    h.run(0.05)
+    store = h.fw.node.data_store
+    assert C.RPDO1.unpack(store[0x2000][0] + store[0x2001][0]) == C.RPDO1.unpack(
+        C.RPDO1.pack(1234, C.control_word(True, h.seq)))
+
+
+def test_the_counter_wraps_from_255_to_0_without_a_sequence_error() -> None:
+    h = engaged_raw()
+    h.commanding = False
+    h.seq = h.fw.last_seq = 253  # the chain has come this far
+    for _ in range(5):
+        h.next_frame(True)
+        h.run(0.01)
+    assert h.fw.state is C.State.ENGAGED and h.fw.rejected["sequence"] == 0
+    assert h.fw.accepted_seq == 2
+
+
+def test_a_counter_break_exactly_one_command_timeout_after_the_last_frame_latches() -> None:
+    h = engaged_raw()
+    h.commanding = False
+    fw = h.fw
+    now = fw.clock.monotonic_ns()
+    fw.last_frame_ns = now - round(fw.p.cmd_timeout_s * NS)
+    h.frame(True, (h.seq + 5) % 256)
+    assert fw.state is C.State.FAULT and fw.fault is C.Fault.SEQUENCE_ERROR
+
+
+def test_a_target_at_the_angle_limit_is_taken_and_a_hundredth_beyond_it_refused() -> None:
+    h = engaged_raw()
+    h.commanding = False
+    lim = h.fw.p.max_angle_deg
+    h.seq = (h.seq + 1) % 256
+    h.frame(True, h.seq, target_deg=-lim)
+    assert h.fw.target_deg == -lim and h.fw.rejected["out_of_limits"] == 0
+    h.seq = (h.seq + 1) % 256
+    h.frame(True, h.seq, target_deg=lim + 0.01)
+    assert h.fw.rejected["out_of_limits"] == 1 and h.fw.target_deg == -lim

@@ -600,3 +600,129 @@ def test_a_roll_joins_its_epoch_and_the_next_then_is_gone() -> None:
     assert fix is not None and fix.roll_deg is None
     fix, _ = a.add(sentence(avr(quality="1")), 6)
     assert fix is not None and fix.roll_deg is None
+
+
+# ------------------------------------------------------------------ more of the rules
+
+
+def test_a_standard_kind_without_a_standard_talker_is_ignored() -> None:
+    assert dec("PGGA,123519,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,1.0,0000") is None
+    assert dec("GGA,123519,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,1.0,0000") is None
+
+
+def test_an_rmc_with_an_empty_status_is_not_valid() -> None:
+    d = dec("GPRMC,123519,,4807.038,N,01131.000,E,022.4,084.4,150626,003.1,W")
+    assert d is not None and d.valid is False and d.quality == 0
+
+
+def test_an_avr_needs_its_fields_up_to_the_quality_only() -> None:
+    d = dec("PTNL,AVR,181059.6,+41.0008,Yaw,,,-0.1519,Roll,12.575,3")
+    assert d is not None and d.roll_deg == -0.1519
+    with pytest.raises(NmeaError) as e:
+        dec("PTNL,AVR,181059.6,+41.0008,Yaw,,,-0.1519,Roll,12.575")
+    assert str(e.value) == "PTNL,AVR has 9 fields, needs 10"
+
+
+@pytest.mark.parametrize(("kw", "msg"), [
+    (dict(yaw="400"), "yaw: "), (dict(tilt="95", tilt_label="Tilt"), "tilt: "),
+    (dict(roll="95"), "roll: "), (dict(quality="12"), "AVR quality: "),
+    (dict(yaw_label="Y"), "PTNL,AVR: the Yaw/Tilt/Roll labels are wrong"),
+])
+def test_avr_errors_name_their_field(kw: dict[str, str], msg: str) -> None:
+    with pytest.raises(NmeaError) as e:
+        dec(avr(**kw))
+    assert str(e.value).startswith(msg), str(e.value)
+
+
+def test_a_roll_value_without_its_label_is_not_a_roll() -> None:
+    d = dec(avr(roll="1.5", roll_label=""))
+    assert d is not None and d.roll_deg is None and not d.valid
+
+
+def test_an_epoch_opened_by_rmc_keeps_its_speed_and_a_missing_mode_is_quality_zero() -> None:
+    a = FixAssembler()
+    fix, _ = a.add(sentence(RMC.format(t="120000").rsplit(",", 1)[0] + ","), 1)
+    assert fix is not None and fix.speed_mps == pytest.approx(10.0 * 1852 / 3600)
+    assert fix.quality == 0
+
+
+def test_gga_in_an_rmc_epoch_brings_its_quality_and_whole_position() -> None:
+    a = FixAssembler()
+    a.add(sentence(RMC.format(t="120000").replace(",R", ",A")), 1)
+    fix, _ = a.add(sentence(GGA.format(t="120000").replace("01131.5000", "01132.0000")), 2)
+    assert fix is not None and fix.quality == 4
+    assert fix.lon_deg == pytest.approx(11 + 32.0 / 60)
+    fix, _ = a.add(sentence(GGA.format(t="120000").replace(",4,12,", ",0,12,")), 3)
+    assert fix is not None and fix.quality == 0
+
+
+def test_gst_in_its_epoch_brings_all_three_sigmas() -> None:
+    a = FixAssembler()
+    a.add(sentence(GGA.format(t="120001")), 1)
+    fix, _ = a.add(sentence(GST.format(t="120001")), 2)
+    assert fix is not None
+    assert (fix.sigma_lat_m, fix.sigma_lon_m, fix.sigma_alt_m) == (0.011, 0.012, 0.031)
+
+
+@pytest.mark.parametrize(("line", "reason", "msg"), [
+    (b"$GP\xffHDT,1,T*00", "charset", "non-ASCII bytes in the sentence"),
+    (b"GPHDT,1,T*00", "format", "does not start with '$'"),
+    (b"X$GPHDT,274.07,T*03", "format", "does not start with '$'"),
+    (b"$GPHDT,1,T", "no_checksum", "no '*hh' checksum"),
+    (b"$GPHDT,274.07,T*03 ", "checksum", "malformed checksum field '03 '"),
+    (b"$GPHDT,274.07,T*0X", "checksum", "malformed checksum field '0X'"),
+    (b"$GPHDT,1*,T*03", "charset", "control or reserved character in the sentence"),
+    (b"$GPHDT,1\x7f,T*00", "charset", "control or reserved character in the sentence"),
+])
+def test_each_malformed_line_is_refused_with_its_reason_and_words(line: bytes, reason: str,
+                                                                  msg: str) -> None:
+    with pytest.raises(NmeaError) as e:
+        split(line)
+    assert (e.value.reason, str(e.value)) == (reason, msg)
+
+
+def test_a_tilde_is_printable_ascii_and_lowercase_checksums_are_read() -> None:
+    from drivers.nmea import checksum
+    body = "GPHDT,1~,T"
+    assert split(f"${body}*{checksum(body):02X}").fields == ("1~", "T")
+    body = next(b for b in (f"GPHDT,{i},T" for i in range(100))
+                if any(c in "abcdef" for c in f"{checksum(b):02x}"))
+    assert split(f"${body}*{checksum(body):02x}").kind == "HDT"
+
+
+def test_a_vendor_sentence_keeps_all_its_fields() -> None:
+    assert split(format_sentence("GYOACC,1,2")).fields == ("1", "2")
+
+
+def test_rmc_position_errors_name_the_field() -> None:
+    for body, label in (("GPRMC,123519,A,9100.000,N,01131.000,E,022.4,084.4,150626,003.1,W",
+                         "latitude: "),
+                        ("GPRMC,123519,A,4807.038,N,18100.000,E,022.4,084.4,150626,003.1,W",
+                         "longitude: ")):
+        with pytest.raises(NmeaError) as e:
+            dec(body)
+        assert str(e.value).startswith(label)
+
+
+def test_only_the_first_character_of_a_mode_field_is_the_mode() -> None:
+    d = dec("GPRMC,123519,A,4807.038,N,01131.000,E,022.4,084.4,150626,003.1,W,DS")
+    assert d is not None and d.quality == 2
+    d = dec("GPVTG,054.7,T,034.4,M,005.5,N,010.2,K,NS")
+    assert d is not None and d.valid is False
+
+
+def test_the_stream_counters_add_up() -> None:
+    from drivers.nmea import MAX_LINE_BYTES, LineSplitter
+    sp = LineSplitter()
+    list(sp.feed(b"$GP"))
+    list(sp.feed(b"$GP$GP\r\n"))
+    assert sp.bytes_in == 11 and sp.counters["rejected:truncated"] == 2
+    for _ in range(2):
+        list(sp.feed(b"$" + b"A" * (MAX_LINE_BYTES + 1) + b"\r\n"))
+    assert sp.counters["rejected:too_long"] == 2
+    r = NmeaReader()
+    gsv = format_sentence("GPGSV,1,1,00")
+    for t in ("120000", "120001", "120002"):
+        r.feed((format_sentence(GGA.format(t=t)) + gsv + "$GPHDT,1,T*00\r\n").encode(), 1)
+    c = r.counters
+    assert (c["sentences"], c["ignored"], c["rejected:checksum"], c["fixes"]) == (3, 3, 3, 2)
