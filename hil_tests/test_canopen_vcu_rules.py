@@ -233,3 +233,64 @@ def test_a_failed_reconfiguration_is_counted_and_retried_not_raised() -> None:
     vcu._configure_logged()
     vcu._configure_logged()
     assert vcu.counters["reconfigure_failed"] == 2
+
+
+# ------------------------------------------------------------------ bring-up refusals
+
+
+def _second_driver(rig):  # type: ignore[no-untyped-def]
+    from drivers.canopen_vcu import CanopenVcu
+    from drivers.registry import DriverContext
+    return CanopenVcu(rig.machine.vcu, rig.clock,
+                      DriverContext(network_factory=rig.sim.network_factory,
+                                    extras={"was_calibration": rig.machine.wheel_angle
+                                            .calibration}))
+
+
+def test_a_vcu_of_another_major_revision_is_refused() -> None:
+    from drivers.errors import DriverProtocolError
+    rig = make_rig()
+    od = rig.fw.node.object_dictionary
+    od[0x1018][3].default = C.REVISION + 0x00010000  # 2.0
+    rig.fw.node.data_store.pop(0x1018, None)
+    with pytest.raises(DriverProtocolError, match="revision"):
+        _second_driver(rig).open()
+    od[0x1018][3].default = C.REVISION + 0x00000005  # 1.5: the same contract
+    _second_driver(rig).open()
+
+
+def test_a_parameter_that_does_not_read_back_is_refused() -> None:
+    from drivers.errors import DriverProtocolError
+    rig = make_rig()
+    real = rig.fw._on_read
+
+    def lying(index: int, subindex: int, od):  # type: ignore[no-untyped-def]
+        if (index, subindex) == (0x2300, 1):
+            return 1  # not the P gain just written
+        return real(index, subindex, od)
+
+    rig.fw.node._read_callbacks = [lying]  # type: ignore[attr-defined]
+    with pytest.raises(DriverProtocolError, match="reads back"):
+        _second_driver(rig).open()
+
+
+# ------------------------------------------------------------------ the direction selector
+
+
+def test_both_selector_inputs_at_once_are_no_direction() -> None:
+    from drivers.samples import Direction
+    rig = make_rig()
+    rig.plant.direction_input = lambda: 3  # a wiring fault: FORWARD and REVERSE
+    rig.run(0.3)
+    assert rig.vcu.status().direction is Direction.UNKNOWN
+
+
+def test_a_forged_forward_frame_does_not_hide_the_real_reverse_of_the_same_tick() -> None:
+    from drivers.samples import Direction
+    rig = make_rig()
+    rig.plant.direction = "reverse"
+    rig.run(0.3)
+    stranger = rig.sim.hub.network()
+    stranger.send_message(C.TPDO2_BASE + rig.fw.node_id,
+                          C.TPDO2.pack(2048, 0, 10, int(C.Input.FORWARD)))
+    assert rig.vcu.status().direction is Direction.REVERSE

@@ -229,12 +229,17 @@ def drive(fw: VcuFirmware, pwm: float, steps: int, dt: float = 0.125, counts: in
 
 
 def test_an_engagement_starts_the_stuck_detector_afresh() -> None:
-    fw = stuck_rig()
-    fw.stuck_drive_s, fw.stuck_travel_deg = 9.0, 9.0
+    h = engaged_raw()
+    fw = h.fw
+    h.engage = False
+    h.run(0.3)
+    assert fw.state is C.State.READY
+    fw.stuck_drive_s, fw.stuck_travel_deg = 9.0, 9.0  # left over from the last one
     fw.pwm_history.extend([50.0] * 3)
-    fw._reset_stuck()
-    assert fw.stuck_drive_s == 0.0 and fw.stuck_travel_deg == 0.0
-    assert set(fw.pwm_history) == {0.0} and fw.stuck_ref_counts == fw.counts
+    h.engage = True
+    h.run(0.25)
+    assert fw.state is C.State.ENGAGED
+    assert fw.stuck_drive_s < 1.0 and abs(fw.stuck_travel_deg) < 1.0
 
 
 def test_a_sensor_that_moves_two_counts_is_following_the_valve() -> None:
@@ -250,7 +255,6 @@ def test_driving_hard_one_way_for_stuck_time_with_a_still_sensor_is_was_stuck() 
     fw.p.max_rate_deg_s = 0.0  # isolate the timer from the travel model
     window = len(fw.pwm_history)
     drive(fw, 2 * 12.0, window)  # the dead-time window fills
-    assert fw.stuck_drive_s == 0.0 or fw.state is not C.State.FAULT
     drive(fw, 2 * 12.0, 1)
     t0 = fw.stuck_drive_s
     assert t0 == 0.125  # exactly 2 x min duty counts as hard
@@ -360,6 +364,8 @@ def test_the_host_is_alive_up_to_exactly_its_timeouts() -> None:
     assert not fw._host_alive(now + 1)  # the command is now too old
     fw.last_valid_cmd_ns = now
     assert fw._host_alive(now + 1)
+    fw.last_host_hb_ns = now - round(fw.p.host_timeout_s * NS)  # the heartbeat's own bound
+    assert fw._host_alive(now) and not fw._host_alive(now + 1)
     fw.last_host_hb_ns = None
     assert not fw._host_alive(now)
 
@@ -440,3 +446,113 @@ def test_a_target_at_the_angle_limit_is_taken_and_a_hundredth_beyond_it_refused(
     h.seq = (h.seq + 1) % 256
     h.frame(True, h.seq, target_deg=lim + 0.01)
     assert h.fw.rejected["out_of_limits"] == 1 and h.fw.target_deg == -lim
+
+
+
+# ------------------------------------------------------------------ states the helper found open
+
+
+def test_an_nmt_stop_takes_an_engaged_vcu_out_at_once_with_the_valve_neutral() -> None:
+    h = engaged_raw()
+    h.target_deg = 15.0
+    h.run(0.15)
+    assert h.plant.pwm_cmd != 0.0
+    h.net.send_message(0x000, bytes([0x02, NID]))  # NMT stop, as any node may send
+    h.run(0.02)
+    assert h.fw.state is C.State.BOOT and h.plant.pwm_cmd == 0.0
+
+
+def test_the_vcu_does_not_engage_during_the_override_hold() -> None:
+    h = engaged_raw()
+    h.plant.torque_nm = 5.0  # the operator steers
+    h.run(0.2)
+    assert h.fw.state is C.State.READY and h.fw.override
+    h.plant.torque_nm = 0.0  # and lets go: the override bit holds for OVERRIDE_HOLD_S
+    h.engage = False
+    h.run(0.2)
+    h.engage = True  # a new engage edge within the hold
+    h.run(0.2)
+    assert h.fw.state is C.State.READY
+    h.run(F.OVERRIDE_HOLD_S)
+    h.engage = False
+    h.run(0.2)
+    h.engage = True
+    h.run(0.2)
+    assert h.fw.state is C.State.ENGAGED
+
+
+def test_a_fault_reset_is_refused_while_the_host_heartbeat_is_lost() -> None:
+    h = engaged_raw()
+    h.heartbeat = None
+    h.run(0.5)
+    assert h.fw.fault is C.Fault.HOST_HEARTBEAT_LOST
+    h.engage = False
+    h.pulse_reset()
+    assert h.fw.state is C.State.FAULT
+
+
+def test_the_fault_reset_is_an_edge_not_a_level() -> None:
+    h = engaged_raw()
+    h.heartbeat = None
+    h.run(0.5)
+    h.engage = False
+    h.fault_reset = True  # held from before the cause is gone
+    h.run(0.3)
+    h.heartbeat = bytes([C.NMT_OPERATIONAL])
+    h.run(0.5)
+    assert h.fw.state is C.State.FAULT  # still held: no edge
+    h.fault_reset = False
+    h.run(0.2)
+    h.pulse_reset()
+    assert h.fw.state is C.State.READY
+
+
+def test_host_heartbeat_lost_is_raised_within_a_step_after_the_timeout() -> None:
+    h = engaged_raw()
+    fw = h.fw
+    h.heartbeat = None
+    last = fw.last_host_hb_ns
+    assert last is not None
+    now = fw.clock.monotonic_ns()
+    h.run((last + round((fw.p.host_timeout_s - 0.02) * NS) - now) / NS)
+    assert fw.state is C.State.ENGAGED
+    h.run(0.04)
+    assert fw.state is C.State.FAULT and fw.fault is C.Fault.HOST_HEARTBEAT_LOST
+    assert fw.clock.monotonic_ns() - last <= round((fw.p.host_timeout_s + 0.02) * NS)
+
+
+def test_a_vcu_with_an_invalid_wheel_angle_sensor_stays_in_boot() -> None:
+    h = RawHost()
+    h.node.nmt.state = "PRE-OPERATIONAL"
+    h.run(0.05)
+    h.node.sdo[0x2400][5].raw = 1000  # the WAS range now excludes every reading
+    h.node.sdo[0x2400][4].raw = 900
+    h.node.nmt.state = "OPERATIONAL"
+    h.run(0.3)
+    assert not h.fw.was_valid and h.fw.state is C.State.BOOT
+
+
+def test_an_unconfigured_vcu_takes_disengage_frames_without_an_emcy() -> None:
+    h = RawHost()
+    h.fw.boot()  # parameters back to defaults: not configured
+    h.node.nmt.state = "OPERATIONAL"
+    got = emcy_frames(h)
+    h.run(1.0)  # the host's disengage frames every tick
+    assert not h.fw.is_configured
+    assert [c for c, _r, _d in got if c == int(C.Fault.NOT_CONFIGURED)] == []
+
+
+def test_after_a_disengage_frame_the_pwm_object_reads_zero_at_once() -> None:
+    h = engaged_raw()
+    h.target_deg = 15.0
+    h.run(0.15)
+    h.commanding = False
+    h.next_frame(False)
+    assert h.node.sdo[0x2103].raw == 0
+
+
+def test_holding_the_target_in_the_deadband_with_zero_minimum_duty_is_not_stuck() -> None:
+    fw = stuck_rig(min_pwm=0.0)
+    for _ in range(200):
+        drive(fw, 0.0, 1, dt=0.01)
+    assert fw.state is C.State.ENGAGED

@@ -325,3 +325,10 @@ def test_no_guide_never_steers_and_says_why() -> None:
     assert got_mem is mem
     assert est == GuidanceEstimate(ok=False, mode="none", reason="no_guidance_source")
     assert NoGuide().initial() == GuidanceMemory()
+
+
+def test_integer_numbers_from_a_guide_are_numbers() -> None:
+    from pipeline.guidance.core import finite_estimate
+    est = GuidanceEstimate(ok=True, mode="rtk", reason="rtk_fixed", lateral_offset_m=0,
+                           heading_error_rad=0, target_angle_deg=2, quality=1)
+    assert finite_estimate(est, 5) is est

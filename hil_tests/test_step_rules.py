@@ -574,9 +574,9 @@ def test_outputs_report_which_inputs_are_alive() -> None:
 # ------------------------------------------------------------------ more rules
 
 
-@pytest.mark.parametrize(("a", "want"), [(0.0, 0.0), (179.0, 179.0), (180.0, -180.0),
-                                         (-180.0, -180.0), (190.0, -170.0), (-190.0, 170.0),
-                                         (725.0, 5.0)])
+@pytest.mark.parametrize(("a", "want"), [(0.0, 0.0), (179.0, 179.0), (181.0, -179.0),
+                                         (-179.0, -179.0), (190.0, -170.0), (-190.0, 170.0),
+                                         (725.0, 5.0), (38.14 - 128.14, 38.14 - 128.14)])
 def test_angle_differences_are_wrapped_into_minus_180_to_180(a: float, want: float) -> None:
     from pipeline.step import _wrap_deg
     assert _wrap_deg(a) == pytest.approx(want)
@@ -830,3 +830,34 @@ def test_at_exactly_the_heading_limit_the_step_still_steers() -> None:
     assert math.degrees(h) == 45.0
     rig.guide.heading = h
     rig.engage()
+
+
+def test_an_echo_one_tick_late_across_the_counter_wrap_is_this_host_s_own() -> None:
+    rig = Rig()
+    rig.engage()
+    rig.state = dataclasses.replace(rig.state, seq=0)  # the host's counter just wrapped
+    rig.echo_override = 255
+    out = rig.tick()
+    assert "vcu_foreign_command" not in [e.code for e in out.events]
+
+
+def test_a_foreign_echo_counts_from_the_second_tick() -> None:
+    rig = Rig()
+    rig.tick()
+    rig.echo_override = (rig.state.seq + 9) % 256
+    assert "vcu_foreign_command" in rig.tick().decision.blockers
+
+
+def test_the_speed_is_extrapolated_at_most_speed_hold_s_ahead() -> None:
+    m = machine()
+    m = dataclasses.replace(m, safety=dataclasses.replace(m.safety, speed_hold_s=0.05))
+    rig = Rig(m)
+    rig.tick(2)
+    rig.state = dataclasses.replace(rig.state, accel_mps2=1.0)
+    rig.t += TICK_NS // 2
+    inp = rig.inputs()
+    assert inp.fix is not None
+    old = dataclasses.replace(inp.fix, t_rx_ns=rig.t - 150_000_000)  # 150 ms old, alive
+    rig.state, out = rig.p.step(rig.state, dataclasses.replace(inp, fix=old), rig.t)
+    a = rig.state.accel_mps2
+    assert out.speed_mps == pytest.approx(2.0 + a * 0.05)

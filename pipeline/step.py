@@ -37,7 +37,8 @@ NS_PER_S = 1_000_000_000
 
 
 def _wrap_deg(a: float) -> float:
-    return (a + 180.0) % 360.0 - 180.0
+    """``a`` in [-180, 180] (deg), exactly: IEEE remainder, no rounding."""
+    return math.remainder(a, 360.0)
 
 
 @dataclass(frozen=True)
