@@ -294,3 +294,31 @@ def test_a_forged_forward_frame_does_not_hide_the_real_reverse_of_the_same_tick(
     stranger.send_message(C.TPDO2_BASE + rig.fw.node_id,
                           C.TPDO2.pack(2048, 0, 10, int(C.Input.FORWARD)))
     assert rig.vcu.status().direction is Direction.REVERSE
+
+
+def test_a_vcu_that_says_not_operational_once_is_boot_for_exactly_the_hold() -> None:
+    from drivers.canopen_vcu import NOT_OPERATIONAL_HOLD_S
+    from drivers.samples import VcuState
+    rig = make_rig()
+    rig.run(0.5)
+    assert rig.vcu.status().state is VcuState.READY
+    stranger = rig.sim.hub.network()
+    stranger.send_message(C.HEARTBEAT_BASE + rig.fw.node_id, bytes([C.NMT_PREOPERATIONAL]))
+    rig.clock.advance(NOT_OPERATIONAL_HOLD_S)
+    assert rig.vcu.status().state is VcuState.BOOT
+    rig.clock.advance(0.011)
+    assert rig.vcu.status().state is VcuState.READY
+
+
+def test_a_rebooted_vcu_is_configured_again_at_the_next_status_read() -> None:
+    from drivers.samples import VcuState
+    rig = make_rig()
+    rig.run(0.5)
+    rig.sim.reboot()  # power-on defaults, a boot-up message, pre-operational
+    for _ in range(7):  # the host reads its status every 50 ms here
+        rig.run(0.05)
+        st = rig.vcu.status()
+    # configured at the first read after the boot-up (not after the 1 s a VCU left
+    # pre-operational by someone else waits), READY once its not-operational hold ends
+    assert rig.fw.is_configured and st.state is VcuState.READY
+    assert rig.vcu.bootups == 1

@@ -319,3 +319,10 @@ def test_an_rtk_offset_alone_is_gated_at_half_the_two_dof_gate() -> None:
     outside = s.x[0] + math.sqrt(1.05 * CFG.gate_chi2 / 2 * S)
     assert fusion.measure_rtk(s, CFG, inside, None, sig)[1]
     assert not fusion.measure_rtk(s, CFG, outside, None, sig)[1]
+
+
+def test_a_first_reading_whose_innovation_overflows_is_refused() -> None:
+    s = fusion.initial(CFG)
+    s2, ok, d2 = fusion.update(s, np.array([1e200]), np.array([[1.0, 0.0, 0.0]]),
+                               np.array([[1e-4]]), CFG.gate_chi2)
+    assert not ok and s2 is s and math.isinf(d2)
