@@ -24,8 +24,26 @@ def _close() -> Iterator[None]:
     close_all()
 
 
+def odd_machine():  # type: ignore[no-untyped-def]
+    """The tractor with every pushed parameter away from the VCU's power-on default, so
+    that a value landing in the wrong object shows."""
+    from dataclasses import replace
+
+    from .scenes import TRACTOR, machine
+    m = machine(str(TRACTOR))
+    v = m.vcu
+    assert isinstance(v, CanopenVcuSettings)
+    v = replace(v, limits=replace(v.limits, max_angle_deg=31.5, max_angle_rate_deg_s=27.25),
+                gains=replace(v.gains, kp_pct_per_deg=6.5, ki_pct_per_deg_s=1.75,
+                              min_pwm_pct=11.25, max_pwm_pct=77.5, deadband_deg=0.35),
+                host_timeout_ms=290, status_period_ms=25)
+    cal = replace(m.wheel_angle.calibration, counts_per_deg=21.125, zero_counts=2011.5,
+                  ackermann_gain=0.004, min_counts=1111, max_counts=2999)
+    return replace(m, vcu=v, wheel_angle=replace(m.wheel_angle, calibration=cal))
+
+
 def test_bring_up_pushes_every_machine_parameter_in_the_contract_s_units() -> None:
-    rig = make_rig()
+    rig = make_rig(m=odd_machine())
     m = rig.machine
     s = m.vcu
     assert isinstance(s, CanopenVcuSettings)
@@ -270,7 +288,8 @@ def test_a_parameter_that_does_not_read_back_is_refused() -> None:
         return real(index, subindex, od)
 
     rig.fw.node._read_callbacks = [lying]  # type: ignore[attr-defined]
-    with pytest.raises(DriverProtocolError, match="reads back"):
+    with pytest.raises(DriverProtocolError,
+                       match=r"vcu: P gain \(0x2300:1\) reads back 1, wrote"):
         _second_driver(rig).open()
 
 
