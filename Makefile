@@ -64,7 +64,7 @@ replay-fixture: $(VENV)/.runtime
 
 ## mutation: mutation testing of the safety-critical modules (bench/mutation.toml); a
 ## table of killed and surviving mutants and every survivor with file and line. Bench
-## time (about an hour on 2 cores), not CI's: CI runs the fixed sample
+## time (about 30 min on 2 cores), not CI's: CI runs the fixed sample
 ## (hil_tests/test_mutation_sample.py).
 mutation: $(VENV)/.test
 	$(PY) bench/mutation.py

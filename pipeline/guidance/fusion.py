@@ -117,7 +117,8 @@ def update(s: FilterState, z: np.ndarray, H: np.ndarray, R: np.ndarray, gate: fl
         Si = np.linalg.inv(S)
     except np.linalg.LinAlgError:
         return s, False, math.inf
-    d2 = float(nu @ Si @ nu)
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflow is inf: refused below
+        d2 = float(nu @ Si @ nu)
     if not math.isfinite(d2) or (s.initialised and not d2 <= gate):
         return s, False, d2  # written so that a NaN is a rejection, never an accept
     K = P @ H.T @ Si
