@@ -136,15 +136,18 @@ def run_mutmut(work: Path, jobs: int, examples: int, names: list[str], log: Path
 
 
 _COLLECT = r"""
-import json, sys
+import json, os, sys
 from pathlib import Path
 from mutmut.stats import status_by_exit_code
 from mutmut.mutation.diff_apply import get_diff_for_mutant
+only = set(json.loads(os.environ.get("ROWPILOT_MUTATION_FUNCTIONS", "null")) or ())
 out = []
 for module in sys.argv[1:]:
     meta = json.loads(Path("mutants", module + ".meta").read_text())
     durations = meta.get("durations_by_key", {})
     for name, code in meta["exit_code_by_key"].items():
+        if only and name.rsplit("__mutmut_", 1)[0] not in only:
+            continue
         try:
             diff = get_diff_for_mutant(name, path=module)
         except Exception as e:  # a mutant mutmut cannot show is reported, not fatal
@@ -178,9 +181,14 @@ def changed_lines(diff: str) -> tuple[str, str]:
     return " / ".join(old), " / ".join(new)
 
 
-def collect(work: Path, modules: list[str]) -> list[Mutant]:
+def collect(work: Path, modules: list[str], functions: list[str] | None = None
+            ) -> list[Mutant]:
+    """Every mutant of ``modules`` (or only those of the mangled ``functions``)."""
+    env = dict(os.environ)
+    if functions:
+        env["ROWPILOT_MUTATION_FUNCTIONS"] = json.dumps(functions)
     r = subprocess.run([sys.executable, "-c", _COLLECT, *modules], cwd=work,
-                       capture_output=True, text=True)
+                       capture_output=True, text=True, env=env)
     if r.returncode != 0:
         raise SystemExit(f"reading mutmut's results failed:\n{r.stderr[-2000:]}")
     rows = json.loads(r.stdout.strip().splitlines()[-1])
@@ -344,7 +352,9 @@ def run_sample(cfg: dict[str, Any], jobs: int) -> int:
     if rc != 0:
         print(f"mutmut exited {rc}: see {REPORT / 'sample.log'}")
         return 1
-    result = {m.key(): m for m in collect(work, modules)}
+    # (diffs only for the sampled functions: reading all of them takes a minute)
+    fns = sorted({k[0].removesuffix(".py").replace("/", ".") + "." + k[1] for k in keys})
+    result = {m.key(): m for m in collect(work, modules, fns)}
     by_name = {m.name: m for m in result.values()}
     moved = [result[k].name for k, n in zip(keys, names, strict=True)
              if k in result and (n not in by_name or by_name[n].key() != k)]
@@ -353,7 +363,7 @@ def run_sample(cfg: dict[str, Any], jobs: int) -> int:
         if rc != 0:
             print(f"mutmut exited {rc}: see {REPORT / 'sample-moved.log'}")
             return 1
-        result = {m.key(): m for m in collect(work, modules)}
+        result = {m.key(): m for m in collect(work, modules, fns)}
     missing = [k for k in keys if k not in result]
     alive = [result[k] for k in keys if k in result and result[k].status not in KILLED | TIMEOUT]
     print(f"sample: {len(keys)} mutants, {len(keys) - len(missing) - len(alive)} killed, "
