@@ -341,3 +341,29 @@ def test_a_rebooted_vcu_is_configured_again_at_the_next_status_read() -> None:
     # pre-operational by someone else waits), READY once its not-operational hold ends
     assert rig.fw.is_configured and st.state is VcuState.READY
     assert rig.vcu.bootups == 1
+
+
+@pytest.mark.parametrize(("obj", "name"), [
+    ((0x2200, 1), "max wheel angle"), ((0x2200, 2), "max wheel angle rate"),
+    ((0x2300, 1), "P gain"), ((0x2300, 2), "I gain"), ((0x2300, 3), "minimum PWM"),
+    ((0x2300, 4), "maximum PWM"), ((0x2300, 5), "deadband"), ((0x2500, 1), "command timeout"),
+    ((0x1016, 1), "host heartbeat consumer"), ((0x1800, 5), "TPDO1 period"),
+    ((0x1801, 5), "TPDO2 period"), ((0x2400, 1), "WAS counts per degree"),
+    ((0x2400, 2), "WAS zero offset"), ((0x2400, 3), "Ackermann correction"),
+    ((0x2400, 4), "WAS minimum counts"), ((0x2400, 5), "WAS maximum counts"),
+])
+def test_a_read_back_refusal_names_the_parameter_the_integrator_knows(
+        obj: tuple[int, int], name: str) -> None:
+    from drivers.errors import DriverProtocolError
+    rig = make_rig()
+    real = rig.fw._on_read
+
+    def lying(index: int, subindex: int, od):  # type: ignore[no-untyped-def]
+        if (index, subindex) == obj:
+            return 7
+        return real(index, subindex, od)
+
+    rig.fw.node._read_callbacks = [lying]  # type: ignore[attr-defined]
+    with pytest.raises(DriverProtocolError) as e:
+        _second_driver(rig).open()
+    assert str(e.value).startswith(f"vcu: {name} (0x{obj[0]:04X}:{obj[1]}) reads back 7")
