@@ -11,6 +11,8 @@ import threading
 import time
 from typing import Protocol
 
+NS_PER_S = 1_000_000_000
+
 
 class Clock(Protocol):
     """Monotonic time in integer nanoseconds, and a way to wait for it."""

@@ -21,7 +21,7 @@ import numpy as np
 
 from drivers.base import StereoCamera
 from drivers.calibration import from_handler
-from drivers.clock import Clock
+from drivers.clock import NS_PER_S, Clock
 from drivers.errors import DriverConnectError, DriverProtocolError
 from drivers.samples import CameraCalibration, DepthFrame, DepthUnit
 from drivers.settings import OakdCameraSettings
@@ -30,7 +30,6 @@ log = logging.getLogger("rowpilot.oakd")
 
 SUBPX_FRACTIONAL_BITS = 3  # OAK-D subpixel disparity: raw = 8 * d
 QUEUE_SIZE = 2
-NS_PER_S = 1_000_000_000
 
 
 def _dai() -> Any:

@@ -35,13 +35,12 @@ from typing import Any, Protocol
 import canopen
 from canopen import SdoAbortedError
 
-from drivers.clock import Clock
+from drivers.clock import NS_PER_S, Clock
 from firmware_bridge import contract as C
 
 log = logging.getLogger("rowpilot.vcu_firmware")
 
 INNER_LOOP_HZ = 100
-NS_PER_S = 1_000_000_000
 SDO_VALUE_TOO_HIGH = 0x06090031
 SDO_VALUE_TOO_LOW = 0x06090032
 SDO_VALUE_RANGE = 0x06090030  # value range of parameter exceeded (a wrong host node id)

@@ -277,17 +277,20 @@ def test_a_vcu_of_another_major_revision_is_refused() -> None:
     _second_driver(rig).open()
 
 
-def test_a_parameter_that_does_not_read_back_is_refused() -> None:
-    from drivers.errors import DriverProtocolError
-    rig = make_rig()
+def lie_on_read(rig, obj: tuple[int, int], value: int) -> None:  # type: ignore[no-untyped-def]
+    """The VCU answers SDO reads of ``obj`` with ``value``, whatever was written."""
     real = rig.fw._on_read
 
     def lying(index: int, subindex: int, od):  # type: ignore[no-untyped-def]
-        if (index, subindex) == (0x2300, 1):
-            return 1  # not the P gain just written
-        return real(index, subindex, od)
+        return value if (index, subindex) == obj else real(index, subindex, od)
 
-    rig.fw.node._read_callbacks = [lying]  # type: ignore[attr-defined]
+    rig.fw.node._read_callbacks = [lying]
+
+
+def test_a_parameter_that_does_not_read_back_is_refused() -> None:
+    from drivers.errors import DriverProtocolError
+    rig = make_rig()
+    lie_on_read(rig, (0x2300, 1), 1)  # not the P gain just written
     with pytest.raises(DriverProtocolError,
                        match=r"vcu: P gain \(0x2300:1\) reads back 1, wrote"):
         _second_driver(rig).open()
@@ -356,14 +359,7 @@ def test_a_read_back_refusal_names_the_parameter_the_integrator_knows(
         obj: tuple[int, int], name: str) -> None:
     from drivers.errors import DriverProtocolError
     rig = make_rig()
-    real = rig.fw._on_read
-
-    def lying(index: int, subindex: int, od):  # type: ignore[no-untyped-def]
-        if (index, subindex) == obj:
-            return 7
-        return real(index, subindex, od)
-
-    rig.fw.node._read_callbacks = [lying]  # type: ignore[attr-defined]
+    lie_on_read(rig, obj, 7)
     with pytest.raises(DriverProtocolError) as e:
         _second_driver(rig).open()
     assert str(e.value).startswith(f"vcu: {name} (0x{obj[0]:04X}:{obj[1]}) reads back 7")

@@ -14,6 +14,7 @@ from collections.abc import Iterator
 import canopen
 import pytest
 
+from drivers.clock import NS_PER_S as NS
 from firmware_bridge import contract as C
 from firmware_bridge import firmware as F
 from firmware_bridge.firmware import Params, VcuFirmware
@@ -348,8 +349,6 @@ def test_the_command_age_is_in_whole_milliseconds_and_capped() -> None:
     fw.last_valid_cmd_ns = None
     assert fw._cmd_age_ms() == 0xFFFF
 
-
-NS = 1_000_000_000
 
 
 def test_the_host_is_alive_up_to_exactly_its_timeouts() -> None:

@@ -55,6 +55,11 @@ def machine(**vehicle: Any) -> MachineConfig:
     return m
 
 
+def with_safety(**safety: Any) -> MachineConfig:
+    m = machine()
+    return dataclasses.replace(m, safety=dataclasses.replace(m.safety, **safety))
+
+
 class Rig:
     """The step on hand-made samples: 2 m/s forward (selector FORWARD), a live VCU
     that follows the contract, the switch released."""
@@ -100,6 +105,25 @@ class Rig:
         was = WheelAngle(self.t - 2_000_000, self.n, self.was_angle, 0, self.was_valid)
         return Inputs(self.t, None, fix if self.gnss_on else None,
                       vcu if self.vcu_on else None, was, **kw)
+
+    def tick_edited(self, edit: Any, dt_ns: int = TICK_NS) -> Any:
+        """One tick whose inputs ``edit(inputs)`` changes first."""
+        self.t += dt_ns
+        self.state, out = self.p.step(self.state, edit(self.inputs()), self.t)
+        self.outs.append(out)
+        return out
+
+    def tick_fix(self, dt_ns: int = TICK_NS, **fix: Any) -> Any:
+        """One tick with the fix's fields changed (seq, t_rx_ns ...)."""
+        def edit(inp: Inputs) -> Inputs:
+            assert inp.fix is not None
+            return dataclasses.replace(inp, fix=dataclasses.replace(inp.fix, **fix))
+        return self.tick_edited(edit, dt_ns)
+
+    def frozen_speeds(self, ticks: int) -> list[float | None]:
+        """The speed over ``ticks`` ticks of a receiver repeating its last fix."""
+        frozen = self.n
+        return [self.tick_fix(seq=frozen).speed_mps for _ in range(ticks)]
 
     def tick(self, n: int = 1, **kw: Any) -> Any:
         out = None
@@ -521,8 +545,7 @@ def test_the_speed_is_held_for_speed_hold_s_after_the_fix_stops_then_unknown() -
     rig.gnss_on = False
     out = rig.tick()  # the last fix is 0.21 s old: beyond speed_hold_s 0.2
     assert out.speed_mps is None
-    rig2 = Rig(dataclasses.replace(machine(), safety=dataclasses.replace(
-        machine().safety, speed_hold_s=0.5)))
+    rig2 = Rig(with_safety(speed_hold_s=0.5))
     rig2.tick(3)
     rig2.gnss_on = False
     out = rig2.tick()
@@ -597,15 +620,7 @@ def test_a_receiver_repeating_its_last_fix_with_fresh_stamps_loses_the_speed() -
     new fix is older than speed_hold_s, whatever the stamps say."""
     rig = Rig()
     rig.tick(2)
-    frozen = rig.n
-    speeds = []
-    for _ in range(4):
-        rig.t += TICK_NS
-        inp = rig.inputs()
-        assert inp.fix is not None
-        inp = dataclasses.replace(inp, fix=dataclasses.replace(inp.fix, seq=frozen))
-        rig.state, out = rig.p.step(rig.state, inp, rig.t)
-        speeds.append(out.speed_mps)
+    speeds = rig.frozen_speeds(4)
     assert speeds[0] == pytest.approx(2.0)  # 0.2 s since the last new fix: held
     assert speeds[1:] == [None, None, None]
 
@@ -613,11 +628,7 @@ def test_a_receiver_repeating_its_last_fix_with_fresh_stamps_loses_the_speed() -
 def test_two_fixes_stamped_at_the_same_instant_are_one_speed_sample() -> None:
     rig = Rig()
     rig.tick(2)
-    rig.t += TICK_NS // 2
-    inp = rig.inputs()
-    assert inp.fix is not None
-    same_t = dataclasses.replace(inp.fix, t_rx_ns=rig.state.fix_t_ns)
-    rig.state, out = rig.p.step(rig.state, dataclasses.replace(inp, fix=same_t), rig.t)
+    out = rig.tick_fix(TICK_NS // 2, t_rx_ns=rig.state.fix_t_ns)
     assert out.speed_mps == pytest.approx(2.0) and rig.state.accel_mps2 == 0.0
 
 
@@ -645,8 +656,7 @@ def test_from_a_standstill_an_accelerating_machine_is_extrapolated_forward() -> 
 
 
 def test_an_extrapolation_that_would_reverse_the_machine_stops_it_at_zero() -> None:
-    rig = Rig(dataclasses.replace(machine(), safety=dataclasses.replace(
-        machine().safety, speed_hold_s=0.5)))
+    rig = Rig(with_safety(speed_hold_s=0.5))
     rig.tick(2)
     rig.speed = 0.05
     rig.tick()  # -9.75 m/s2 between the fixes, bounded to -3 and filtered
@@ -728,11 +738,13 @@ def test_the_vcu_s_fault_code_reaches_the_operator() -> None:
     rig.vcu_follows = False
     rig.vcu_state = VcuState.FAULT
     rig.tick(2)
-    rig.t += TICK_NS
-    inp = rig.inputs()
-    assert inp.vcu is not None
-    vcu = dataclasses.replace(inp.vcu, fault_code=0xFF03, engage_switch=True)
-    rig.state, out = rig.p.step(rig.state, dataclasses.replace(inp, vcu=vcu), rig.t)
+
+    def faulted(inp: Inputs) -> Inputs:
+        assert inp.vcu is not None
+        return dataclasses.replace(inp, vcu=dataclasses.replace(
+            inp.vcu, fault_code=0xFF03, engage_switch=True))
+
+    out = rig.tick_edited(faulted)
     assert [e.message for e in out.events if e.code == "fault_acknowledged"] == [
         "VCU fault 0xFF03"]
 
@@ -779,29 +791,16 @@ def test_a_non_finite_angle_never_reaches_the_vcu_whatever_path_made_it() -> Non
 def test_the_speed_is_held_for_exactly_speed_hold_s() -> None:
     rig = Rig()
     rig.tick(2)
-    rig.t += TICK_NS
-    inp = rig.inputs()
-    assert inp.fix is not None
-    fresh = dataclasses.replace(inp.fix, t_rx_ns=rig.t)  # received at the tick itself
-    rig.state, _ = rig.p.step(rig.state, dataclasses.replace(inp, fix=fresh), rig.t)
+    rig.tick_fix(t_rx_ns=rig.t + TICK_NS)  # received at the tick itself
     rig.gnss_on = False
     out = rig.tick()  # exactly speed_hold_s (0.2 s) later, the receiver silent
     assert out.speed_mps == pytest.approx(2.0)
 
 
 def test_a_frozen_receiver_is_no_speed_after_a_longer_hold_too() -> None:
-    m = machine()
-    rig = Rig(dataclasses.replace(m, safety=dataclasses.replace(m.safety, speed_hold_s=0.3)))
+    rig = Rig(with_safety(speed_hold_s=0.3))
     rig.tick(2)
-    frozen = rig.n
-    speeds = []
-    for _ in range(3):
-        rig.t += TICK_NS
-        inp = rig.inputs()
-        assert inp.fix is not None
-        inp = dataclasses.replace(inp, fix=dataclasses.replace(inp.fix, seq=frozen))
-        rig.state, out = rig.p.step(rig.state, inp, rig.t)
-        speeds.append(out.speed_mps)
+    speeds = rig.frozen_speeds(3)
     assert speeds[0] == pytest.approx(2.0) and speeds[1:] == [None, None]
 
 
@@ -821,9 +820,7 @@ def test_at_exactly_the_stop_speed_a_fix_without_a_heading_keeps_the_direction()
 
 def test_at_exactly_the_heading_limit_the_step_still_steers() -> None:
     """(45 deg: a limit some double's degrees equal exactly.)"""
-    m = machine()
-    rig = Rig(dataclasses.replace(m, safety=dataclasses.replace(
-        m.safety, max_heading_error_deg=45.0)))
+    rig = Rig(with_safety(max_heading_error_deg=45.0))
     h = math.radians(45.0)
     while math.degrees(h) < 45.0:
         h = math.nextafter(h, 1.0)
@@ -849,15 +846,9 @@ def test_a_foreign_echo_counts_from_the_second_tick() -> None:
 
 
 def test_the_speed_is_extrapolated_at_most_speed_hold_s_ahead() -> None:
-    m = machine()
-    m = dataclasses.replace(m, safety=dataclasses.replace(m.safety, speed_hold_s=0.05))
-    rig = Rig(m)
+    rig = Rig(with_safety(speed_hold_s=0.05))
     rig.tick(2)
     rig.state = dataclasses.replace(rig.state, accel_mps2=1.0)
-    rig.t += TICK_NS // 2
-    inp = rig.inputs()
-    assert inp.fix is not None
-    old = dataclasses.replace(inp.fix, t_rx_ns=rig.t - 150_000_000)  # 150 ms old, alive
-    rig.state, out = rig.p.step(rig.state, dataclasses.replace(inp, fix=old), rig.t)
+    out = rig.tick_fix(TICK_NS // 2, t_rx_ns=rig.t + TICK_NS // 2 - 150_000_000)  # 150 ms old
     a = rig.state.accel_mps2
     assert out.speed_mps == pytest.approx(2.0 + a * 0.05)

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from drivers import calibration as calib
+from drivers.clock import NS_PER_S
 from drivers.registry import DriverContext
 from drivers.settings import (
     CanBus,
@@ -30,7 +31,7 @@ from drivers.settings import (
     SimCameraSettings,
     VcuWasSettings,
 )
-from drivers.sim.clock import NS_PER_S, SimClock
+from drivers.sim.clock import SimClock
 from drivers.sim.field import FieldSpec, PathSpec, Plants
 from drivers.sim.gnss import CORRECTION_AGE_BASE_S
 from drivers.sim.world import World, WorldSpec

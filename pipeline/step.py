@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
+from drivers.clock import NS_PER_S
 from drivers.samples import Direction, SteeringCommand, VcuState, all_finite
 from firmware_bridge.contract import ENGAGE_CONFIRM_TICKS
 from pipeline.config.machine import MachineConfig
@@ -33,7 +34,6 @@ SEQ_MODULO = 256
 ACCEL_FILTER = 0.5  # first-order filter on the acceleration between fixes
 DUAL_ANTENNA_FORWARD_DEG = 90.0  # course within this of the antennas' heading: forward
 COURSE_FLIP_DEG = 120.0  # no vehicle turns this far between two fixes: the motion reversed
-NS_PER_S = 1_000_000_000
 
 
 def _wrap_deg(a: float) -> float:

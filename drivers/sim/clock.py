@@ -19,7 +19,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-NS_PER_S = 1_000_000_000
+from drivers.clock import NS_PER_S
 
 
 @dataclass(order=True)
