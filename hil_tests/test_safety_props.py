@@ -114,7 +114,7 @@ class FakeGuide:
         return GuidanceMemory()
 
     def update(self, mem: GuidanceMemory, inp: Any, health: Any, speed_mps: float | None,
-               now_ns: int) -> tuple[GuidanceMemory, GuidanceEstimate]:
+               now_ns: int, engaged: bool = False) -> tuple[GuidanceMemory, GuidanceEstimate]:
         return mem, GuidanceEstimate(ok=True, mode="rtk", reason="", lateral_offset_m=0.0,
                                      heading_error_rad=0.0, target_angle_deg=self.target_deg)
 

@@ -38,7 +38,7 @@ def good(**kw: Any) -> Conditions:
         stop_speed_mps=0.2, guidance_ok=True, guidance_reason="rtk_fixed", overruns=0,
         max_overruns=3, operator_engage=False, operator_disengage=False, command_ok=True,
         extra=(), off_line="", vcu_confirms=True, vcu_echo_ok=True, vcu_host_alive=True,
-        direction=Direction.FORWARD, confirm_ticks=2, foreign_command=False,
+        direction=Direction.FORWARD, confirm_ticks=2, foreign_command=False, guidance_entry=(),
     )
     base.update(kw)
     return Conditions(**base)

@@ -38,7 +38,7 @@ class SteadyGuide:
         return GuidanceMemory()
 
     def update(self, mem: GuidanceMemory, inp: Any, health: Any, speed: float | None,
-               now_ns: int) -> tuple[GuidanceMemory, GuidanceEstimate]:
+               now_ns: int, engaged: bool = False) -> tuple[GuidanceMemory, GuidanceEstimate]:
         return mem, GuidanceEstimate(ok=True, mode="rtk", reason="rtk_fixed",
                                      lateral_offset_m=self.offset, heading_error_rad=0.0,
                                      target_angle_deg=self.target)

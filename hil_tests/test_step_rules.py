@@ -40,7 +40,7 @@ class Guide:
         return GuidanceMemory()
 
     def update(self, mem: GuidanceMemory, inp: Any, health: Any, speed: float | None,
-               now_ns: int) -> tuple[GuidanceMemory, GuidanceEstimate]:
+               now_ns: int, engaged: bool = False) -> tuple[GuidanceMemory, GuidanceEstimate]:
         return mem, GuidanceEstimate(ok=self.ok, mode="rtk" if self.ok else "none",
                                      reason="rtk_fixed" if self.ok else "rtk_lost",
                                      lateral_offset_m=self.offset,
@@ -675,7 +675,7 @@ def test_the_guide_is_given_the_step_s_speed_and_its_memory_back() -> None:
     update = rig.guide.update
 
     def spy(mem: Any, inp: Any, health: Any, speed: float | None,
-            now_ns: int) -> tuple[GuidanceMemory, GuidanceEstimate]:
+            now_ns: int, engaged: bool = False) -> tuple[GuidanceMemory, GuidanceEstimate]:
         seen.append((getattr(mem, "n", None), speed))
         _, est = update(mem, inp, health, speed, now_ns)
         return Counted(len(seen)), est
@@ -755,8 +755,8 @@ def test_the_guide_s_events_reach_the_outputs() -> None:
     ev = Event(0, "rtk_float", Severity.WARNING, "RTK float")
     update = rig.guide.update
 
-    def with_event(*a: Any) -> tuple[GuidanceMemory, GuidanceEstimate]:
-        m, est = update(*a)
+    def with_event(*a: Any, **kw: Any) -> tuple[GuidanceMemory, GuidanceEstimate]:
+        m, est = update(*a, **kw)
         return m, dataclasses.replace(est, events=(ev,))
 
     rig.guide.update = with_event  # type: ignore[method-assign]

@@ -27,6 +27,8 @@ from dataclasses import dataclass, field, replace
 
 from drivers.samples import Direction, VcuState
 
+#: guidance reasons that are faults of their own name (not "no_guidance")
+GUIDANCE_FAULTS = frozenset({"row_lock_lost"})
 UNCOMMANDED_TICKS = 1  # ticks the VCU may report ENGAGED after the host stopped asking
 
 
@@ -96,6 +98,8 @@ class Conditions:
     direction: Direction
     confirm_ticks: int
     foreign_command: bool  # another node's command frame heard on the bus
+    #: the guidance source's reasons not to engage now (code, message): entry only
+    guidance_entry: tuple[tuple[str, str], ...]
 
 
 @dataclass(frozen=True)
@@ -170,6 +174,7 @@ def _blockers(c: Conditions, mem: SupervisorMemory, t_ns: int) -> list[tuple[str
     """Reasons the machine may not engage (code, message): the entry-only checks,
     then every check that would disengage an engaged machine."""
     out = _vcu_ready_blockers(c)
+    out += list(c.guidance_entry)
     if c.speed_mps is not None and math.isfinite(c.speed_mps) \
             and 0 <= c.speed_mps < c.min_speed_mps:
         out.append(("speed_out_of_range", f"speed {c.speed_mps:.2f} m/s"))
@@ -223,7 +228,8 @@ def _disable_events(c: Conditions, mem: SupervisorMemory, t_ns: int) -> list[Eve
     elif c.speed_mps > c.max_speed_mps:
         ev.append(Event(t_ns, "overspeed", imm, f"speed {c.speed_mps:.2f} m/s"))
     if not c.guidance_ok:
-        ev.append(Event(t_ns, "no_guidance", imm, c.guidance_reason or "no healthy source"))
+        code = c.guidance_reason if c.guidance_reason in GUIDANCE_FAULTS else "no_guidance"
+        ev.append(Event(t_ns, code, imm, c.guidance_reason or "no healthy source"))
     elif c.off_line:  # a wrong or broken line, or a vehicle far off it: do not steer there
         ev.append(Event(t_ns, "off_line", imm, c.off_line))
     if not c.command_ok:

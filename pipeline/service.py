@@ -241,8 +241,20 @@ class Service:
         blockers = ",".join(out.decision.blockers) or "-"
         return (f"tick={out.tick} state={out.decision.state.value} mode={g.mode}/{g.reason} "
                 f"offset={off} q={q} angle={out.command.target_angle_deg:+.2f}deg "
-                f"speed={spd}mps inputs={alive} blockers={blockers} "
+                f"speed={spd}mps inputs={alive} blockers={blockers}{self._row_status(out)} "
                 f"overruns={rk.overruns if rk else 0} jitter_ms={p50:.2f}/{p99:.2f}/{mx:.2f}")
+
+    def _row_status(self, out: Outputs) -> str:
+        """The row lock and the engage limits at this speed (rows mode), or ""."""
+        limits = getattr(self.pipeline.guide, "engage_limits", None)
+        if not callable(limits):
+            return ""
+        d = out.guidance.detail if isinstance(out.guidance.detail, dict) else {}
+        lock = d.get("row_lock")
+        txt = " row=" + ("-" if lock is None or not lock.locked else
+                         f"locked({lock.accepted} taken/{lock.rejected} rejected)")
+        h_deg, o_m = limits(out.speed_mps or 0.0)
+        return f"{txt} engage_within=+-{h_deg:.1f}deg/+-{o_m:.2f}m"
 
     def run(self, duration_s: float | None = None, install_signals: bool = True) -> int:
         """Open devices, loop until stopped or ``duration_s`` of clock time, shut down.

@@ -68,8 +68,8 @@ class _FaultyGuide:
         return g
 
     def update(self, mem: GuidanceMemory, inp: Inputs, health: Any, speed: float | None,
-               now_ns: int) -> tuple[GuidanceMemory, GuidanceEstimate]:
-        m, est = self.guide.update(mem, inp, health, speed, now_ns)
+               now_ns: int, engaged: bool = False) -> tuple[GuidanceMemory, GuidanceEstimate]:
+        m, est = self.guide.update(mem, inp, health, speed, now_ns, engaged)
         if self.world.faults.bad_command and est.ok:
             est = dataclasses.replace(est, target_angle_deg=float("nan"))
         return m, est
@@ -128,7 +128,9 @@ def world_spec(scen: Scenario) -> WorldSpec:
                      camera_noise_px=s.camera_noise_px, gnss_rtk_sigma_m=s.gnss_rtk_sigma_m,
                      gnss_dual_antenna=s.gnss_dual_antenna,
                      slip_per_roll=s.wheel_slip_per_roll,
-                     start_ns=int(s.start_s * NS_PER_S))
+                     start_ns=int(s.start_s * NS_PER_S),
+                     pose_at_s=(sc.operator.engage_at_s or 0.0) if d.pose_at == "engage"
+                     else 0.0)
 
 
 @dataclass
@@ -139,6 +141,7 @@ class TickLog:
     found: list[bool] = field(default_factory=list)
     target: list[float] = field(default_factory=list)
     events: list[tuple[int, str, str]] = field(default_factory=list)
+    messages: list[tuple[int, str, str]] = field(default_factory=list)  # refusals' words
 
 
 class SimRun:
@@ -260,6 +263,8 @@ class SimRun:
         t.target.append(out.command.target_angle_deg)
         for ev in out.events:
             t.events.append((out.t_ns, ev.code, ev.severity.value))
+            if ev.severity.value == "no_entry":
+                t.messages.append((out.t_ns, ev.code, ev.message))
         w = self.world
         if w.faults.overrun_s > 0:  # the loop hangs: the world goes on meanwhile
             delay, w.faults.overrun_s = w.faults.overrun_s, 0.0
@@ -593,6 +598,77 @@ def metrics(run: SimRun) -> dict[str, Any]:
             out["learned_bias_m"] = round(lb[0], 4)
     out["faults"] = [{"t_s": round(ts, 3), "kind": k, "state": st}
                      for ts, k, st in run.world.faults.log]
+    out.update(_row_metrics(run))
+    return out
+
+
+def _row_metrics(run: SimRun) -> dict[str, Any]:
+    """Row lock: the engage refusals, the row changes while engaged, and the error
+    after the approach.
+
+    ``row_changes``: engagements during which the fixed axle's centre left the
+    inter-row it was in when the engagement began (more than half a spacing from
+    its centre: the rows lie at ``(j + 1/2) w`` from the path). ``refusals``: each
+    refused engage's reasons (code: message), first occurrence.
+    ``rms_after_acquisition_m``: the lateral error from the first ``row_acquired``
+    (the approach over) while engaged; None where no approach ended.
+    """
+    t = run.ticks
+    w = run.world
+    refusals: dict[str, str] = {}
+    acquired_ns: int | None = None
+    for tn, code, sev in t.events:
+        if sev == "no_entry":
+            refusals.setdefault(code, "")
+        if code == "row_acquired" and acquired_ns is None:
+            acquired_ns = tn
+    for _, code, msg in t.messages:
+        if code in refusals and not refusals[code]:
+            refusals[code] = msg
+    out: dict[str, Any] = {"steered": "ENGAGED" in t.state,
+                           "refusals": [f"{c}: {m}" if m else c for c, m in refusals.items()]}
+    if w.spec.field.edge_offset_m is not None or not t.t_ns:
+        return out
+    sp = w.spec.field.row_spacing_m
+    tr = w.truth
+    wh = tr.wheels(w.geometry)
+    cols = slice(4, 8) if w.geometry.steered_front else slice(0, 4)
+    ax = (wh[:, cols][:, 0] + wh[:, cols][:, 2]) / 2
+    ay = (wh[:, cols][:, 1] + wh[:, cols][:, 3]) / 2
+    path = w.field.path
+    step = max(1, round(100 / TRUTH_SAMPLE_HZ))
+    tick_t = np.array(t.t_ns)
+    eng = np.array([st == "ENGAGED" for st in t.state])
+    changes = 0
+    seg_row: int | None = None
+    seg_changed = False
+    errs: list[float] = []
+    hint = None
+    for i in range(0, len(tr.t_ns), step):
+        k = int(np.searchsorted(tick_t, tr.t_ns[i], side="right")) - 1
+        engaged = k >= 0 and bool(eng[k])
+        e_ax, s_ax, _ = path.project(float(ax[i]), float(ay[i]), hint)
+        hint = int((s_ax - path.s[0]) / path.STEP_M)
+        row = round(e_ax / sp)
+        if not engaged:
+            if seg_changed:
+                changes += 1
+            seg_row, seg_changed = None, False
+            continue
+        if seg_row is None:
+            seg_row = row
+        elif row != seg_row:
+            seg_changed = True
+        if acquired_ns is not None and tr.t_ns[i] >= acquired_ns:
+            e_ref, _, _ = path.project(tr.x[i], tr.y[i], None)
+            errs.append(e_ref - seg_row * sp)
+    if seg_changed:
+        changes += 1
+    out["row_changes"] = changes
+    out["rms_after_acquisition_m"] = (float(np.sqrt(np.mean(np.square(errs)))) if errs
+                                      else None)
+    out["acquired_s"] = (None if acquired_ns is None
+                         else round((acquired_ns - w.t0_ns) / NS_PER_S, 3))
     return out
 
 

@@ -24,6 +24,7 @@ from pipeline.safety import (
     Decision,
     Event,
     SupervisorMemory,
+    SupervisorState,
     latch_fault,
     supervise,
 )
@@ -196,7 +197,9 @@ class Pipeline:
         if speed is not None and not math.isfinite(speed):
             speed = None
 
-        gmem, est = self.guide.update(state.guidance, inp, health, speed, now_ns)
+        engaged_before = state.supervisor.state is SupervisorState.ENGAGED
+        gmem, est = self.guide.update(state.guidance, inp, health, speed, now_ns,
+                                      engaged=engaged_before)
 
         est = finite_estimate(est, now_ns)  # whatever guide this is (a no-op on a checked one)
         was_ok = health.was.alive and inp.was is not None and inp.was.valid
@@ -265,6 +268,7 @@ class Pipeline:
             direction=direction,
             confirm_ticks=ENGAGE_CONFIRM_TICKS,
             foreign_command=vcu is not None and vcu.foreign_commands > 0,
+            guidance_entry=est.entry_blockers,
         )
         smem, decision = supervise(state.supervisor, cond, now_ns)
 

@@ -79,6 +79,7 @@ class WorldSpec:
     gnss_dual_antenna: bool
     slip_per_roll: float
     start_ns: int
+    pose_at_s: float = 0.0  # the start offset and heading hold this long after the start
 
 
 class World:
@@ -96,11 +97,15 @@ class World:
             steered_front=v.steered_axle == "front", track_width_m=v.track_width_m,
             front_axle_x_m=v.front_axle_x_m, rear_axle_x_m=v.rear_axle_x_m)
         self.tyre_width_m = v.tyre_width_m
-        x0, y0, path_yaw = self.field.path.point(0.0)
+        # the pose at pose_at_s (the operator's engage), reached driving straight
+        ahead = spec.speed_mps * spec.pose_at_s
+        x0, y0, path_yaw = self.field.path.point(ahead)
         nx, ny = -math.sin(path_yaw), math.cos(path_yaw)
         yaw = path_yaw + math.radians(spec.start_heading_deg)
-        self.vehicle = Vehicle(self.geometry, x0 + nx * spec.start_offset_m,
-                               y0 + ny * spec.start_offset_m, yaw, spec.slip_per_roll)
+        self.vehicle = Vehicle(self.geometry,
+                               x0 + nx * spec.start_offset_m - ahead * math.cos(yaw),
+                               y0 + ny * spec.start_offset_m - ahead * math.sin(yaw), yaw,
+                               spec.slip_per_roll)
         self.vehicle._attitude(self.field)
         self.vehicle.speed_mps = spec.speed_mps  # already rolling at the start
         self.plant: SteeringPlant = plant_for(v.max_wheel_angle_deg, v.max_wheel_rate_deg_s,

@@ -217,6 +217,33 @@ class FusionConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
+class RowLockConfig:
+    """Which inter-row vision follows, and the engage rules and approach to it
+    (``pipeline/guidance/rowlock.py``; rows mode only: an edge is not periodic)."""
+
+    gate_row_fraction: float = param(
+        0.2, gt=0, lt=0.5, doc="a measurement this share of the row spacing off the "
+        "locked row's prediction is rejected")
+    lost_after_s: float = param(0.6, gt=0, le=10, doc="rejected this long: row_lock_lost")
+    tyre_clearance_m: float = param(
+        0.03, ge=0, le=1, doc="kept free between a tyre's edge and a row line")
+    acquire_max_wheel_angle_deg: float = param(
+        8.0, gt=0, le=60, doc="the approach's largest wheel angle")
+    acquire_rate_fraction: float = param(
+        0.5, gt=0, le=1, doc="share of vehicle.max_wheel_rate_deg_s the approach may use")
+    acquire_min_m: float = param(2.0, gt=0, le=100, doc="shortest approach")
+    acquire_max_m: float = param(40.0, gt=0, le=1000, doc="longest approach: farther, refused")
+    wheel_lag_s: float = param(
+        0.15, gt=0, le=5, doc="the wheel's first-order lag behind a command, for the engage "
+        "rule's prediction of the approach")
+
+    def check(self) -> list[tuple[str, str]]:
+        if self.acquire_max_m <= self.acquire_min_m:
+            return [("acquire_max_m", "must be above acquire_min_m")]
+        return []
+
+
+@dataclass(frozen=True, kw_only=True)
 class GuidanceConfig:
     """Which source steers, and how long a source may be silent."""
 
@@ -226,6 +253,7 @@ class GuidanceConfig:
     vision_min_quality: float = param(0.0, ge=0, le=1, doc="lower quality: vision unhealthy")
     rtk: RtkConfig = param(RtkConfig())
     fusion: FusionConfig = param(FusionConfig())
+    row_lock: RowLockConfig = param(RowLockConfig())
 
 
 @dataclass(frozen=True, kw_only=True)

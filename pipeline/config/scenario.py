@@ -69,6 +69,9 @@ class DriveConfig:
     distance_m: float = param(gt=1, le=5000)
     start_offset_m: float = param(ge=-5, le=5, doc="left of the line to follow")
     start_heading_deg: float = param(ge=-45, le=45, doc="against the line, left positive")
+    pose_at: Literal["start", "engage"] = param(
+        "start", doc="engage: the start offset and heading hold when the operator presses "
+        "engage (operator.engage_at_s; the machine drives straight up to it)")
     accel_mps2: float = param(0.5, gt=0, le=10)
 
 

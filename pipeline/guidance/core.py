@@ -33,6 +33,8 @@ class GuidanceEstimate:
     :ivar heading_error_rad: vehicle heading minus line heading, left positive.
     :ivar target_angle_deg: wheel angle asked for, left positive.
     :ivar observation: the perception result of this tick, if a frame was processed.
+    :ivar entry_blockers: (code, message) of every reason this source gives not
+        to engage now (the row-lock engage rules); they never end an engagement.
     """
 
     ok: bool
@@ -45,6 +47,7 @@ class GuidanceEstimate:
     observation: Any = None
     events: tuple[Event, ...] = ()
     detail: Any = None
+    entry_blockers: tuple[tuple[str, str], ...] = ()
 
 
 STEERING_FIELDS = ("lateral_offset_m", "heading_error_rad", "target_angle_deg")
@@ -79,8 +82,11 @@ class Guide(Protocol):
     def initial(self) -> GuidanceMemory: ...
 
     def update(self, mem: GuidanceMemory, inp: Inputs, health: Health,
-               speed_mps: float | None, now_ns: int
-               ) -> tuple[GuidanceMemory, GuidanceEstimate]: ...
+               speed_mps: float | None, now_ns: int, engaged: bool = False
+               ) -> tuple[GuidanceMemory, GuidanceEstimate]:
+        """This tick's estimate; ``engaged``: the supervisor was ENGAGED after the
+        last tick (the row lock keeps its row only then)."""
+        ...
 
 
 class NoGuide:
@@ -90,6 +96,6 @@ class NoGuide:
         return GuidanceMemory()
 
     def update(self, mem: GuidanceMemory, inp: Inputs, health: Health,
-               speed_mps: float | None, now_ns: int
+               speed_mps: float | None, now_ns: int, engaged: bool = False
                ) -> tuple[GuidanceMemory, GuidanceEstimate]:
         return mem, GuidanceEstimate(ok=False, mode="none", reason="no_guidance_source")

@@ -16,6 +16,7 @@ is bounded (:func:`check_bias`) when it is read and when it is saved.
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import math
@@ -26,17 +27,17 @@ from typing import TYPE_CHECKING, Any
 from pipeline import control
 from pipeline.config.loader import read_regular
 from pipeline.config.machine import MachineConfig
-from pipeline.guidance import fusion
+from pipeline.guidance import fusion, rowlock
 from pipeline.guidance.core import GuidanceEstimate, GuidanceMemory, finite_estimate
 from pipeline.guidance.lines import LocalFrame, Polyline, build_line
 from pipeline.guidance.rtk import RtkMemory, RtkReading, read_fix
-from pipeline.guidance.vision import VisionMemory, VisionReading, read_camera
+from pipeline.guidance.vision import RowFollow, VisionMemory, VisionReading, read_camera
 from pipeline.perception.detector import Detector
 from pipeline.perception.observation import Observation, anchor_on_curve
 from pipeline.safety import Event, Severity
 
 if TYPE_CHECKING:
-    from pipeline.step import Health, Inputs
+    from pipeline.inputs import Health, Inputs
 
 log = logging.getLogger("rowpilot.guidance")
 
@@ -45,12 +46,12 @@ class CheckedGuide:
     :func:`finite_estimate` applied, so no guide can steer on a NaN."""
 
     def update(self, mem: GuidanceMemory, inp: Inputs, health: Health, speed_mps: float | None,
-               now_ns: int) -> tuple[GuidanceMemory, GuidanceEstimate]:
-        m, est = self.estimate(mem, inp, health, speed_mps, now_ns)
+               now_ns: int, engaged: bool = False) -> tuple[GuidanceMemory, GuidanceEstimate]:
+        m, est = self.estimate(mem, inp, health, speed_mps, now_ns, engaged)
         return m, finite_estimate(est, now_ns)
 
     def estimate(self, mem: GuidanceMemory, inp: Inputs, health: Health,
-                 speed_mps: float | None, now_ns: int
+                 speed_mps: float | None, now_ns: int, engaged: bool = False
                  ) -> tuple[GuidanceMemory, GuidanceEstimate]:
         raise NotImplementedError
 
@@ -82,23 +83,145 @@ def _vision_ok(r: VisionReading, min_quality: float) -> bool:
     return r.held is not None and r.held.quality >= min_quality
 
 
+@functools.lru_cache(maxsize=64)
+def _limits(speed_bucket_mps: float, machine: MachineConfig, spacing_m: float
+            ) -> tuple[float, float]:
+    return rowlock.engage_limits(speed_bucket_mps, machine, spacing_m)
+
+
+NOT_LOCKED = ("row_not_locked", "vision has not locked an inter-row (it needs the rows' heading)")
+LIMITS_SPEED_STEP_MPS = 0.5  # the status line's engage limits, computed per this much speed
+
+
+class RowFollower:
+    """The row lock, the engage rules and the approach, for one machine (rows mode)."""
+
+    def __init__(self, machine: MachineConfig) -> None:
+        assert machine.perception.rows is not None
+        self.m = machine
+        self.cfg = machine.guidance.row_lock
+        self.w = machine.perception.rows.row_spacing_m
+        self.x_axle = machine.vehicle.fixed_axle_x_m
+        self.fit = rowlock.fit_problem(machine.vehicle, self.cfg, self.w)
+
+    def limits(self, speed_mps: float) -> tuple[float, float]:
+        """(largest heading in deg, largest offset in m) an engage may start from."""
+        step = LIMITS_SPEED_STEP_MPS
+        return _limits(round(abs(speed_mps) / step) * step, self.m, self.w)
+
+    def observe(self, f: RowFollow, o: Observation | None, speed_mps: float, yaw_rad_s: float,
+                now_ns: int, engaged: bool) -> tuple[RowFollow, list[Event], bool]:
+        """The lock after this tick's (usable) observation ``o``: (follow state,
+        events, lock lost)."""
+        cfg = self.cfg
+        events: list[Event] = []
+        lock, ok_ns = f.lock, f.ok_ns
+        lost = False
+        if o is not None:
+            assert o.line_offset_m is not None
+            t = o.t_capture_ns if o.t_capture_ns is not None else now_ns
+            lock = rowlock.predict(lock, t, speed_mps, yaw_rad_s)
+            psi = None if o.heading_rad is None else -o.heading_rad
+            x_meas = o.nav_point_m[0] if o.nav_point_m is not None else 0.0
+            before = lock.disagree_since_ns
+            lock, verdict = rowlock.measure(lock, -o.line_offset_m, psi, x_meas, t, engaged,
+                                            cfg, self.w, self.x_axle)
+            if verdict.accepted:
+                ok_ns = now_ns
+            elif engaged and before is None:
+                events.append(Event(now_ns, "row_rejected", Severity.WARNING,
+                                    f"vision saw an inter-row {verdict.residual_m * 100:+.0f} cm "
+                                    "off the locked one: not followed"))
+            if verdict.lost:
+                lost = True
+                events.append(Event(now_ns, "row_lock_lost", Severity.WARNING,
+                                    f"vision disagreed with the locked row for "
+                                    f"{cfg.lost_after_s:g} s"))
+                lock, ok_ns = rowlock.RowLock(), None
+        return replace(f, lock=lock, ok_ns=ok_ns), events, lost
+
+    def fresh(self, f: RowFollow, now_ns: int, hold_s: float) -> bool:
+        """The lock took a measurement within ``hold_s``."""
+        return f.lock.locked and f.ok_ns is not None and (now_ns - f.ok_ns) / 1e9 <= hold_s
+
+    def advance(self, f: RowFollow, speed_mps: float, wheel_deg: float, now_ns: int,
+                engaged: bool, pose: tuple[float, float] | None, why_no_pose: tuple[str, str]
+                ) -> tuple[RowFollow, list[Event], tuple[tuple[str, str], ...]]:
+        """The approach after this tick: (follow state, events, entry blockers).
+
+        Engaged: the approach accepted at the engage runs on with the distance
+        travelled, and ends (``row_acquired``) where its plan does. Not engaged:
+        the engage rules on ``pose`` (offset m, heading rad against the locked
+        inter-row, now); no pose: ``why_no_pose`` blocks.
+        """
+        events: list[Event] = []
+        approach, s_m, s_t = f.approach, f.s_m, f.s_t_ns
+        blockers: tuple[tuple[str, str], ...] = ()
+        plan = None
+        if engaged:
+            if not f.engaged:  # the engagement starts: the approach the rules accepted
+                approach, s_m = f.plan, 0.0
+            if s_t is not None:
+                s_m += abs(speed_mps) * max(0, now_ns - s_t) / 1e9
+            if approach is not None and s_m >= approach.length_m:
+                events.append(Event(now_ns, "row_acquired", Severity.INFO,
+                                    f"approach of {approach.length_m:.1f} m over"))
+                approach = None
+        else:
+            approach, s_m = None, 0.0
+            if self.fit is not None:
+                blockers = (("engage_rows_do_not_fit", self.fit),)
+            elif pose is None:
+                blockers = (why_no_pose,)
+            else:
+                p = rowlock.plan_approach(pose[0], pose[1], speed_mps, wheel_deg, self.m,
+                                          self.w)
+                blockers = () if p.refusal is None else (p.refusal,)
+                plan = p.approach
+        return (replace(f, engaged=engaged, approach=approach, s_m=s_m, s_t_ns=now_ns,
+                        plan=plan), events, blockers)
+
+    def track(self, f: RowFollow, speed_mps: float, now_ns: int,
+              nav: tuple[float, float] | None) -> control.Track:
+        """The vehicle against what it follows (the approach, else the locked
+        inter-row), at the lock's time."""
+        lock = f.lock
+        if f.approach is None:
+            return control.Track(lock.e_m, lock.psi_rad, 0.0, nav)
+        t = lock.t_ns if lock.t_ns is not None else now_ns
+        s = f.s_m - abs(speed_mps) * max(0, now_ns - t) / 1e9
+        ld = control.lookahead_m(self.m.control, speed_mps)
+        er, hr, k = rowlock.reference(f.approach, s, ld)
+        return control.Track(lock.e_m - er, lock.psi_rad - hr, k, None)
+
+
 class VisionGuide(CheckedGuide):
-    """Vision only (``source: rows`` or ``edge``)."""
+    """Vision only (``source: rows`` or ``edge``); rows are followed through the row
+    lock (:class:`RowFollower`)."""
 
     def __init__(self, machine: MachineConfig, detector: Detector) -> None:
         self.m = machine
         self.detector = detector
         self.steer = Steerer(machine)
+        self.rows = (RowFollower(machine) if machine.perception.mode == "rows"
+                     and machine.perception.rows is not None else None)
+
+    def engage_limits(self, speed_mps: float) -> tuple[float, float]:
+        """The largest heading (deg) and offset (m) an engage may start from at
+        this speed (rows mode; (0, 0) otherwise): for the status line."""
+        return (0.0, 0.0) if self.rows is None else self.rows.limits(speed_mps)
 
     def initial(self) -> GuidanceMemory:
-        return VisionMemory()
+        return VisionMemory(follow=RowFollow() if self.rows is not None else None)
 
     def estimate(self, mem: GuidanceMemory, inp: Inputs, health: Health,
-                 speed_mps: float | None, now_ns: int
+                 speed_mps: float | None, now_ns: int, engaged: bool = False
                  ) -> tuple[GuidanceMemory, GuidanceEstimate]:
         assert isinstance(mem, VisionMemory)
         g = self.m.guidance
         m, r = read_camera(self.detector, mem, inp, health, now_ns, g.vision_hold_s)
+        if self.rows is not None:
+            return self._rows(m, r, inp, health, speed_mps, now_ns, engaged)
         if not _vision_ok(r, g.vision_min_quality):
             reason = r.reason if r.held is None else "vision_low_quality"
             return m, GuidanceEstimate(ok=False, mode="none", reason=reason,
@@ -111,6 +234,45 @@ class VisionGuide(CheckedGuide):
             ok=True, mode="vision", reason="ok", lateral_offset_m=track.offset_m,
             heading_error_rad=track.heading_err_rad, target_angle_deg=angle,
             quality=o.quality, observation=r.observation, events=r.events)
+
+    def _rows(self, m: VisionMemory, r: VisionReading, inp: Inputs, health: Health,
+              speed_mps: float | None, now_ns: int, engaged: bool
+              ) -> tuple[GuidanceMemory, GuidanceEstimate]:
+        assert self.rows is not None
+        g = self.m.guidance
+        v = speed_mps or 0.0
+        wheel = inp.was.angle_deg if inp.was is not None else 0.0
+        yaw = control.yaw_rate(self.m.vehicle, v, wheel)
+        o = r.observation
+        usable = (o if o is not None and o.found and o.line_offset_m is not None
+                  and o.quality >= g.vision_min_quality else None)
+        f0 = m.follow if m.follow is not None else RowFollow()
+        f, ev, lost = self.rows.observe(f0, usable, v, yaw, now_ns, engaged)
+        fresh = self.rows.fresh(f, now_ns, g.vision_hold_s) and health.camera.alive
+        pose = None
+        if fresh:
+            now_lock = rowlock.predict(f.lock, now_ns, v, yaw)
+            pose = (now_lock.e_m, now_lock.psi_rad)
+        f, ev2, blockers = self.rows.advance(f, v, wheel, now_ns, engaged, pose, NOT_LOCKED)
+        m = replace(m, follow=f)
+        events = (*r.events, *ev, *ev2)
+        held = m.last
+        detail = {"row_lock": f.lock, "approach": f.approach}
+        if lost or not fresh or held is None:
+            reason = ("row_lock_lost" if lost else r.reason if r.reason != "ok"
+                      else "row_not_locked" if not f.lock.locked else "vision_row_rejected")
+            return m, GuidanceEstimate(ok=False, mode="none", reason=reason,
+                                       observation=o, events=events, detail=detail,
+                                       entry_blockers=blockers)
+        nav = None
+        if held.nav_point_m is not None:
+            nav = (held.nav_point_m[0], held.nav_point_m[1] + f.lock.shift_rows * self.rows.w)
+        track = self.rows.track(f, v, now_ns, nav)
+        angle = self.steer.angle_deg(track, f.lock.t_ns, inp, speed_mps, now_ns)
+        return m, GuidanceEstimate(
+            ok=True, mode="vision", reason="ok", lateral_offset_m=f.lock.e_m,
+            heading_error_rad=f.lock.psi_rad, target_angle_deg=angle, quality=held.quality,
+            observation=o, events=events, detail=detail, entry_blockers=blockers)
 
 
 # The learned row-to-line bias, as read from and written to ``rtk.bias_file``.
@@ -222,7 +384,7 @@ class RtkGuide(_RtkBase):
         return RtkGuideMemory()
 
     def estimate(self, mem: GuidanceMemory, inp: Inputs, health: Health,
-                 speed_mps: float | None, now_ns: int
+                 speed_mps: float | None, now_ns: int, engaged: bool = False
                  ) -> tuple[GuidanceMemory, GuidanceEstimate]:
         assert isinstance(mem, RtkGuideMemory)
         rm, r = self.read(mem.rtk, inp, health, now_ns)
@@ -257,6 +419,7 @@ class FusedMemory(GuidanceMemory):
     vision_good_ns: int | None = None
     curvature_per_m: float = 0.0
     mode: str = "none"
+    follow: RowFollow | None = None  # rows mode: the row lock and the approach
 
 
 class FusedGuide(_RtkBase):
@@ -265,9 +428,17 @@ class FusedGuide(_RtkBase):
     def __init__(self, machine: MachineConfig, detector: Detector) -> None:
         super().__init__(machine)
         self.detector = detector
+        self.rows = (RowFollower(machine) if machine.perception.mode == "rows"
+                     and machine.perception.rows is not None else None)
+
+    def engage_limits(self, speed_mps: float) -> tuple[float, float]:
+        """The largest heading (deg) and offset (m) an engage may start from at
+        this speed (rows mode; (0, 0) otherwise): for the status line."""
+        return (0.0, 0.0) if self.rows is None else self.rows.limits(speed_mps)
 
     def initial(self) -> GuidanceMemory:
-        return FusedMemory(filt=self.prior())
+        return FusedMemory(filt=self.prior(),
+                           follow=RowFollow() if self.rows is not None else None)
 
     def prior(self) -> fusion.FilterState:
         """The filter at the start: the field's saved bias (or none) and nothing else."""
@@ -308,7 +479,7 @@ class FusedGuide(_RtkBase):
         return self._guard(after, now_ns, f"the {source} update", events)
 
     def estimate(self, mem: GuidanceMemory, inp: Inputs, health: Health,
-                 speed_mps: float | None, now_ns: int
+                 speed_mps: float | None, now_ns: int, engaged: bool = False
                  ) -> tuple[GuidanceMemory, GuidanceEstimate]:
         assert isinstance(mem, FusedMemory)
         g = self.m.guidance
@@ -330,14 +501,33 @@ class FusedGuide(_RtkBase):
             if ok:
                 rtk_good = now_ns
         o = vr.observation
-        if (o is not None and o.found and o.line_offset_m is not None
-                and o.quality >= g.vision_min_quality):
+        usable = (o is not None and o.found and o.line_offset_m is not None
+                  and o.quality >= g.vision_min_quality)
+        fol = mem.follow
+        shift_m = 0.0
+        disagree: tuple[str, str] | None = None
+        if self.rows is not None and fol is not None:
+            yaw = control.yaw_rate(self.m.vehicle, v, wheel)
+            fol, ev, _ = self.rows.observe(fol, o if usable else None, v, yaw, now_ns, engaged)
+            events += ev
+            usable = usable and fol.ok_ns == now_ns  # the lock took it
+            shift_m = fol.lock.shift_rows * self.rows.w
+        if usable:
+            assert o is not None
             # the rows curve with the RTK line: take that curvature out of the
             # straight fit, or the bias learns the curve; and filter the line where
             # vision anchored it, so the heading's error is not extrapolated
             xa, ya, hd = anchor_on_curve(o, curv)
+            e_vis = -ya - shift_m  # against the locked inter-row
+            if self.rows is not None and f.initialised and rr.usable:
+                e_p, psi_p, b_p = f.x
+                rows_off = round((e_vis - (e_p - b_p + psi_p * xa)) / self.rows.w)
+                if rows_off != 0:  # the RTK line's row is not the one the wheels are in
+                    disagree = ("engage_rows_disagree_rtk",
+                                f"the inter-row the wheels are in is {rows_off:+d} rows from "
+                                "the one the RTK line leads along")
             f0 = f
-            f, ok = fusion.measure_vision(f, fc, -ya, None if hd is None else -hd, o.quality,
+            f, ok = fusion.measure_vision(f, fc, e_vis, None if hd is None else -hd, o.quality,
                                           x_anchor_m=xa)
             f = self._measured(f0, f, "vision", now_ns, events)
             if ok:
@@ -362,18 +552,36 @@ class FusedGuide(_RtkBase):
         if mode != mem.mode and mem.mode != "none":
             sev = Severity.WARNING if mode != "fused" else Severity.INFO
             events.append(Event(now_ns, f"mode_{mode}", sev, reason))
-        m = FusedMemory(vm, rm, f, rtk_good, vis_good, curv, mode)
-        if mode == "none" or not f.initialised:
-            return m, GuidanceEstimate(ok=False, mode="none", reason=reason,
-                                       observation=o, events=tuple(events))
         e, psi, b = f.x
+        steerable = mode != "none" and f.initialised
+        blockers: tuple[tuple[str, str], ...] = ()
+        detail: dict[str, Any] = {"bias_m": b, "bias_sigma_m": f.bias_sigma_m,
+                                  "rtk_offset_m": e}
+        if self.rows is not None and fol is not None:
+            pose = (e - b, psi) if steerable else None
+            fol, ev, blockers = self.rows.advance(
+                fol, v, wheel, now_ns, engaged, pose,
+                ("fused_not_ready", f"no source steers: {reason}"))
+            events += ev
+            if disagree is not None and not engaged:
+                blockers = (*blockers, disagree)
+            detail.update(row_lock=fol.lock, approach=fol.approach)
+        m = FusedMemory(vm, rm, f, rtk_good, vis_good, curv, mode, fol)
+        if not steerable:
+            return m, GuidanceEstimate(ok=False, mode="none", reason=reason,
+                                       observation=o, events=tuple(events), detail=detail,
+                                       entry_blockers=blockers)
         track = control.Track(e - b, psi, curv)
+        if fol is not None and fol.approach is not None:
+            ld = control.lookahead_m(self.m.control, v)
+            er, hr, k = rowlock.reference(fol.approach, fol.s_m, ld)
+            track = control.Track(e - b - er, psi - hr, curv + k)
         angle = self.steer.angle_deg(track, now_ns, inp, speed_mps, now_ns)
         q = o.quality if o is not None else None
         return m, GuidanceEstimate(
             ok=True, mode=mode, reason=reason, lateral_offset_m=e - b, heading_error_rad=psi,
             target_angle_deg=angle, quality=q, observation=o, events=tuple(events),
-            detail={"bias_m": b, "bias_sigma_m": f.bias_sigma_m, "rtk_offset_m": e})
+            detail=detail, entry_blockers=blockers)
 
 
 def _rtk_events(r: RtkReading, now_ns: int) -> tuple[Event, ...]:

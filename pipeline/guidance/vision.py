@@ -12,16 +12,17 @@ event, so nothing downstream (the vision guide, the fusion filter) sees it.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 from pipeline.guidance.core import GuidanceMemory
+from pipeline.guidance.rowlock import Approach, RowLock
 from pipeline.perception.detector import Detector
 from pipeline.perception.observation import Observation, PerceptionInputError
 from pipeline.safety import Event, Severity
 
 if TYPE_CHECKING:
-    from pipeline.step import Health, Inputs
+    from pipeline.inputs import Health, Inputs
 
 
 @dataclass(frozen=True)
@@ -32,6 +33,26 @@ class VisionMemory(GuidanceMemory):
     accepted: int = 0
     bad_frames: int = 0
     bad_observations: int = 0  # observations refused for a non-finite number
+    follow: RowFollow | None = None  # rows mode: the row lock and the approach
+
+
+@dataclass(frozen=True)
+class RowFollow:
+    """The row lock and the approach to it, carried between ticks.
+
+    :ivar ok_ns: tick time of the lock's last accepted measurement.
+    :ivar approach: the approach accepted at engage, until it is over.
+    :ivar s_m: distance travelled into the approach (m), at tick ``s_t_ns``.
+    :ivar plan: the approach the engage rules accepted on the last tick (not engaged).
+    """
+
+    lock: RowLock = field(default_factory=RowLock)
+    ok_ns: int | None = None
+    engaged: bool = False
+    approach: Approach | None = None
+    s_m: float = 0.0
+    s_t_ns: int | None = None
+    plan: Approach | None = None
 
 
 @dataclass(frozen=True)

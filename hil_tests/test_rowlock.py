@@ -1,0 +1,233 @@
+"""Row lock: which inter-row vision follows, the engage rules and the approach
+(pipeline/guidance/rowlock.py), one test per behaviour, then closed loops on the
+simulated field."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import pytest
+
+from drivers.samples import VcuState
+from hil_tests.test_safety_rules import good
+from pipeline.config.machine import MachineConfig, RowLockConfig, load_machine
+from pipeline.guidance import rowlock
+from pipeline.guidance.rowlock import RowLock
+from pipeline.safety import Severity, SupervisorMemory, SupervisorState, supervise
+
+ROOT = Path(__file__).resolve().parents[1]
+SOY = ROOT / "config/machines/jd7700-soybean.yaml"
+W = 0.75  # the soybean rows' spacing
+X_AXLE = -1.1  # the JD 7700's rear (fixed) axle
+CFG = RowLockConfig()
+NS = 1_000_000_000
+
+
+@pytest.fixture(scope="module")
+def soy() -> MachineConfig:
+    return load_machine(SOY)
+
+
+def narrow(m: MachineConfig, tyre_m: float = 0.30) -> MachineConfig:
+    return dataclasses.replace(m, vehicle=dataclasses.replace(m.vehicle, tyre_width_m=tyre_m))
+
+
+def locked(e_m: float = 0.0, psi_rad: float = 0.0, t_ns: int = NS) -> RowLock:
+    lock, v = rowlock.measure(RowLock(), e_m, psi_rad, 4.5, t_ns, False, CFG, W, X_AXLE)
+    assert v.accepted
+    return lock
+
+
+# ------------------------------------------------------------------ identity
+
+def test_not_engaged_the_inter_row_nearest_the_fixed_axle_is_locked() -> None:
+    # the detector reports the neighbour's inter-row (the one 4.5 m ahead): the
+    # vehicle 0.60 m left of it is 0.15 m right of the one its wheels are in
+    lock, v = rowlock.measure(RowLock(), -0.60, 0.0, 4.5, NS, False, CFG, W, X_AXLE)
+    assert v.accepted and v.shift_rows == -1
+    assert lock.locked and lock.e_m == pytest.approx(0.15)
+
+
+def test_the_axle_not_the_point_ahead_decides_the_row() -> None:
+    # 5 deg to the left, 0.30 m left of an inter-row at the reference point: at the
+    # rear axle (1.1 m behind) that is 0.20 m, still this inter-row; 4.5 m ahead the
+    # line is 0.69 m off, nearer the next one
+    e_ref = 0.30
+    psi = math.radians(5.0)
+    assert round((e_ref + 4.5 * math.tan(psi)) / W) == 1  # what the point ahead says
+    lock, v = rowlock.measure(RowLock(), e_ref, psi, 4.5, NS, False, CFG, W, X_AXLE)
+    assert v.shift_rows == 0 and lock.e_m == pytest.approx(e_ref)
+
+
+def test_without_a_heading_nothing_is_locked() -> None:
+    lock, v = rowlock.measure(RowLock(), 0.1, None, 4.5, NS, False, CFG, W, X_AXLE)
+    assert not v.accepted and not lock.locked
+
+
+def test_engaged_a_measurement_nearer_the_neighbouring_row_is_rejected_and_counted() -> None:
+    lock = locked(0.0)
+    # 0.45 m: the neighbour's inter-row (at 0.75) is nearer than ours; unwrapped it is
+    # -0.30 m, beyond the gate (a fifth of the spacing): no jump, no update
+    lock2, v = rowlock.measure(lock, 0.45, 0.0, 4.5, NS + NS // 5, True, CFG, W, X_AXLE)
+    assert not v.accepted and not v.lost
+    assert lock2.e_m == lock.e_m and lock2.rejected == lock.rejected + 1
+    assert lock2.accepted == lock.accepted
+
+
+def test_engaged_the_neighbour_s_phase_is_unwrapped_to_the_locked_row() -> None:
+    lock = locked(0.02)
+    # the detector picked the next inter-row: 0.75 m on, the same place for ours
+    lock2, v = rowlock.measure(lock, 0.02 - W + 0.01, 0.0, 4.5, 2 * NS, True, CFG, W, X_AXLE)
+    assert v.accepted and v.shift_rows == -1
+    assert lock2.e_m == pytest.approx(0.03)
+
+
+def test_a_sustained_disagreement_is_row_lock_lost() -> None:
+    lock = locked(0.0, t_ns=NS)
+    lost_at = None
+    for i in range(1, 12):
+        t = NS + i * NS // 5
+        lock, v = rowlock.measure(lock, 0.40, 0.0, 4.5, t, True, CFG, W, X_AXLE)
+        assert not v.accepted
+        if v.lost and lost_at is None:
+            lost_at = t
+    assert lost_at is not None
+    # the first rejection at 1.2 s; lost once the disagreement has lasted lost_after_s
+    assert (lost_at - (NS + NS // 5)) / NS == pytest.approx(CFG.lost_after_s, abs=0.21)
+
+
+def test_one_agreeing_measurement_ends_the_disagreement() -> None:
+    lock = locked(0.0)
+    lock, _ = rowlock.measure(lock, 0.40, 0.0, 4.5, 2 * NS, True, CFG, W, X_AXLE)
+    assert lock.disagree_since_ns is not None
+    lock, v = rowlock.measure(lock, 0.01, 0.0, 4.5, 2 * NS + NS // 5, True, CFG, W, X_AXLE)
+    assert v.accepted and lock.disagree_since_ns is None
+
+
+def test_the_lock_moves_with_the_vehicle_between_frames() -> None:
+    lock = locked(0.0, math.radians(2.0))
+    p = rowlock.predict(lock, 2 * NS, 3.0, 0.0)
+    assert p.e_m == pytest.approx(3.0 * math.sin(math.radians(2.0)))
+    turning = rowlock.predict(lock, NS + NS // 2, 3.0, -0.1)
+    assert turning.psi_rad == pytest.approx(math.radians(2.0) - 0.05)
+    # so a real 10 cm drift over 1 s at 2 deg is followed, not rejected as a jump
+    _, v = rowlock.measure(p, 0.105, math.radians(2.0), 4.5, 2 * NS, True, CFG, W, X_AXLE)
+    assert v.accepted and abs(v.residual_m) < 0.01
+
+
+def test_without_a_heading_the_engaged_lock_compares_the_line_ahead() -> None:
+    lock = locked(0.0, math.radians(3.0))
+    ahead = 4.5 * math.tan(math.radians(3.0))
+    # the line's point 4.5 m ahead was read as the neighbour's: unwrapped, accepted
+    lock2, v = rowlock.measure(lock, 0.01 - W, None, 4.5, NS + NS // 5, True, CFG, W,
+                               X_AXLE)
+    assert v.accepted and v.shift_rows == -1
+    assert lock2.psi_rad == lock.psi_rad and ahead > 0
+
+
+# ------------------------------------------------------------------ engage rules
+
+def test_a_tyre_on_the_row_refuses_the_engage_naming_the_tyre(soy: MachineConfig) -> None:
+    # 0.45 m tyres between 0.75 m rows leave 0.15 m a side: 0.14 m off leaves 1 cm
+    p = rowlock.plan_approach(0.14, 0.0, 2.0, 0.0, soy, W)
+    assert p.approach is None and p.refusal is not None
+    code, msg = p.refusal
+    assert code == "engage_tyre_on_row" and "left tyre" in msg and "1.0 cm from the row" in msg
+
+
+def test_a_machine_whose_tyres_do_not_fit_the_rows_never_engages(soy: MachineConfig) -> None:
+    p = rowlock.plan_approach(0.0, 0.0, 2.0, 0.0, soy, 0.5)  # 1.5 m track, tyres on rows
+    assert p.refusal is not None and p.refusal[0] == "engage_rows_do_not_fit"
+    assert rowlock.engage_limits(2.0, soy, 0.5) == (0.0, 0.0)
+
+
+def test_an_approach_the_machine_cannot_follow_clear_of_the_plants_is_refused(
+        soy: MachineConfig) -> None:
+    # 3 deg at 4 m/s: the front tyre, 1.7 m ahead of the reference, is 9 cm out at
+    # once and drifts on while the wheel turns
+    p = rowlock.plan_approach(0.0, math.radians(-3.0), 4.0, 0.0, soy, W)
+    assert p.refusal is not None and p.refusal[0] == "engage_approach_touches"
+    assert "front" in p.refusal[1] and "4.0 m/s" in p.refusal[1]
+
+
+def test_within_the_limits_the_approach_is_a_bounded_manoeuvre(soy: MachineConfig) -> None:
+    m = narrow(soy)
+    e0, psi0 = 0.06, math.radians(-3.0)
+    p = rowlock.plan_approach(e0, psi0, 2.5, 0.0, m, W)
+    assert p.approach is not None, p.refusal
+    a = p.approach
+    e, slope, _ = a.at(0.0)
+    assert e == pytest.approx(e0) and slope == pytest.approx(math.tan(psi0))
+    assert a.at(a.length_m) == (0.0, 0.0, 0.0)
+    cfg = m.guidance.row_lock
+    k_max = math.tan(math.radians(cfg.acquire_max_wheel_angle_deg)) / m.vehicle.wheelbase_m
+    ks = [a.at(a.length_m * i / 200)[2] for i in range(201)]
+    assert max(abs(k) for k in ks) <= k_max * 1.01
+    assert cfg.acquire_min_m <= a.length_m <= cfg.acquire_max_m
+
+
+def test_the_limits_come_from_the_tyres_and_shrink_with_speed(soy: MachineConfig) -> None:
+    h1, o1 = rowlock.engage_limits(1.0, soy, W)
+    h4, o4 = rowlock.engage_limits(4.0, soy, W)
+    assert 0 < h4 < h1 < 5.0
+    # at zero heading the offset limit is the tyre's room less the clearance kept
+    room = (W - soy.vehicle.tyre_width_m) / 2 - soy.guidance.row_lock.tyre_clearance_m
+    assert o1 == pytest.approx(room, abs=0.01)
+    hn, on = rowlock.engage_limits(4.0, narrow(soy), W)
+    assert hn > h4 and on > o4  # narrower tyres: more room
+
+
+def test_an_engage_rule_refuses_the_press_with_its_words_and_never_disengages() -> None:
+    why = ("engage_approach_touches", "the front right tyre +1.0 cm from the row")
+    _, d = supervise(SupervisorMemory(), good(operator_engage=True,
+                                                      guidance_entry=(why,)), NS)
+    assert d.state is SupervisorState.DISENGAGED and not d.engage
+    assert any(e.code == why[0] and e.severity is Severity.NO_ENTRY and e.message == why[1]
+               for e in d.events)
+    assert why[0] in d.blockers
+    engaged = SupervisorMemory(state=SupervisorState.ENGAGED, vcu_was_engaged=True)
+    _, d2 = supervise(engaged, good(vcu_state=VcuState.ENGAGED, guidance_entry=(why,)),
+                      NS)
+    assert d2.state is SupervisorState.ENGAGED  # entry only
+
+
+def test_row_lock_lost_is_a_fault_of_its_own_name() -> None:
+    engaged = SupervisorMemory(state=SupervisorState.ENGAGED, vcu_was_engaged=True)
+    mem, d = supervise(engaged, good(vcu_state=VcuState.ENGAGED, guidance_ok=False,
+                                           guidance_reason="row_lock_lost"), NS)
+    assert d.state is SupervisorState.FAULT and mem.fault_code == "row_lock_lost"
+
+
+# ------------------------------------------------------------------ closed loops
+
+def sim(*sets: str, scenario: str = "path-c.yaml") -> dict[str, object]:
+    from pipeline.simrun import run_scenario
+    return run_scenario(ROOT / "config/scenarios" / scenario, list(sets))
+
+
+def test_the_5_deg_engage_on_path_c_never_changes_row() -> None:
+    # the issue's case (the pose at the start, engage a second later): the old code
+    # changed to the neighbouring row pair and ran over 125 plants. Now the wheels'
+    # inter-row is kept; the front tyre is already on the row, so the engage is refused
+    res = sim("drive.start_heading_deg=5")
+    assert res["row_changes"] == 0
+    if res["steered"]:
+        assert res["plants_run_over"] == 0
+    else:
+        assert res["refusals"] and all(": " in r for r in res["refusals"])  # type: ignore
+
+
+@pytest.mark.parametrize("mode", ["rows", "fused"])
+def test_an_off_heading_engage_acquires_the_row_it_started_in(mode: str) -> None:
+    sets = ["drive.pose_at=engage", "drive.start_heading_deg=3", "drive.start_offset_m=0.03",
+            "drive.speed_mps=2.5", "machine.vehicle.tyre_width_m=0.30", f"guidance.mode={mode}"]
+    if mode == "fused":
+        sets.append("guidance.rtk_line=planted")
+    res = sim(*sets)
+    assert res["steered"], res["refusals"]
+    assert res["row_changes"] == 0 and res["plants_run_over"] == 0
+    assert res["acquired_s"] is not None
+    rms = res["rms_after_acquisition_m"]
+    assert isinstance(rms, float) and rms <= 0.03
