@@ -113,6 +113,7 @@ def world_spec(scen: Scenario) -> WorldSpec:
         plant_height_sd_m=f.plant_height_sd_m, canopy_width_m=f.canopy_width_m,
         plant_spacing_m=f.plant_spacing_m, gap_fraction=f.gap_fraction,
         gap_length_m=f.gap_length_m, gaps=f.gaps_m, weeds_per_m2=f.weeds_per_m2,
+        weeds_in_rows_per_m2=f.weeds_in_rows_per_m2, missing_rows=f.missing_rows,
         weed_height_m=f.weed_height_m,
         path=PathSpec(kind=p.kind, amplitude_m=p.amplitude_m, period_m=p.period_m,
                       radius_m=p.radius_m, heading_deg=p.heading_deg,
@@ -128,7 +129,10 @@ def world_spec(scen: Scenario) -> WorldSpec:
                      camera_noise_px=s.camera_noise_px, gnss_rtk_sigma_m=s.gnss_rtk_sigma_m,
                      gnss_dual_antenna=s.gnss_dual_antenna,
                      slip_per_roll=s.wheel_slip_per_roll,
-                     start_ns=int(s.start_s * NS_PER_S))
+                     start_ns=int(s.start_s * NS_PER_S),
+                     camera_mount_error_deg=(s.camera_mount_error.roll_deg,
+                                             s.camera_mount_error.tilt_deg,
+                                             s.camera_mount_error.pan_deg))
 
 
 @dataclass

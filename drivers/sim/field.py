@@ -1,11 +1,14 @@
-"""A simulated field: crop rows along a centre path, weeds, gaps, a standing-corn
-block with a cut edge, and ground with roll, pitch and bumps.
+"""A simulated field: crop rows along a centre path, weeds (between and within
+the rows), gaps, missing rows, a standing-corn block with a cut edge, and
+ground with roll, pitch and bumps.
 
 World frame: X along the field (the direction of travel at the start), Y to
 the left, Z up; metres. The field's *centre path* is the line the vehicle's
 reference point should follow; rows are planted parallel to it (offset along
 its normal), half a spacing either side of it and every spacing beyond, as a
-planter would. The whole surface (ground plus canopy) is rasterised once into
+planter would: row ``j`` (``-rows_each_side <= j < rows_each_side``) lies at
+``(j + 0.5) * row_spacing_m`` from the path, left positive, so rows 0 and -1
+are the two either side of the path. The whole surface (ground plus canopy) is rasterised once into
 a height grid that the camera renders by ray casting.
 """
 
@@ -43,6 +46,7 @@ class FieldSpec:
     length_m: float = 120.0
     row_spacing_m: float = 0.75
     rows_each_side: int = 5
+    missing_rows: tuple[int, ...] = ()  # rows j (at (j + 0.5) * spacing, left +) not planted
     plant_height_m: float = 0.4
     plant_height_sd_m: float = 0.04
     canopy_width_m: float = 0.35
@@ -50,7 +54,8 @@ class FieldSpec:
     gap_fraction: float = 0.0
     gap_length_m: float = 1.5
     gaps: tuple[tuple[float, float], ...] = ()  # explicit (start, end) distances with no plants
-    weeds_per_m2: float = 0.0
+    weeds_per_m2: float = 0.0  # between the rows, per m2 of field
+    weeds_in_rows_per_m2: float = 0.0  # within the rows' band, per m2 of field
     weed_height_m: float = 0.25
     weed_width_m: float = 0.25
     path: PathSpec = field(default_factory=PathSpec)
@@ -156,8 +161,19 @@ class Plants:
     WEED_ROW = 999
 
 
-def plant_rows(spec: FieldSpec, path: CentrePath, rng: np.random.Generator) -> Plants:
-    """Crop plants along every row, with gaps removed, and weeds between rows."""
+PLANT_FLOOR_M = 0.05  # no crop plant is lower than this (or half the mean height)
+IN_ROW_WEED_STREAM = 0x1E3D  # the random stream of the in-row weeds (apart from the rest)
+
+
+def plant_rows(spec: FieldSpec, path: CentrePath, rng: np.random.Generator,
+               rng_in_rows: np.random.Generator | None = None) -> Plants:
+    """Crop plants along every row (gaps and missing rows removed), weeds between
+    the rows and weeds within the rows (world frame, m).
+
+    ``rng_in_rows`` draws the in-row weeds (default ``rng``): a stream of their own
+    leaves the crop, the between-row weeds and the ground as they are without them.
+    A missing row's plants are drawn and dropped, so the other rows are unchanged.
+    """
     n_rows = spec.rows_each_side
     offsets = (np.arange(-n_rows, n_rows) + 0.5) * spec.row_spacing_m
     s_all = np.arange(path.s[0] + 0.5, spec.length_m, spec.plant_spacing_m)
@@ -172,6 +188,8 @@ def plant_rows(spec: FieldSpec, path: CentrePath, rng: np.random.Generator) -> P
         keep &= ~((s_all >= g0) & (s_all < g1))
     xs, ys, hs, rs, rows, ss = [], [], [], [], [], []
     half = spec.canopy_width_m / 2
+    floor = min(PLANT_FLOOR_M, 0.5 * spec.plant_height_m)
+    missing = set(spec.missing_rows)
     for k, off in enumerate(offsets):
         row_keep = keep.copy()
         if spec.edge_offset_m is not None:
@@ -181,10 +199,14 @@ def plant_rows(spec: FieldSpec, path: CentrePath, rng: np.random.Generator) -> P
                 continue
         m = int(row_keep.sum())
         jitter = rng.normal(0, 0.01, m)
+        height = np.clip(rng.normal(spec.plant_height_m, spec.plant_height_sd_m, m), floor, None)
+        radius = np.clip(rng.normal(half, 0.1 * half, m), 0.02, None)
+        if k - n_rows in missing:
+            continue
         xs.append(cx[row_keep] + nx[row_keep] * (off + jitter))
         ys.append(cy[row_keep] + ny[row_keep] * (off + jitter))
-        hs.append(np.clip(rng.normal(spec.plant_height_m, spec.plant_height_sd_m, m), 0.05, None))
-        rs.append(np.clip(rng.normal(half, 0.1 * half, m), 0.02, None))
+        hs.append(height)
+        rs.append(radius)
         rows.append(np.full(m, k - n_rows, np.int32))
         ss.append(s_all[row_keep])
     if spec.weeds_per_m2 > 0:
@@ -194,18 +216,37 @@ def plant_rows(spec: FieldSpec, path: CentrePath, rng: np.random.Generator) -> P
         # between rows: centred on an inter-row line, away from the crop
         lane = rng.integers(-n_rows + 1, n_rows, n) * spec.row_spacing_m
         lat = lane + rng.uniform(-0.15, 0.15, n) * spec.row_spacing_m
-        wi = np.clip(((ws - path.s[0]) / CentrePath.STEP_M).astype(int), 0, len(path.s) - 1)
-        xs.append(path.x[wi] + path.nx[wi] * lat)
-        ys.append(path.y[wi] + path.ny[wi] * lat)
-        hs.append(np.clip(rng.normal(spec.weed_height_m, 0.05, n), 0.03, None))
-        rs.append(np.clip(rng.normal(spec.weed_width_m / 2, 0.03, n), 0.03, None))
-        rows.append(np.full(n, Plants.WEED_ROW, np.int32))
-        ss.append(ws)
+        for a, b in zip((xs, ys, hs, rs, rows, ss), _weeds(spec, path, rng, ws, lat),
+                        strict=True):
+            a.append(b)
+    if spec.weeds_in_rows_per_m2 > 0:
+        r2 = rng if rng_in_rows is None else rng_in_rows
+        width = 2 * n_rows * spec.row_spacing_m
+        n = r2.poisson(spec.weeds_in_rows_per_m2 * width * spec.length_m)
+        ws = r2.uniform(path.s[0] + 2.0, spec.length_m, n)
+        # within a row: the centre anywhere across the row's band (its canopy width)
+        lat = ((r2.integers(-n_rows, n_rows, n) + 0.5) * spec.row_spacing_m
+               + r2.uniform(-half, half, n))
+        for a, b in zip((xs, ys, hs, rs, rows, ss), _weeds(spec, path, r2, ws, lat),
+                        strict=True):
+            a.append(b)
     if not xs:  # a bare field
         e = np.zeros(0)
         return Plants(e, e, e, e, np.zeros(0, np.int32), e)
     cat = np.concatenate
     return Plants(cat(xs), cat(ys), cat(hs), cat(rs), cat(rows), cat(ss))
+
+
+def _weeds(spec: FieldSpec, path: CentrePath, rng: np.random.Generator, s_m: F64,
+           lat_m: F64) -> tuple[F64, F64, F64, F64, npt.NDArray[np.int32], F64]:
+    """Weeds at arc lengths ``s_m`` and lateral offsets ``lat_m`` (left of the path):
+    (x, y, height, radius, row = WEED_ROW, s), world frame, m."""
+    n = s_m.size
+    wi = np.clip(((s_m - path.s[0]) / CentrePath.STEP_M).astype(int), 0, len(path.s) - 1)
+    return (path.x[wi] + path.nx[wi] * lat_m, path.y[wi] + path.ny[wi] * lat_m,
+            np.clip(rng.normal(spec.weed_height_m, 0.05, n), 0.03, None),
+            np.clip(rng.normal(spec.weed_width_m / 2, 0.03, n), 0.03, None),
+            np.full(n, Plants.WEED_ROW, np.int32), s_m)
 
 
 def _stamp_loop(grid: F32, x0: float, y0: float, cell: float, px: F64, py: F64, ph: F64,
@@ -263,7 +304,8 @@ class Field:
         self.spec = spec
         rng = np.random.default_rng(seed)
         self.path = CentrePath(spec.path, spec.length_m + 20.0, spec.start_x_m)
-        self.plants = plant_rows(spec, self.path, rng)
+        self.plants = plant_rows(spec, self.path, rng,
+                                 np.random.default_rng((seed, IN_ROW_WEED_STREAM)))
         cell = spec.cell_m
         m = spec.margin_m
         px, py = self.path.x, self.path.y

@@ -10,6 +10,7 @@ the clock, so a run is a deterministic function of its seed.
 from __future__ import annotations
 
 import bisect
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -79,6 +80,18 @@ class WorldSpec:
     gnss_dual_antenna: bool
     slip_per_roll: float
     start_ns: int
+    #: (roll, tilt, pan) in degrees: the simulated camera sits at the machine's
+    #: mount plus this, while perception keeps the machine's mount
+    camera_mount_error_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+def true_mount(mount: Mount, error_deg: tuple[float, float, float]) -> Mount:
+    """Where the camera really is: ``mount`` with (roll, tilt, pan) errors added (deg)."""
+    roll, tilt, pan = error_deg
+    if roll == 0.0 and tilt == 0.0 and pan == 0.0:
+        return mount
+    return dataclasses.replace(mount, roll_deg=mount.roll_deg + roll,
+                               tilt_deg=mount.tilt_deg + tilt, pan_deg=mount.pan_deg + pan)
 
 
 class World:
@@ -106,7 +119,8 @@ class World:
         self.plant: SteeringPlant = plant_for(v.max_wheel_angle_deg, v.max_wheel_rate_deg_s,
                                               spec.seed, was_calibration)
         self.vcu = SimulatedVcu(clock, vcu_settings, self.plant)
-        self.renderer = StereoRenderer(cal, mount, noise_px=spec.camera_noise_px,
+        self.camera_mount = true_mount(mount, spec.camera_mount_error_deg)
+        self.renderer = StereoRenderer(cal, self.camera_mount, noise_px=spec.camera_noise_px,
                                        min_disparity_px=min_disparity_px, seed=spec.seed,
                                        render_scale=spec.render_scale)
         self.plane = TangentPlane(*FIELD_ORIGIN)

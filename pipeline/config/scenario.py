@@ -42,10 +42,20 @@ class PathConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class FieldConfig:
+    """The simulated field. Row ``j`` (``-rows_each_side <= j < rows_each_side``) is
+    planted at ``(j + 0.5) * row_spacing_m`` from the centre path, left positive:
+    rows 0 and -1 are the two either side of the path (the centre rows of the
+    vehicle's view), 1 and -2 the next ones out."""
+
     row_spacing_m: float = param(gt=0.2, le=3)
     plant_height_m: float = param(gt=0.02, le=5)
     path: PathConfig
-    weeds_per_m2: float = param(ge=0, le=50)
+    weeds_per_m2: float = param(ge=0, le=50, doc="between the rows (near the inter-row "
+                                                  "centre lines), per m2 of field")
+    weeds_in_rows_per_m2: float = param(0.0, ge=0, le=50,
+                                        doc="within the rows (centres across a row's "
+                                            "canopy_width_m band), per m2 of field")
+    missing_rows: tuple[int, ...] = param((), doc="rows j not planted, j as above")
     gap_fraction: float = param(ge=0, lt=0.9, doc="share of the row length missing")
     gap_length_m: float = param(1.5, gt=0.1, le=100)
     gaps_m: tuple[tuple[float, float], ...] = param((), doc="explicit [start, end] gaps, m")
@@ -61,6 +71,14 @@ class FieldConfig:
     ground_pitch_deg: float = param(0.0, ge=-20, le=20)
     bump_height_m: float = param(0.0, ge=0, le=0.5)
     bump_length_m: float = param(4.0, gt=0.2, le=100)
+
+    def check(self) -> list[tuple[str, str]]:
+        n = self.rows_each_side
+        out = [("missing_rows", f"row {j} is not in the field (rows -{n} .. {n - 1})")
+               for j in self.missing_rows if not -n <= j < n]
+        if len(set(self.missing_rows)) != len(self.missing_rows):
+            out.append(("missing_rows", "a row is named twice"))
+        return out
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -113,6 +131,17 @@ class OperatorConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
+class MountErrorConfig:
+    """How far the simulated camera's mount is off the machine file's (the same
+    angles as ``camera.mount``: tilt positive looking down, pan positive turning
+    left, roll positive rotating the image clockwise seen from behind); degrees."""
+
+    roll_deg: float = param(0.0, ge=-10, le=10)
+    tilt_deg: float = param(0.0, ge=-10, le=10)
+    pan_deg: float = param(0.0, ge=-10, le=10)
+
+
+@dataclass(frozen=True, kw_only=True)
 class SimConfig:
     render_scale: int = param(2, ge=1, le=2, doc="2: rays at half resolution (4x faster)")
     camera_noise_px: float = param(0.05, ge=0, le=5)
@@ -122,6 +151,9 @@ class SimConfig:
     gnss_dual_antenna: bool = param(False)
     wheel_slip_per_roll: float = param(0.0, ge=0, le=1, doc="side slip per unit slope")
     start_s: float = param(10.0, ge=0, le=1000, doc="simulated clock at the start")
+    camera_mount_error: MountErrorConfig = param(
+        MountErrorConfig(), doc="the simulated camera sits at the machine's mount plus "
+                                "this; perception keeps the machine's")
 
 
 @dataclass(frozen=True, kw_only=True)
