@@ -17,6 +17,7 @@ from pipeline.perception.edge import (
     fit_line,
 )
 from pipeline.perception.kernels import HAVE_NUMBA
+from pipeline.perception.observation import EDGE_REASONS
 
 from .scenes import COMBINE, CORN, calibration, field, machine, render
 
@@ -131,6 +132,19 @@ def test_no_crop_no_edge() -> None:
     bare = field(seed=3, rows_each_side=0, length_m=60.0, bump_height_m=0.05)
     obs = detector().detect(render(m, bare))
     assert obs.found is False and obs.nav_point_m is None
+    assert obs.reason in EDGE_REASONS
+
+
+def test_the_reason_says_why_an_edge_was_not_found() -> None:
+    m = machine(str(COMBINE))
+    assert detector().detect(render(m, corn())).reason == "ok"
+    # the stubble alone (standing crop far out of view): no density in the height band
+    gone = corn(edge_offset_m=-25.0)
+    obs = detector().detect(render(m, gone))
+    assert not obs.found and obs.reason == "too_few_cells"
+    # a CI threshold no edge reaches: the edge is there but not trusted
+    obs = detector(min_ci=0.999).detect(render(m, corn()))
+    assert not obs.found and obs.reason == "low_confidence"
 
 
 def test_bad_frame_is_refused_before_any_work() -> None:

@@ -28,9 +28,9 @@ def test_json_and_png(tmp_path: Path) -> None:
                  "--png", str(png))
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
-    assert set(out) == {"mode", "found", "nav_point_m", "bearing_rad", "heading_rad",
+    assert set(out) == {"mode", "found", "reason", "nav_point_m", "bearing_rad", "heading_rad",
                         "quality", "ms_per_frame"}
-    assert out["mode"] == "rows" and out["found"] is True
+    assert out["mode"] == "rows" and out["found"] is True and out["reason"] == "ok"
     assert abs(out["nav_point_m"][1] + 0.1) < 0.02
     assert png.stat().st_size > 10_000
 
@@ -42,6 +42,18 @@ def test_float_pixels_frame(tmp_path: Path) -> None:
     r = perceive("--config", str(TRACTOR), "--disparity", str(npy), "--json")
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["found"] is True
+
+
+def test_a_frame_without_rows_says_why(tmp_path: Path) -> None:
+    frame = render(machine(str(TRACTOR)), field(rows_each_side=0))
+    npy = tmp_path / "bare.npy"
+    np.save(npy, frame.data)
+    r = perceive("--config", str(TRACTOR), "--disparity", str(npy), "--json")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["found"] is False and out["reason"] == "flat_map"
+    r = perceive("--config", str(TRACTOR), "--disparity", str(npy))
+    assert r.returncode == 0 and "reason: flat_map" in r.stdout
 
 
 def test_bad_frames_exit_1_with_a_message(tmp_path: Path) -> None:

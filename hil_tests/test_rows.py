@@ -210,3 +210,92 @@ def test_the_anchored_line_keeps_the_heading_error_out_of_the_offset() -> None:
             assert ya == pytest.approx(line_in_vehicle(y, yaw, xa), abs=0.006)
             worst_at0 = max(worst_at0, abs(obs.line_offset_m - line_in_vehicle(y, yaw, 0.0)))
     assert worst_at0 > 0.015  # what the anchor avoids
+
+
+# ----------------------------------------------------------------- why nothing was found
+
+
+def test_a_normal_field_is_found_with_reason_ok() -> None:
+    obs = detector().detect(render(machine(str(TRACTOR)), field(), 0.05, 1.0))
+    assert obs.found and obs.reason == "ok"
+
+
+@pytest.mark.parametrize("kernels", BACKENDS)
+def test_plants_below_the_elevation_noise_give_a_flat_map(kernels: str) -> None:
+    """2 cm plants: found with the simulated OAK-D's usual noise (0.05 px, about
+    1 cm of elevation along the rows), lost in 0.2 px of noise (about 2.4 cm): the
+    map's spread across the rows is then within the noise along them."""
+    m = machine(str(TRACTOR))
+    low = field(plant_height_m=0.02, plant_height_sd_m=0.005)
+    assert detector(kernels).detect(render(m, low, 0.0, 0.0)).found
+    obs = detector(kernels).detect(render(m, low, 0.0, 0.0, noise_px=0.2))
+    assert not obs.found and obs.reason == "flat_map"
+    bare = detector(kernels).detect(render(m, field(rows_each_side=0)))
+    assert not bare.found and bare.reason == "flat_map"
+
+
+def test_a_closed_canopy_has_no_inter_row() -> None:
+    m = machine(str(TRACTOR))
+    obs = detector().detect(render(m, field(canopy_width_m=2.0), 0.0, 0.0))
+    assert not obs.found and obs.reason == "no_inter_row"
+
+
+def test_a_sparse_stand_fails_the_correlation() -> None:
+    m = machine(str(TRACTOR))
+    obs = detector().detect(render(m, field(plant_spacing_m=0.3, canopy_width_m=0.15)))
+    assert not obs.found and obs.reason == "low_correlation"
+
+
+def test_a_frame_that_misses_the_map_has_too_few_cells() -> None:
+    """Only the left third of the image valid: no cross-section has a full window."""
+    frame = render(machine(str(TRACTOR)), field(), 0.0, 0.0)
+    data = frame.data.copy()
+    data[:, 200:] = 0
+    obs = detector().detect(DepthFrame(data, frame.unit, 0, 0))
+    assert not obs.found and obs.reason == "too_few_cells"
+    assert obs.counts["cells"] > 0
+
+
+def test_the_reasons_never_touch_a_found_answer() -> None:
+    """Thresholds that would call every frame flat, closed or blank change nothing
+    found; they only change why a frame was not found."""
+    from dataclasses import replace
+
+    m = machine(str(TRACTOR))
+    rows = m.perception.rows
+    assert rows is not None
+    odd = replace(rows, covered_height_m=0.01, closed_canopy_fraction=0.01,
+                  flat_spread_per_noise=100.0)
+    det = RowDetector(calibration(m), m.camera.mount, odd, m.camera.min_disparity_px)
+    frame = render(m, field(), 0.05, 1.0)
+    assert det.detect(frame) == detector().detect(frame)
+    bare = render(m, field(rows_each_side=0))
+    assert det.detect(bare).reason == "no_inter_row"
+
+
+def test_the_reasons_on_maps_of_known_spread_and_noise() -> None:
+    """Synthetic maps (150 x 150 cells of 2 cm, the tractor's): noise of 1 cm sigma
+    on a side slope is flat (the slope is taken out); 6 cm blocks that are no rows
+    are not, they fail the correlation; crop 0.3 m high everywhere is closed; a
+    map blank but for a strip has too few cells."""
+    from pipeline.perception.rows import along_row_noise_m, height_spread_m
+
+    det = detector()
+    rng = np.random.default_rng(5)
+    n = 150
+    noise = rng.normal(0.0, 0.01, (n, n))
+    slope = np.linspace(-0.1, 0.1, n)[None, :] * np.ones((n, 1))  # 4 deg across 3 m
+    flat = noise + slope
+    assert along_row_noise_m(flat) == pytest.approx(0.01, rel=0.1)
+    filled = np.ones((n, n), bool)
+    assert height_spread_m(flat, filled) == pytest.approx(3.29 * 0.01, rel=0.1)
+    assert det.why_not_found(flat, flat) == "flat_map"
+    blocks = np.kron(rng.integers(0, 2, (n // 10, n // 10)), np.ones((10, 10))) * 0.06
+    assert det.why_not_found(flat + blocks, flat + blocks) == "low_correlation"
+    closed = noise + 0.3
+    assert det.why_not_found(closed, closed) == "no_inter_row"
+    strip = np.full((n, n), np.nan)
+    strip[:, :40] = noise[:, :40]
+    assert det.why_not_found(strip, strip) == "too_few_cells"
+    assert along_row_noise_m(np.full((n, n), np.nan)) == 0.0
+    assert height_spread_m(strip, np.zeros((n, n), bool)) == 0.0

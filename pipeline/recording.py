@@ -102,7 +102,8 @@ SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
 def plain(obj: Any) -> Any:
     """JSON data for any sample or output, exact: floats keep every bit (``repr``),
     non-finite ones become the strings ``nan``, ``inf``, ``-inf``; arrays and the
-    perception's working data (``detail``) are left out."""
+    perception's working data (``detail``) and dataclass fields marked
+    ``metadata={"recorded": False}`` are left out."""
     if isinstance(obj, enum.Enum):  # before int: some are IntEnums
         return obj.name if isinstance(obj, VcuState) else plain(obj.value)
     if isinstance(obj, bool) or obj is None or isinstance(obj, int | str):
@@ -115,7 +116,8 @@ def plain(obj: Any) -> Any:
         return str(obj)
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         return {f.name: plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)
-                if f.name != "detail" and not isinstance(getattr(obj, f.name), np.ndarray)}
+                if f.name != "detail" and f.metadata.get("recorded", True)
+                and not isinstance(getattr(obj, f.name), np.ndarray)}
     if isinstance(obj, dict):
         return {str(k): plain(v) for k, v in obj.items() if not isinstance(v, np.ndarray)}
     if isinstance(obj, tuple | list):

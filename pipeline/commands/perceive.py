@@ -87,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
 
         draw(Path(args.png), frame, obs, det)
     out = {
-        "mode": obs.mode, "found": obs.found,
+        "mode": obs.mode, "found": obs.found, "reason": obs.reason,
         "nav_point_m": list(obs.nav_point_m) if obs.nav_point_m else None,
         "bearing_rad": obs.bearing_rad, "heading_rad": obs.heading_rad,
         "quality": obs.quality, "ms_per_frame": ms,

@@ -86,6 +86,14 @@ class RowsConfig:
     min_valid_fraction: float = param(0.6, gt=0, le=1, doc="non-blank share of a window")
     heading_stride_cells: int = param(5, ge=1, le=100, doc="cross-sections sampled for heading")
     min_heading_sections: int = param(4, ge=2, le=1000)
+    # why a frame found no rows (Observation.reason); these never change a found answer
+    covered_height_m: float = param(0.08, gt=0, le=2, doc="not found: a cell this high "
+                                    "above the ground plane (vehicle z = 0) is crop")
+    closed_canopy_fraction: float = param(0.9, gt=0, le=1, doc="not found: this share of "
+                                          "the map's cells crop is a closed canopy")
+    flat_spread_per_noise: float = param(3.5, gt=0, le=100, doc="not found: a height spread "
+                                         "across the rows below this many times the noise "
+                                         "along them is a flat map")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -22,7 +22,7 @@ Table 1 (whose three cases are tests).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -268,7 +268,9 @@ class EdgeDetector:
         nothing = Observation("edge", False, None, None, None, None, 0.0, counts,
                               frame.t_capture_ns, frame.seq)
         if gmax <= 0:
-            return nothing
+            return replace(
+                nothing, reason="too_few_cells" if counts["cells"] < cfg.min_cells
+                else "no_gradient")
         self.rows_fn(grad, cfg.gradient_fraction * gmax, peaks, p2p, falls)
         ok = np.isfinite(peaks)
         counts["edge_cells"] = int(ok.sum())
@@ -282,7 +284,8 @@ class EdgeDetector:
             return Observation("edge", False, None, None, None, None, 0.0, counts,
                                frame.t_capture_ns, frame.seq,
                                EdgeDetail(dens, grad, weighted, peaks, None, None, None, None,
-                                          self.lat_edges, self.fwd_edges, self.flip))
+                                          self.lat_edges, self.fwd_edges, self.flip),
+                               reason="few_edge_rows")
         rows = np.flatnonzero(ok).astype(np.float64)
         c_edge = peaks[ok]
         inside = np.clip(np.ceil(c_edge).astype(np.int64), 0, nc - 1)
@@ -292,7 +295,7 @@ class EdgeDetector:
         dist = np.abs(a * c_edge + b * rows + c) / math.hypot(a, b)
         conf = confidence_index(dist, w)
         if abs(a) < 1e-9:  # a line along the grid rows is no edge
-            return nothing
+            return replace(nothing, reason="no_edge_line")
         dcol_drow = -b / a  # columns per row along the line
         # offset (step 7), from the cumulative density profile; the rows are first
         # shifted along the fitted line so that a slanted edge does not smear the
@@ -309,7 +312,7 @@ class EdgeDetector:
                             self.lat_edges, self.fwd_edges, self.flip)
         if prof_col is None:
             return Observation("edge", False, None, None, None, None, conf.ci, counts,
-                               frame.t_capture_ns, frame.seq, detail)
+                               frame.t_capture_ns, frame.seq, detail, reason="no_profile_edge")
         sign = -1.0 if self.flip else 1.0
         slope = sign * dcol_drow * self.cell_y / self.cell_x  # lateral m per forward m
         mount = self.mount
@@ -327,4 +330,5 @@ class EdgeDetector:
             line_offset_m=line0 if found else None, quality=conf.ci, counts=counts,
             t_capture_ns=frame.t_capture_ns, frame_seq=frame.seq, detail=detail,
             fit_geometry=(x_ref, slope_sensitivity_m(
-                mount.x_m + cfg.forward_min_m + (rows + 0.5) * self.cell_x, w_fit)))
+                mount.x_m + cfg.forward_min_m + (rows + 0.5) * self.cell_x, w_fit)),
+            reason="ok" if found else "low_confidence")

@@ -30,6 +30,10 @@ class Observation:
         whose curvature sensitivity is ``slope_x_m`` (a row of curvature k
         reads a slope ``k * slope_x_m`` too steep). :func:`on_curve` uses it to
         take a known curvature out of the offset and heading; None: unknown.
+    :ivar reason: ``ok`` when found; otherwise why not, in the detector's words
+        (rows: :data:`ROWS_REASONS`, edge: :data:`EDGE_REASONS`). Not part of the
+        recording (:func:`pipeline.recording.plain` leaves it out, so recordings
+        made before it replay bit for bit); a replay recomputes it.
     """
 
     mode: str
@@ -44,6 +48,21 @@ class Observation:
     frame_seq: int | None = None
     detail: Any = field(default=None, compare=False, repr=False)
     fit_geometry: tuple[float, float] | None = None
+    reason: str = field(default="ok", metadata={"recorded": False})
+
+
+REASON_OK = "ok"
+#: why the row detector found nothing, in the order it tests them: no cross-section
+#: has enough filled cells for one window; the map is covered by crop (a closed
+#: canopy: no troughs between the rows); the height spread across the rows is
+#: within the noise along them; none of the usable cross-sections passed the
+#: correlation threshold
+ROWS_REASONS = ("too_few_cells", "no_inter_row", "flat_map", "low_correlation")
+#: why the edge detector found nothing: no points in the grid; no lateral density
+#: gradient; fewer edge rows than ``min_cells``; the fitted line runs across the
+#: grid; the density profile has no edge; CI below ``min_ci``
+EDGE_REASONS = ("too_few_cells", "no_gradient", "few_edge_rows", "no_edge_line",
+                "no_profile_edge", "low_confidence")
 
 
 def slope_sensitivity_m(x_m: Any, weights: Any = None) -> float:

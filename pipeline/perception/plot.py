@@ -34,7 +34,7 @@ def draw(path: Path, frame: DepthFrame, obs: Observation,
     fig.colorbar(im, ax=axes[0], fraction=0.03)
     title = (f"{obs.mode}: found={obs.found} quality={obs.quality:.2f}"
              + (f" nav=({obs.nav_point_m[0]:.2f}, {obs.nav_point_m[1]:+.3f}) m"
-                if obs.nav_point_m else ""))
+                if obs.nav_point_m else f" ({obs.reason})"))
     if isinstance(obs.detail, RowsDetail):
         _rows(axes[1:], obs, obs.detail)
     elif isinstance(obs.detail, EdgeDetail) and isinstance(det, EdgeDetector):

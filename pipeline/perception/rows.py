@@ -44,6 +44,8 @@ from pipeline.perception.projection import (
 F64 = npt.NDArray[Any]  # float64 arrays (numpy typing cannot follow the dtype)
 HEADING_OUTLIER_M = 0.06  # a section's point this far from the fitted line is dropped
 P90 = 0.9
+SPREAD_QUANTILES = (0.05, 0.95)  # a map's height spread: between these quantiles
+MAD_TO_SIGMA = 1.4826  # median absolute deviation to the standard deviation (Gaussian)
 
 
 def crop_model(cfg: RowsConfig) -> F64:
@@ -77,6 +79,38 @@ def search_order(n: int) -> list[int]:
             if 0 <= i < n:
                 out.append(i)
     return out[:n]
+
+
+def height_spread_m(smooth: F64, filled: npt.NDArray[np.bool_]) -> float:
+    """Height spread across the rows (m): the quantiles :data:`SPREAD_QUANTILES`
+    apart, over the filled cells of every cross-section (row of ``smooth``) less
+    its own least-squares line across the map (a side slope or a mount roll)."""
+    j = np.arange(smooth.shape[1], dtype=np.float64)[None, :]
+    w = filled.astype(np.float64)
+    z = np.where(filled, smooth, 0.0)
+    n = w.sum(axis=1, keepdims=True)
+    sj, sz = (w * j).sum(axis=1, keepdims=True), z.sum(axis=1, keepdims=True)
+    sjj, sjz = (w * j * j).sum(axis=1, keepdims=True), (z * j).sum(axis=1, keepdims=True)
+    den = n * sjj - sj * sj
+    b = np.divide(n * sjz - sj * sz, den, out=np.zeros_like(den), where=den > 0)
+    a = np.divide(sz - b * sj, n, out=np.zeros_like(n), where=n > 0)
+    res = (z - a - b * j)[filled]
+    if res.size == 0:
+        return 0.0
+    lo, hi = np.quantile(res, SPREAD_QUANTILES)
+    return float(hi - lo)
+
+
+def along_row_noise_m(raw: F64) -> float:
+    """Elevation noise (m, one sigma) from the raw map's differences between
+    neighbouring cells along the travel direction, where rows are continuous:
+    a robust (MAD) sigma of the differences over sqrt(2). 0 when none."""
+    d = raw[1:] - raw[:-1]
+    d = d[np.isfinite(d)]
+    if d.size == 0:
+        return 0.0
+    mad = float(np.median(np.abs(d - np.median(d))))
+    return MAD_TO_SIGMA * mad / math.sqrt(2.0)
 
 
 @dataclass(frozen=True)
@@ -231,10 +265,37 @@ class RowDetector:
         used = tuple(f for f, k in zip(fits, keep, strict=True) if k)
         return float(math.atan(b)), used, (a, float(b))
 
+    def why_not_found(self, raw: F64, smooth: F64) -> str:
+        """Why no cross-section passed: one of
+        :data:`~pipeline.perception.observation.ROWS_REASONS`, from the maps alone.
+
+        ``too_few_cells``: no cross-section has a window of ``min_valid`` filled
+        cells at any delay (the search's own test); ``no_inter_row``: at least
+        ``closed_canopy_fraction`` of the usable sections' cells stand
+        ``covered_height_m`` above the ground plane; ``flat_map``: their height
+        spread (:func:`height_spread_m`) is at most ``flat_spread_per_noise``
+        times the noise along the rows (:func:`along_row_noise_m`);
+        ``low_correlation``: otherwise.
+        """
+        cfg = self.cfg
+        filled = ~np.isnan(smooth)
+        m, nd = self.model.size, self.n_delays
+        cs = np.concatenate([np.zeros((filled.shape[0], 1)), np.cumsum(filled, axis=1)], axis=1)
+        usable = ((cs[:, m:m + nd] - cs[:, :nd]) >= self.min_valid).any(axis=1)
+        if not usable.any():
+            return "too_few_cells"
+        z, ok = smooth[usable], filled[usable]
+        if np.count_nonzero(z[ok] >= cfg.covered_height_m) >= cfg.closed_canopy_fraction * ok.sum():
+            return "no_inter_row"
+        if height_spread_m(z, ok) <= cfg.flat_spread_per_noise * along_row_noise_m(raw):
+            return "flat_map"
+        return "low_correlation"
+
     # ----------------------------------------------------------------- the frame
 
     def detect(self, frame: DepthFrame) -> Observation:
-        """One frame to one observation (``found = False`` when no section passes).
+        """One frame to one observation (``found = False`` when no section passes,
+        with the reason in ``reason``; ``ok`` when found).
 
         :raises PerceptionInputError: the frame cannot be used (before any work).
         """
@@ -257,7 +318,8 @@ class RowDetector:
             detail = RowsDetail(raw, smooth, self.x_edges, self.y_edges, None, None,
                                 self.model, (), None)
             return Observation("rows", False, None, None, None, None, best_c, counts,
-                               frame.t_capture_ns, frame.seq, detail)
+                               frame.t_capture_ns, frame.seq, detail,
+                               reason=self.why_not_found(raw, smooth))
         heading, used, line = self.heading(smooth, accepted)
         counts["sections_accepted"] = len(used)
         xn, yn = accepted.x_m, accepted.y_m
