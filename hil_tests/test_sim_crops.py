@@ -1,5 +1,6 @@
 """The simulator's crop conditions (weeds within the rows, missing rows, camera
-mount errors) change the render the way their keys say."""
+mount errors) change the render the way their keys say, and the crops
+scenarios (config/scenarios/crops/) describe a machine that fits the field."""
 
 from __future__ import annotations
 
@@ -18,11 +19,12 @@ from pipeline.config.loader import ConfigError
 from pipeline.config.scenario import load_scenario
 from pipeline.perception.projection import frame_to_vehicle_points
 from pipeline.perception.rows import RowDetector
-from pipeline.simrun import world_spec
+from pipeline.simrun import STEM_RADIUS_M, world_spec
 
 from .conftest import CONFIG
 from .scenes import TRACTOR, calibration, field, machine
 
+CROPS = CONFIG / "scenarios" / "crops"
 SPACING = 0.75
 
 
@@ -182,3 +184,25 @@ def test_bad_crop_keys_get_clear_errors(tmp_path: Path) -> None:
     assert f"{p}:5: field.missing_rows: row 5 is not in the field (rows -5 .. 4)" in msgs
     assert f"{p}:5: field.missing_rows: a row is named twice" in msgs
 
+
+CROP_FILES = sorted(CROPS.glob("*.yaml"))
+ROOM_M = 0.05  # lateral room a tyre has before it touches a row's stems
+
+
+def test_there_are_crops_scenarios() -> None:
+    assert len(CROP_FILES) >= 12
+
+
+@pytest.mark.parametrize("path", CROP_FILES, ids=[p.stem for p in CROP_FILES])
+def test_crops_scenarios_fit_their_machine(path: Path) -> None:
+    """Perception expects the field's row spacing, and the tyres run in the
+    inter-rows: centred on one, with at least ROOM_M each side before a tyre
+    touches a stem (plants run over are counted by their stems)."""
+    s = load_scenario(path)
+    f, v = s.config.field, s.machine.vehicle
+    assert s.config.description and path.read_text().startswith("#")
+    rows = s.machine.perception.rows
+    assert rows is not None and rows.row_spacing_m == f.row_spacing_m
+    lanes = v.track_width_m / 2 / f.row_spacing_m  # inter-row lines at k * spacing
+    assert lanes == pytest.approx(round(lanes), abs=1e-9)
+    assert v.tyre_width_m / 2 + STEM_RADIUS_M + ROOM_M <= f.row_spacing_m / 2

@@ -1,0 +1,11 @@
+# Crops: 10 weeds per m2 of field between the rows (near the inter-row centre
+# lines), 0.25 m high, on 001 path C at 2.5 m/s (weedy.yaml has 2 per m2).
+description: "crops: 10 weeds/m2 between the rows, path C, vision rows, 2.5 m/s"
+machine: config/machines/jd7700-soybean.yaml
+seed: 1
+field: {row_spacing_m: 0.75, plant_height_m: 0.4,
+        path: {kind: sine, amplitude_m: 0.25, period_m: 58.2},
+        weeds_per_m2: 10, gap_fraction: 0}
+drive: {speed_mps: 2.5, distance_m: 100, start_offset_m: 0, start_heading_deg: 0}
+guidance: {mode: rows}
+faults: []
