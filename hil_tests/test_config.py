@@ -162,3 +162,30 @@ def test_broken_config_opens_no_device(tmp_path: Path, monkeypatch: pytest.Monke
     bad = extending(tmp_path, "camera: {width_px: 0}\n")
     assert main(["run", "--config", str(bad), "--duration", "0.1"]) == 1
     assert created == []
+
+
+def test_a_rows_map_off_the_vehicle_axis_is_refused(tmp_path: Path) -> None:
+    """The navigation point is searched over one period from the map's right side:
+    a map wider than the model plus that period puts it whole rows to the right
+    (0.50 m rows on the 0.75 m rows' 150 cells: half a metre), and an even number
+    of periods puts it on a row."""
+    p = extending(tmp_path, """
+        perception:
+          rows: {row_spacing_m: 0.50}
+        """)
+    (msg,) = problems(p)
+    assert msg.startswith(f"{TRACTOR}:77: perception.rows.map_cells_lateral: 150 cells put the "
+                          "navigation point's search 0.50 m right of the vehicle axis")
+    assert msg.endswith("use 100")
+    p = extending(tmp_path, """
+        perception:
+          rows: {row_spacing_m: 0.50, map_cells_lateral: 100}
+        """)
+    rows = load_machine(p).perception.rows
+    assert rows is not None and rows.map_cells_for_spacing() == 100
+    p = extending(tmp_path, """
+        perception:
+          rows: {model_periods: 2, map_cells_lateral: 113}
+        """)
+    (msg,) = problems(p)
+    assert msg.startswith(f"{p}:4: perception.rows.model_periods: 2 is even")

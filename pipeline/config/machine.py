@@ -67,6 +67,9 @@ class VehicleConfig:
         return self.rear_axle_x_m if self.steered_axle == "front" else self.front_axle_x_m
 
 
+MAP_CELLS_SLACK = 1  # cells either side of the centred map width (half a cell of offset)
+
+
 @dataclass(frozen=True, kw_only=True)
 class RowsConfig:
     """Crop-row detection from an elevation map (spec section 2, seed 001)."""
@@ -94,6 +97,30 @@ class RowsConfig:
     flat_spread_per_noise: float = param(3.5, gt=0, le=100, doc="not found: a height spread "
                                          "across the rows below this many times the noise "
                                          "along them is a flat map")
+
+    def map_cells_for_spacing(self) -> int:
+        """The map width (cells) whose search range for the navigation point, one
+        period of delays, is centred on the vehicle axis: the model's periods plus
+        one period, ``(model_periods + 1) * row_spacing_m / cell_m``, rounded down."""
+        return int(math.floor(self.model_periods * self.row_spacing_m / self.cell_m + 1e-9)
+                   + round(self.row_spacing_m / self.cell_m))
+
+    def check(self) -> list[tuple[str, str]]:
+        # the navigation point is the model's middle at the best delay, the delay
+        # counted from the map's right side: it lies between two rows only for an
+        # odd number of periods, and about the vehicle axis only on this width
+        out: list[tuple[str, str]] = []
+        if self.model_periods % 2 == 0:
+            out.append(("model_periods", f"{self.model_periods} is even: the model's middle "
+                        "(the navigation point) would be a row, not the trough between two"))
+        need = self.map_cells_for_spacing()
+        if abs(self.map_cells_lateral - need) > MAP_CELLS_SLACK:
+            off = (self.map_cells_lateral - need) / 2 * self.cell_m
+            out.append(("map_cells_lateral", f"{self.map_cells_lateral} cells put the navigation "
+                        f"point's search {abs(off):.2f} m {'right' if off > 0 else 'left'} of "
+                        f"the vehicle axis for {self.row_spacing_m} m rows over "
+                        f"{self.model_periods} periods of {self.cell_m} m cells; use {need}"))
+        return out
 
 
 @dataclass(frozen=True, kw_only=True)

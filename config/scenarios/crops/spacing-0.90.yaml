@@ -1,7 +1,8 @@
 # Crops: 0.90 m rows, canopy 0.42 m wide (the same share of the row as 0.35 m
 # in 0.75 m), 001 path C at 2.5 m/s. The machine's perception expects 0.90 m
-# rows over a map 180 cells (3.6 m) wide, the least that holds the model's three
-# periods plus one of delays; the tractor runs 1.80 m track (2 rows).
+# rows over a map 180 cells (3.6 m) wide, the model's three periods plus one of
+# delays (narrower does not hold the model, wider puts the navigation point rows
+# to the right); the tractor runs 1.80 m track (2 rows).
 description: "crops: 0.90 m rows, 1.80 m track, path C, vision rows, 2.5 m/s"
 machine: config/machines/jd7700-soybean.yaml
 seed: 1
