@@ -231,3 +231,24 @@ def test_an_off_heading_engage_acquires_the_row_it_started_in(mode: str) -> None
     assert res["acquired_s"] is not None
     rms = res["rms_after_acquisition_m"]
     assert isinstance(rms, float) and rms <= 0.03
+
+
+def test_the_sim_table_summary_counts_what_the_issue_asks() -> None:
+    from pipeline.commands.sim_table import summary
+    runs = [
+        ("path-c", {"drive.speed_mps": "1"}, {"steered": True, "row_changes": 0,
+                                              "rms_after_acquisition_m": 0.012,
+                                              "plants_run_over_engaged": 0}),
+        ("path-c", {"drive.speed_mps": "1"}, {"steered": False, "row_changes": 0,
+                                              "refusals": ["engage_tyre_on_row: x"],
+                                              "plants_run_over_engaged": 0}),
+        ("path-c", {"drive.speed_mps": "4"}, {"steered": True, "row_changes": 1,
+                                              "rms_after_acquisition_m": 0.05,
+                                              "plants_run_over_engaged": 7,
+                                              "disengagements": 1}),
+    ]
+    lines = summary(runs, ["drive.speed_mps"]).splitlines()
+    assert len(lines) == 4
+    assert lines[2] == ("| path-c | speed_mps=1 | 2 | 50 % | 0 | engage_tyre_on_row: 1 | 1.20 | "
+                        "0 / 0 | 0 |")
+    assert lines[3] == "| path-c | speed_mps=4 | 1 | 100 % | 1 | - | 5.00 | 7 / 7 | 1 |"

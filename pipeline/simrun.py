@@ -190,6 +190,7 @@ class SimRun:
                                recorder=self.recorder)
         self.ticks = TickLog()
         self.hang_ends_ns: list[int] = []
+        self.plants_run_over_engaged = 0  # set by metrics(): under a tyre while ENGAGED
         self.service.hooks.append(self._on_tick)
         if self.machine.guidance.rtk.record_path is not None:
             self.service.hooks.append(PathRecorder(self.machine.guidance.rtk.record_path,
@@ -341,10 +342,19 @@ def _run_over(run: SimRun) -> tuple[int, float | None]:
     wheels = w.truth.wheels(w.geometry)  # (n, 8)
     r = w.tyre_width_m / 2 + STEM_RADIUS_M
     hit: set[int] = set()
+    # while engaged (the state of the last tick before each physics sample)
+    tick_t = np.array(run.ticks.t_ns)
+    eng = np.array([st == "ENGAGED" for st in run.ticks.state] or [False])
+    k_tick = np.searchsorted(tick_t, np.array(w.truth.t_ns), side="right") - 1
+    engaged = (k_tick >= 0) & eng[np.clip(k_tick, 0, len(eng) - 1)]
+    hit_engaged: set[int] = set()
     for k in range(4):
         xy = wheels[after][:, 2 * k: 2 * k + 2]
         for idx in tree.query_ball_point(xy, r):
             hit.update(idx)
+        for idx in tree.query_ball_point(wheels[after & engaged][:, 2 * k: 2 * k + 2], r):
+            hit_engaged.update(idx)
+    run.plants_run_over_engaged = len(hit_engaged)
     # clearance: tyre edge to the nearest row line (rows planted along the path)
     clear = math.inf
     sp = w.spec.field.row_spacing_m
@@ -584,6 +594,7 @@ def metrics(run: SimRun) -> dict[str, Any]:
         "max_abs_m": float(np.max(np.abs(e))) if e.size else None,
         "rms_vs_rows_m": float(np.sqrt(np.mean(e_rows ** 2))) if e_rows.size else None,
         "plants_run_over": run_over,
+        "plants_run_over_engaged": run.plants_run_over_engaged,
         "min_row_clearance_m": clearance,
         "vision_availability": round(float(avail), 4),
         "disengagements": dis,

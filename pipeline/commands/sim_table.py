@@ -34,6 +34,10 @@ def add_parser(sub: Any) -> None:
                    help="an override for every run")
     p.add_argument("--jobs", type=int, default=None, help="processes (default: all cores)")
     p.add_argument("--json", action="store_true", help="one JSON object per run, no table")
+    p.add_argument("--summary", nargs="*", default=None, metavar="KEY",
+                   help="one line per scenario (and per value of each KEY given): runs, "
+                   "share steered, row changes, refusals, RMS after the approach, plants "
+                   "run over while engaged")
 
 
 def _one(job: tuple[str, list[str]]) -> dict[str, Any]:
@@ -62,6 +66,7 @@ def run(args: argparse.Namespace) -> int:
               for c in itertools.product(*[vals for _, vals in axes])]
     jobs: list[tuple[str, list[str]]] = []
     labels: list[tuple[str, str]] = []
+    settings: list[dict[str, str]] = []
     for s in args.scenario:
         for c in combos:
             over = [*args.set, *(f"{k}={v}" for k, v in c)]
@@ -72,6 +77,7 @@ def run(args: argparse.Namespace) -> int:
                     print(p, file=sys.stderr)
                 return 1
             jobs.append((s, over))
+            settings.append(dict(c))
             labels.append((Path(s).stem, ", ".join(f"{k.split('.')[-1]}={v}" for k, v in c)))
     n = args.jobs or min(len(jobs), os.cpu_count() or 1)
     if n <= 1:
@@ -85,6 +91,10 @@ def run(args: argparse.Namespace) -> int:
         for (sc, combo), r in zip(labels, results, strict=True):
             print(json.dumps({"scenario": sc, "settings": combo, **r}))
         return 0
+    if args.summary is not None:
+        print(summary([(sc, st, r) for (sc, _), st, r in
+                       zip(labels, settings, results, strict=True)], args.summary))
+        return 0
     print("| scenario | settings | RMS cm | p95 cm | max cm | plants run over | "
           "disengagements | mode share |")
     print("|---|---|---|---|---|---|---|---|")
@@ -94,3 +104,35 @@ def run(args: argparse.Namespace) -> int:
               f"{_fmt(r.get('max_abs_m'))} | {r.get('plants_run_over')} | "
               f"{r.get('disengagements')} | {share} |")
     return 0
+
+
+def summary(runs: list[tuple[str, dict[str, str], dict[str, Any]]], by: list[str]) -> str:
+    """One Markdown line per scenario and value of each ``by`` key: runs, share
+    steered, runs with a row change, refusals by code, the largest RMS after the
+    approach (cm), plants run over while engaged (largest and total),
+    disengagements."""
+    groups: dict[tuple[str, ...], list[dict[str, Any]]] = {}
+    for sc, settings, r in runs:
+        key = (sc, *(f"{k.split('.')[-1]}={settings.get(k, '-')}" for k in by))
+        groups.setdefault(key, []).append(r)
+    out = ["| scenario | " + "".join(f"{k.split('.')[-1]} | " for k in by)
+           + "runs | steered | row changes | refused (reason: runs) | RMS after approach, "
+           "max cm | plants run over engaged, max / total | disengagements |",
+           "|---" * (len(by) + 8) + "|"]
+    for key, rs in groups.items():
+        steered = [r for r in rs if r.get("steered")]
+        codes: dict[str, int] = {}
+        for r in rs:
+            if not r.get("steered"):
+                for c in {x.split(":")[0] for x in r.get("refusals") or []} or {"no press"}:
+                    codes[c] = codes.get(c, 0) + 1
+        rms = [r["rms_after_acquisition_m"] for r in steered
+               if r.get("rms_after_acquisition_m") is not None]
+        plants = [int(r.get("plants_run_over_engaged") or 0) for r in rs]
+        refused = ", ".join(f"{c}: {n}" for c, n in sorted(codes.items())) or "-"
+        out.append(
+            "| " + " | ".join(key) + f" | {len(rs)} | {len(steered) / len(rs) * 100:.0f} % | "
+            f"{sum(1 for r in rs if r.get('row_changes'))} | {refused} | "
+            f"{_fmt(max(rms)) if rms else '-'} | {max(plants)} / {sum(plants)} | "
+            f"{sum(int(r.get('disengagements') or 0) for r in rs)} |")
+    return "\n".join(out)

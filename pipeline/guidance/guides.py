@@ -195,6 +195,13 @@ class RowFollower:
         return control.Track(lock.e_m - er, lock.psi_rad - hr, k, None)
 
 
+def _seen(o: Observation | None) -> str:
+    """``vision_<reason>`` for a frame perception found nothing in, or ""."""
+    if o is None or o.found or o.reason == "ok":
+        return ""
+    return f"vision_{o.reason}"
+
+
 class VisionGuide(CheckedGuide):
     """Vision only (``source: rows`` or ``edge``); rows are followed through the row
     lock (:class:`RowFollower`)."""
@@ -259,8 +266,12 @@ class VisionGuide(CheckedGuide):
         held = m.last
         detail = {"row_lock": f.lock, "approach": f.approach}
         if lost or not fresh or held is None:
-            reason = ("row_lock_lost" if lost else r.reason if r.reason != "ok"
+            reason = ("row_lock_lost" if lost else _seen(o) or r.reason if r.reason != "ok"
                       else "row_not_locked" if not f.lock.locked else "vision_row_rejected")
+            seen = _seen(o)
+            if blockers and blockers[0][0] == NOT_LOCKED[0] and seen:
+                blockers = ((NOT_LOCKED[0], f"{NOT_LOCKED[1]}: perception says "
+                             f"{seen.removeprefix('vision_')}"),)
             return m, GuidanceEstimate(ok=False, mode="none", reason=reason,
                                        observation=o, events=events, detail=detail,
                                        entry_blockers=blockers)
