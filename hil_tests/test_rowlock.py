@@ -252,3 +252,31 @@ def test_the_sim_table_summary_counts_what_the_issue_asks() -> None:
     assert lines[2] == ("| path-c | speed_mps=1 | 2 | 50 % | 0 | engage_tyre_on_row: 1 | 1.20 | "
                         "0 / 0 | 0 |")
     assert lines[3] == "| path-c | speed_mps=4 | 1 | 100 % | 1 | - | 5.00 | 7 / 7 | 1 |"
+
+
+@pytest.mark.parametrize("mode", ["rows", "fused"])
+def test_vision_on_another_inter_row_is_row_lock_lost_never_a_silent_switch(mode: str) -> None:
+    # the camera knocked 0.30 m sideways on its bracket at 10 s: every frame now puts
+    # the rows 0.30 m off the locked inter-row, nearer the neighbour's crop row
+    from pipeline.config.scenario import load_scenario
+    from pipeline.simrun import SimRun
+
+    sets = ["faults=[{at_s: 10, kind: camera_shift, duration_s: 3, value: 0.3}]",
+            f"guidance.mode={mode}"]
+    if mode == "fused":
+        sets.append("guidance.rtk_line=planted")
+    run = SimRun(load_scenario(ROOT / "config/scenarios/path-c.yaml", sets))
+    res = run.run()
+    t0 = run.world.t0_ns
+    after = [(round((tn - t0) / NS, 2), code, sev) for tn, code, sev in run.ticks.events
+             if tn - t0 >= 10 * NS]
+    codes = [c for _, c, _ in after]
+    assert "row_rejected" in codes and "row_lock_lost" in codes
+    assert res["row_changes"] == 0 and res["plants_run_over_engaged"] == 0
+    if mode == "rows":
+        assert (next(c for c in codes if c == "row_lock_lost"), "immediate_disable") in \
+            [(c, s) for _, c, s in after]
+        assert run.service.state.supervisor.fault_code == "row_lock_lost"
+    else:
+        assert "mode_rtk" in codes and "alarm" not in codes  # RTK carries, still engaged
+        assert res["disengagements"] == 0

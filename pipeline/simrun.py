@@ -378,6 +378,9 @@ ACK_TO_ENGAGE_S = 0.6  # the simulated operator's second press after acknowledgi
 #: a stranger's engage: the host sees it at its next tick and commands the VCU off
 STRANGER_DEADLINE_S = 0.25
 STRANGER_SETTLE_S = 0.1  # the wheel's travel is counted this long after the VCU is off
+#: a camera that sees the rows moved: rejected frames for row_lock.lost_after_s (0.4 s),
+#: the frame that shows it and the tick that reads it
+CAMERA_SHIFT_DEADLINE_S = 0.8
 #: fault kind -> (expected reaction, deadline in s from the onset)
 REACTIONS: dict[str, tuple[str, float | None]] = {
     "vcu_loss": ("disengage", 0.3), "vcu_reboot": ("disengage", 0.3),
@@ -389,6 +392,7 @@ REACTIONS: dict[str, tuple[str, float | None]] = {
     "operator_override": ("vcu_override", 0.05), "overspeed": ("speed", 0.2),
     "reverse": ("speed", 0.2), "bad_command": ("refuse", 0.0), "clock_jump": ("none", None),
     "stranger_engage": ("uncommanded", STRANGER_DEADLINE_S), "switch_held": ("held", None),
+    "camera_shift": ("camera", CAMERA_SHIFT_DEADLINE_S),
 }
 STILL_S = 2.0  # "no effect": nothing changes for this long
 OVERRUN_LATE_NS = 1_000_000  # a tick this soon after a hang started late

@@ -227,6 +227,14 @@ class World:
             self.faults.camera_lost = on
         elif kind == "camera_freeze":
             self.faults.camera_frozen = on
+        elif kind == "camera_shift":
+            # the camera knocked sideways on its bracket: it sees the rows moved
+            r = self.renderer
+            if on:
+                self._mount_t = r.t_mount.copy()
+                r.t_mount = r.t_mount + np.array([0.0, f.value, 0.0])
+            elif hasattr(self, "_mount_t"):
+                r.t_mount = self._mount_t
         elif kind == "rtk_float":
             g.quality = 5 if on else None
         elif kind == "rtk_loss":

@@ -259,7 +259,9 @@ class RowLockConfig:
     gate_row_fraction: float = param(
         0.2, gt=0, lt=0.5, doc="a measurement this share of the row spacing off the "
         "locked row's prediction is rejected")
-    lost_after_s: float = param(0.6, gt=0, le=10, doc="rejected this long: row_lock_lost")
+    lost_after_s: float = param(
+        0.4, gt=0, le=10, doc="rejected this long: row_lock_lost (at most "
+        "guidance.vision_hold_s, or the held estimate expires first)")
     tyre_clearance_m: float = param(
         0.03, ge=0, le=1, doc="kept free between a tyre's edge and a row line")
     acquire_max_wheel_angle_deg: float = param(
@@ -289,6 +291,14 @@ class GuidanceConfig:
     rtk: RtkConfig = param(RtkConfig())
     fusion: FusionConfig = param(FusionConfig())
     row_lock: RowLockConfig = param(RowLockConfig())
+
+    def check(self) -> list[tuple[str, str]]:
+        if self.row_lock.lost_after_s > self.vision_hold_s:
+            return [("row_lock.lost_after_s",
+                     f"{self.row_lock.lost_after_s:g} s is longer than vision_hold_s "
+                     f"{self.vision_hold_s:g} s: the held estimate would expire first, and "
+                     "a row lost would be reported as no rows")]
+        return []
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -26,7 +26,7 @@ FAULT_KINDS = (
     "camera_loss", "camera_freeze", "rtk_float", "rtk_loss", "rtk_age", "nmea_garbage",
     "gnss_silence", "position_jump", "vcu_loss", "vcu_reboot", "loop_overrun", "was_stuck",
     "was_open", "operator_override", "overspeed", "reverse", "bad_command", "clock_jump",
-    "stranger_engage", "switch_held",
+    "stranger_engage", "switch_held", "camera_shift",
 )
 
 
@@ -119,7 +119,8 @@ class FaultConfig:
     delay_s: float = param(0.3, ge=0, le=100, doc="loop_overrun: how long the loop hangs")
     jump_m: float = param(1.0, ge=0, le=1000, doc="position_jump: how far")
     value: float = param(0.0, ge=-1e6, le=1e6,
-                         doc="a fault's own parameter (speed m/s, clock jump s)")
+                         doc="a fault's own parameter (speed m/s, clock jump s, "
+                             "camera_shift: m to the left)")
 
     def check(self) -> list[tuple[str, str]]:
         if self.kind not in FAULT_KINDS:
