@@ -119,12 +119,55 @@ def test_the_lock_moves_with_the_vehicle_between_frames() -> None:
 
 def test_without_a_heading_the_engaged_lock_compares_the_line_ahead() -> None:
     lock = locked(0.0, math.radians(3.0))
-    ahead = 4.5 * math.tan(math.radians(3.0))
-    # the line's point 4.5 m ahead was read as the neighbour's: unwrapped, accepted
-    lock2, v = rowlock.measure(lock, 0.01 - W, None, 4.5, NS + NS // 5, True, CFG, W,
+    ahead = 4.5 * math.tan(math.radians(3.0))  # 0.236 m: where the locked line is, 4.5 m on
+    # the line's point 4.5 m ahead, read as the neighbour's and 1 cm off: unwrapped,
+    # carried back along the predicted heading, accepted
+    lock2, v = rowlock.measure(lock, ahead + 0.01 - W, None, 4.5, NS + NS // 5, True, CFG, W,
                                X_AXLE)
     assert v.accepted and v.shift_rows == -1
-    assert lock2.psi_rad == lock.psi_rad and ahead > 0
+    assert lock2.e_m == pytest.approx(0.01) and lock2.psi_rad == lock.psi_rad
+    # the same number taken as if it were the offset at the axle is 0.23 m off: refused
+    _, v2 = rowlock.measure(lock, 0.01 - W, None, 4.5, NS + NS // 5, True, CFG, W, X_AXLE)
+    assert not v2.accepted
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf, 1e300, 4.1 * W])
+def test_a_measurement_no_camera_could_make_is_rejected(bad: float) -> None:
+    lock = locked(0.0)
+    for engaged in (False, True):
+        lock2, v = rowlock.measure(lock, bad, 0.0, 4.5, 2 * NS, engaged, CFG, W, X_AXLE)
+        assert not v.accepted and lock2.e_m == lock.e_m
+    _, v = rowlock.measure(lock, 0.01, math.nan, 4.5, 2 * NS, True, CFG, W, X_AXLE)
+    assert not v.accepted
+    _, v = rowlock.measure(lock, 0.01, math.radians(60), 4.5, 2 * NS, True, CFG, W, X_AXLE)
+    assert not v.accepted
+
+
+def test_engaged_and_lost_nothing_is_locked_again_without_another_source() -> None:
+    lost = RowLock()  # what row_lock_lost leaves
+    _, v = rowlock.measure(lost, 0.02, 0.0, 4.5, NS, True, CFG, W, X_AXLE)
+    assert not v.accepted
+    # fused: the RTK line says the vehicle is 0.74 m left of the inter-row it leads
+    # along: the measurement is taken against that one, and only within the gate
+    lock, v = rowlock.measure(lost, 0.02, 0.0, 4.5, NS, True, CFG, W, X_AXLE,
+                              relock_near_m=0.74)
+    assert v.accepted and v.shift_rows == -1 and lock.e_m == pytest.approx(0.77)
+    _, v = rowlock.measure(lost, 0.02, 0.0, 4.5, NS, True, CFG, W, X_AXLE,
+                           relock_near_m=0.40)
+    assert not v.accepted
+
+
+def test_the_pure_functions_take_nonfinite_motion_and_poses(soy: MachineConfig) -> None:
+    lock = locked(0.0)
+    for v, yaw in ((math.nan, 0.0), (2.0, math.inf), (2.0, 1e300)):
+        p = rowlock.predict(lock, 2 * NS, v, yaw)
+        assert math.isfinite(p.e_m) and math.isfinite(p.psi_rad)
+    for e, psi, speed, wheel in ((math.nan, 0.0, 2.0, 0.0), (0.0, math.inf, 2.0, 0.0),
+                                 (0.0, 0.0, math.nan, 0.0), (0.0, 0.0, 2.0, math.nan),
+                                 (0.0, math.radians(80), 2.0, 0.0)):
+        p = rowlock.plan_approach(e, psi, speed, wheel, soy, W)
+        assert p.approach is None and p.refusal is not None
+        assert p.refusal[0] == "engage_pose_unknown"
 
 
 # ------------------------------------------------------------------ engage rules
@@ -134,7 +177,7 @@ def test_a_tyre_on_the_row_refuses_the_engage_naming_the_tyre(soy: MachineConfig
     p = rowlock.plan_approach(0.14, 0.0, 2.0, 0.0, soy, W)
     assert p.approach is None and p.refusal is not None
     code, msg = p.refusal
-    assert code == "engage_tyre_on_row" and "left tyre" in msg and "1.0 cm from the row" in msg
+    assert code == "engage_tyre_on_row" and "left tyre" in msg and "10 mm from the row" in msg
 
 
 def test_a_machine_whose_tyres_do_not_fit_the_rows_never_engages(soy: MachineConfig) -> None:
@@ -207,16 +250,40 @@ def sim(*sets: str, scenario: str = "path-c.yaml") -> dict[str, object]:
     return run_scenario(ROOT / "config/scenarios" / scenario, list(sets))
 
 
+def engaged_rows(run: object) -> set[int]:
+    """The inter-rows (0: the one the path runs along) the reference point was in
+    while ENGAGED, from the simulator's truth (10 Hz)."""
+    t = run.ticks  # type: ignore[attr-defined]
+    w = run.world  # type: ignore[attr-defined]
+    sp = w.spec.field.row_spacing_m
+    out: set[int] = set()
+    k = 0
+    for i in range(0, len(w.truth.t_ns), 10):
+        tn = w.truth.t_ns[i]
+        while k + 1 < len(t.t_ns) and t.t_ns[k + 1] <= tn:
+            k += 1
+        if t.t_ns[k] <= tn and t.state[k] == "ENGAGED":
+            e, _, _ = w.field.path.project(w.truth.x[i], w.truth.y[i], None)
+            out.add(round(e / sp))
+    return out
+
+
 def test_the_5_deg_engage_on_path_c_never_changes_row() -> None:
-    # the issue's case (the pose at the start, engage a second later): the old code
-    # changed to the neighbouring row pair and ran over 125 plants. Now the wheels'
-    # inter-row is kept; the front tyre is already on the row, so the engage is refused
-    res = sim("drive.start_heading_deg=5")
-    assert res["row_changes"] == 0
-    if res["steered"]:
-        assert res["plants_run_over"] == 0
-    else:
-        assert res["refusals"] and all(": " in r for r in res["refusals"])  # type: ignore
+    # the issue's case, as it was run (the machine 5 deg off the rows at the start,
+    # the operator's press a second later): the code before the row lock took the
+    # neighbour's inter-row 4.5 m ahead, drove there and ran over 125 plants (this
+    # test fails on it: rows {0, 1}). Now the wheels' inter-row is the one kept, and
+    # with the front tyre already on the row the press is refused, with its reason.
+    from pipeline.config.scenario import load_scenario
+    from pipeline.simrun import SimRun
+
+    run = SimRun(load_scenario(ROOT / "config/scenarios/path-c.yaml",
+                               ["drive.start_heading_deg=5"]))
+    run.run()
+    assert engaged_rows(run) <= {0}
+    refused = [c for _, c, sev in run.ticks.events if sev == "no_entry"]
+    assert "ENGAGED" in run.ticks.state or refused
+    assert "engage_tyre_on_row" in refused
 
 
 @pytest.mark.parametrize("mode", ["rows", "fused"])
@@ -249,9 +316,9 @@ def test_the_sim_table_summary_counts_what_the_issue_asks() -> None:
     ]
     lines = summary(runs, ["drive.speed_mps"]).splitlines()
     assert len(lines) == 4
-    assert lines[2] == ("| path-c | speed_mps=1 | 2 | 50 % | 0 | engage_tyre_on_row: 1 | 1.20 | "
-                        "0 / 0 | 0 |")
-    assert lines[3] == "| path-c | speed_mps=4 | 1 | 100 % | 1 | - | 5.00 | 7 / 7 | 1 |"
+    assert lines[0].startswith("| scenario | speed_mps | runs |")
+    assert lines[2] == "| path-c | 1 | 2 | 50 % | 0 | engage_tyre_on_row: 1 | 1.20 | 0 / 0 | 0 |"
+    assert lines[3] == "| path-c | 4 | 1 | 100 % | 1 | - | 5.00 | 7 / 7 | 1 |"
 
 
 @pytest.mark.parametrize("mode", ["rows", "fused"])

@@ -247,8 +247,8 @@ class Service:
     def _row_status(self, out: Outputs) -> str:
         """The row lock and the engage limits at this speed (rows mode), or ""."""
         limits = getattr(self.pipeline.guide, "engage_limits", None)
-        if not callable(limits):
-            return ""
+        if not callable(limits) or getattr(self.pipeline.guide, "rows", None) is None:
+            return ""  # no rows: no row lock
         d = out.guidance.detail if isinstance(out.guidance.detail, dict) else {}
         lock = d.get("row_lock")
         txt = " row=" + ("-" if lock is None or not lock.locked else

@@ -113,7 +113,7 @@ def summary(runs: list[tuple[str, dict[str, str], dict[str, Any]]], by: list[str
     disengagements."""
     groups: dict[tuple[str, ...], list[dict[str, Any]]] = {}
     for sc, settings, r in runs:
-        key = (sc, *(f"{k.split('.')[-1]}={settings.get(k, '-')}" for k in by))
+        key = (sc, *(settings.get(k, "-") for k in by))
         groups.setdefault(key, []).append(r)
     out = ["| scenario | " + "".join(f"{k.split('.')[-1]} | " for k in by)
            + "runs | steered | row changes | refused (reason: runs) | RMS after approach, "

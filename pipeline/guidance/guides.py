@@ -91,6 +91,14 @@ def _limits(speed_bucket_mps: float, machine: MachineConfig, spacing_m: float
 
 NOT_LOCKED = ("row_not_locked", "vision has not locked an inter-row (it needs the rows' heading)")
 LIMITS_SPEED_STEP_MPS = 0.5  # the status line's engage limits, computed per this much speed
+LIMITS_MAX_SPEED_MPS = 20.0  # and not searched beyond this speed
+ENGAGE_FRAMES = 3  # accepted frames the engage rules hold on (the newest ones)
+
+
+def following(f: RowFollow) -> rowlock.Approach | None:
+    """The approach the law follows: the running one, or, not engaged, the one the
+    rules accepted this tick (so the tick that engages already steers along it)."""
+    return f.approach if f.engaged else f.plan
 
 
 class RowFollower:
@@ -105,14 +113,21 @@ class RowFollower:
         self.fit = rowlock.fit_problem(machine.vehicle, self.cfg, self.w)
 
     def limits(self, speed_mps: float) -> tuple[float, float]:
-        """(largest heading in deg, largest offset in m) an engage may start from."""
+        """(largest heading in deg, largest offset in m) an engage may start from, at
+        the top of this speed's ``LIMITS_SPEED_STEP_MPS`` band (the limits shrink with
+        speed) and at least at the slowest engage speed."""
+        if not math.isfinite(speed_mps):
+            return 0.0, 0.0
         step = LIMITS_SPEED_STEP_MPS
-        return _limits(round(abs(speed_mps) / step) * step, self.m, self.w)
+        v = max(abs(speed_mps), self.m.vehicle.min_engage_speed_mps)
+        return _limits(min(math.ceil(v / step) * step, LIMITS_MAX_SPEED_MPS), self.m, self.w)
 
     def observe(self, f: RowFollow, o: Observation | None, speed_mps: float, yaw_rad_s: float,
-                now_ns: int, engaged: bool) -> tuple[RowFollow, list[Event], bool]:
+                now_ns: int, engaged: bool, relock_near_m: float | None = None
+                ) -> tuple[RowFollow, list[Event], bool]:
         """The lock after this tick's (usable) observation ``o``: (follow state,
-        events, lock lost)."""
+        events, lock lost). ``relock_near_m``: where another source puts the vehicle
+        against the inter-row (fused: the RTK line), for a lock lost while engaged."""
         cfg = self.cfg
         events: list[Event] = []
         lock, ok_ns = f.lock, f.ok_ns
@@ -125,19 +140,24 @@ class RowFollower:
             x_meas = o.nav_point_m[0] if o.nav_point_m is not None else 0.0
             before = lock.disagree_since_ns
             lock, verdict = rowlock.measure(lock, -o.line_offset_m, psi, x_meas, t, engaged,
-                                            cfg, self.w, self.x_axle)
+                                            cfg, self.w, self.x_axle, relock_near_m)
+            recent = f.recent
             if verdict.accepted:
                 ok_ns = now_ns
-            elif engaged and before is None:
+                recent = (*f.recent, (lock.t_ns or t, lock.e_m, lock.psi_rad))[-ENGAGE_FRAMES:]
+            elif engaged and before is None and lock.locked:
+                what = (f"an inter-row {verdict.residual_m * 100:+.0f} cm off the locked one"
+                        if math.isfinite(verdict.residual_m) else "no plausible inter-row")
                 events.append(Event(now_ns, "row_rejected", Severity.WARNING,
-                                    f"vision saw an inter-row {verdict.residual_m * 100:+.0f} cm "
-                                    "off the locked one: not followed"))
+                                    f"vision saw {what}: not followed"))
+            f = replace(f, recent=recent)
             if verdict.lost:
                 lost = True
                 events.append(Event(now_ns, "row_lock_lost", Severity.WARNING,
                                     f"vision disagreed with the locked row for "
                                     f"{cfg.lost_after_s:g} s"))
                 lock, ok_ns = rowlock.RowLock(), None
+                f = replace(f, recent=())
         return replace(f, lock=lock, ok_ns=ok_ns), events, lost
 
     def fresh(self, f: RowFollow, now_ns: int, hold_s: float) -> bool:
@@ -173,25 +193,46 @@ class RowFollower:
                 blockers = (("engage_rows_do_not_fit", self.fit),)
             elif pose is None:
                 blockers = (why_no_pose,)
-            else:
-                p = rowlock.plan_approach(pose[0], pose[1], speed_mps, wheel_deg, self.m,
-                                          self.w)
-                blockers = () if p.refusal is None else (p.refusal,)
-                plan = p.approach
+            elif len(f.recent) < ENGAGE_FRAMES:
+                blockers = (("row_lock_settling", f"the row lock has taken {len(f.recent)} of "
+                             f"the {ENGAGE_FRAMES} frames it needs"),)
+            elif abs(speed_mps) >= self.m.vehicle.min_engage_speed_mps:
+                # slower: the supervisor refuses anyway (speed_out_of_range); no plan
+                blockers, plan = self._rules(f, pose, speed_mps, wheel_deg, now_ns)
         return (replace(f, engaged=engaged, approach=approach, s_m=s_m, s_t_ns=now_ns,
                         plan=plan), events, blockers)
+
+    def _rules(self, f: RowFollow, pose: tuple[float, float], speed_mps: float,
+               wheel_deg: float, now_ns: int
+               ) -> tuple[tuple[tuple[str, str], ...], rowlock.Approach | None]:
+        """The engage rules on the pose now and on each of the last frames the lock
+        took, carried to now with the motion (one noisy frame must not decide): the
+        first refusal, or the plan from ``pose``."""
+        p = rowlock.plan_approach(pose[0], pose[1], speed_mps, wheel_deg, self.m, self.w)
+        if p.refusal is not None:
+            return (p.refusal,), None
+        yaw = control.yaw_rate(self.m.vehicle, speed_mps, wheel_deg)
+        for t, e, psi in f.recent:
+            old = rowlock.predict(rowlock.RowLock(True, e, psi, t), now_ns, speed_mps, yaw)
+            q = rowlock.plan_approach(old.e_m, old.psi_rad, speed_mps, wheel_deg, self.m,
+                                      self.w)
+            if q.refusal is not None:
+                code, msg = q.refusal
+                return ((code, f"{msg} (on a frame {(now_ns - t) / 1e9:.1f} s old)"),), None
+        return (), p.approach
 
     def track(self, f: RowFollow, speed_mps: float, now_ns: int,
               nav: tuple[float, float] | None) -> control.Track:
         """The vehicle against what it follows (the approach, else the locked
         inter-row), at the lock's time."""
         lock = f.lock
-        if f.approach is None:
+        approach = following(f)
+        if approach is None:
             return control.Track(lock.e_m, lock.psi_rad, 0.0, nav)
         t = lock.t_ns if lock.t_ns is not None else now_ns
         s = f.s_m - abs(speed_mps) * max(0, now_ns - t) / 1e9
         ld = control.lookahead_m(self.m.control, speed_mps)
-        er, hr, k = rowlock.reference(f.approach, s, ld)
+        er, hr, k = rowlock.reference(approach, s, ld)
         return control.Track(lock.e_m - er, lock.psi_rad - hr, k, None)
 
 
@@ -519,7 +560,11 @@ class FusedGuide(_RtkBase):
         disagree: tuple[str, str] | None = None
         if self.rows is not None and fol is not None:
             yaw = control.yaw_rate(self.m.vehicle, v, wheel)
-            fol, ev, _ = self.rows.observe(fol, o if usable else None, v, yaw, now_ns, engaged)
+            hint = None
+            if engaged and f.initialised and rtk_ok_now(rr):
+                hint = f.x[0] - f.x[2]  # the fused offset from the rows, RTK-borne
+            fol, ev, _ = self.rows.observe(fol, o if usable else None, v, yaw, now_ns, engaged,
+                                           hint)
             events += ev
             usable = usable and fol.ok_ns == now_ns  # the lock took it
             shift_m = fol.lock.shift_rows * self.rows.w
@@ -583,9 +628,10 @@ class FusedGuide(_RtkBase):
                                        observation=o, events=tuple(events), detail=detail,
                                        entry_blockers=blockers)
         track = control.Track(e - b, psi, curv)
-        if fol is not None and fol.approach is not None:
+        approach = following(fol) if fol is not None else None
+        if fol is not None and approach is not None:
             ld = control.lookahead_m(self.m.control, v)
-            er, hr, k = rowlock.reference(fol.approach, fol.s_m, ld)
+            er, hr, k = rowlock.reference(approach, fol.s_m, ld)
             track = control.Track(e - b - er, psi - hr, curv + k)
         angle = self.steer.angle_deg(track, now_ns, inp, speed_mps, now_ns)
         q = o.quality if o is not None else None
@@ -593,6 +639,11 @@ class FusedGuide(_RtkBase):
             ok=True, mode=mode, reason=reason, lateral_offset_m=e - b, heading_error_rad=psi,
             target_angle_deg=angle, quality=q, observation=o, events=tuple(events),
             detail=detail, entry_blockers=blockers)
+
+
+def rtk_ok_now(r: RtkReading) -> bool:
+    """This tick's fix is one RTK may steer on."""
+    return bool(r.usable and r.offset_m is not None)
 
 
 def _rtk_events(r: RtkReading, now_ns: int) -> tuple[Event, ...]:

@@ -49,6 +49,12 @@ from pipeline.config.machine import MachineConfig, RowLockConfig, VehicleConfig
 
 APPROACH_SAMPLES = 33  # points along a candidate approach checked for the tyres
 APPROACH_CANDIDATES = 24  # approach lengths tried, geometric from acquire_min_m to _max_m
+MAX_OFFSET_SPACINGS = 4.0  # a measured offset beyond this many spacings is no row
+MAX_HEADING_DEG = 45.0  # nor one this far across the rows
+MAX_AHEAD_M = 50.0  # nor a line read farther ahead than this
+MAX_YAW_RATE_RAD_S = 2.0  # a yaw rate beyond this is taken as this (no tractor turns faster)
+MAX_PLAN_HEADING_DEG = 30.0  # no approach is planned from farther across the rows
+MM_ROUNDING = 1e-6  # a clearance of 9.9999999 mm (float error) reads as 10 mm
 LIMIT_BISECTIONS = 7  # for the status line's engage limits (1/128 of the range)
 SIM_SUBSTEPS = 4  # kinematic steps per control tick in the engage rule's prediction
 SIM_CANDIDATES = 3  # approaches (the shortest within the limits) checked in closed loop
@@ -97,6 +103,7 @@ def predict(lock: RowLock, t_ns: int, speed_mps: float, yaw_rate_rad_s: float) -
         return lock
     if not (math.isfinite(speed_mps) and math.isfinite(yaw_rate_rad_s)):
         speed_mps, yaw_rate_rad_s = 0.0, 0.0
+    yaw_rate_rad_s = max(-MAX_YAW_RATE_RAD_S, min(MAX_YAW_RATE_RAD_S, yaw_rate_rad_s))
     dt = (t_ns - lock.t_ns) / 1e9
     psi2 = lock.psi_rad + yaw_rate_rad_s * dt
     e2 = lock.e_m + speed_mps * math.sin(0.5 * (lock.psi_rad + psi2)) * dt
@@ -110,19 +117,45 @@ def nearest_axle_shift(e_m: float, psi_rad: float, x_axle_m: float, spacing_m: f
     return round(e_axle / spacing_m)
 
 
+def plausible(e_m: float, psi_rad: float | None, x_meas_m: float, spacing_m: float) -> bool:
+    """A measurement a camera could make: finite, within ``MAX_OFFSET_SPACINGS``
+    spacings and ``MAX_HEADING_DEG`` of the rows, read ahead of the vehicle."""
+    if not (math.isfinite(e_m) and math.isfinite(x_meas_m)) or abs(x_meas_m) > MAX_AHEAD_M:
+        return False
+    if psi_rad is not None and not (math.isfinite(psi_rad)
+                                    and abs(psi_rad) <= math.radians(MAX_HEADING_DEG)):
+        return False
+    return abs(e_m) <= MAX_OFFSET_SPACINGS * spacing_m
+
+
 def measure(lock: RowLock, e_m: float, psi_rad: float | None, x_meas_m: float,
             t_ns: int, engaged: bool, cfg: RowLockConfig, spacing_m: float,
-            x_axle_m: float) -> tuple[RowLock, Verdict]:
+            x_axle_m: float, relock_near_m: float | None = None) -> tuple[RowLock, Verdict]:
     """One measurement of the vehicle against *an* inter-row: offset ``e_m`` at
     the reference point (read at ``x_meas_m`` ahead when the heading is unknown),
     heading ``psi_rad`` or None; ``lock`` already predicted to ``t_ns``.
 
-    Not engaged (or nothing locked yet): the inter-row nearest the fixed axle is
-    locked (a measurement without a heading cannot say which that is: not taken).
-    Engaged: unwrapped to the candidate nearest the prediction, gated.
+    Not engaged: the inter-row nearest the fixed axle is locked (a measurement
+    without a heading cannot say which that is: not taken). Engaged: unwrapped to
+    the candidate nearest the prediction, gated. Engaged with the lock lost,
+    nothing is locked again until the engagement ends, unless another source
+    says where the inter-row is (``relock_near_m``, the offset from it: the RTK
+    line in fused mode); then only within the gate of that. A measurement that
+    is not :func:`plausible` is rejected.
     """
     w = spacing_m
-    if not engaged or not lock.locked:
+    if not plausible(e_m, psi_rad, x_meas_m, w):
+        return _reject(lock, t_ns, engaged and lock.locked, 0, math.inf, cfg)
+    if engaged and not lock.locked:
+        if relock_near_m is None or psi_rad is None or not math.isfinite(relock_near_m):
+            return lock, Verdict(False, 0, 0.0, False)
+        k = round((e_m - relock_near_m) / w)
+        if abs(e_m - k * w - relock_near_m) > cfg.gate_row_fraction * w:
+            return lock, Verdict(False, k, e_m - k * w - relock_near_m, False)
+        new = RowLock(True, e_m - k * w, psi_rad, t_ns, t_ns, k, lock.accepted + 1,
+                      lock.rejected, None)
+        return new, Verdict(True, k, 0.0, False)
+    if not engaged:
         if psi_rad is None:
             return lock, Verdict(False, 0, 0.0, False)
         k = nearest_axle_shift(e_m, psi_rad, x_axle_m, w)
@@ -131,18 +164,28 @@ def measure(lock: RowLock, e_m: float, psi_rad: float | None, x_meas_m: float,
         return new, Verdict(True, k, 0.0, False)
     psi_p = lock.psi_rad
     if psi_rad is None:
-        # only the line's position ahead is known: compare it there
-        at = x_meas_m * math.tan(psi_p)
-        k = round((e_m + at - (lock.e_m + at)) / w)
+        # only the line's position x_meas ahead is known (the vehicle is e + x tan(psi)
+        # off it there): compare it there, and carry it back along the predicted heading
+        ahead = x_meas_m * math.tan(psi_p)
+        k = round((e_m - (lock.e_m + ahead)) / w)
+        e_u = e_m - k * w - ahead
     else:
         k = round((e_m - lock.e_m) / w)
-    e_u = e_m - k * w
+        e_u = e_m - k * w
     resid = e_u - lock.e_m
     if abs(resid) <= cfg.gate_row_fraction * w:
         new = replace(lock, e_m=e_u, psi_rad=psi_p if psi_rad is None else psi_rad,
                       t_ns=t_ns, last_ok_ns=t_ns, shift_rows=k, accepted=lock.accepted + 1,
                       disagree_since_ns=None)
         return new, Verdict(True, k, resid, False)
+    return _reject(lock, t_ns, True, k, resid, cfg)
+
+
+def _reject(lock: RowLock, t_ns: int, counts: bool, k: int, resid: float,
+            cfg: RowLockConfig) -> tuple[RowLock, Verdict]:
+    """A measurement refused; engaged (``counts``), the disagreement runs on."""
+    if not counts:
+        return replace(lock, rejected=lock.rejected + 1), Verdict(False, k, resid, False)
     since = lock.disagree_since_ns if lock.disagree_since_ns is not None else t_ns
     new = replace(lock, rejected=lock.rejected + 1, disagree_since_ns=since)
     lost = (t_ns - since) / 1e9 >= cfg.lost_after_s
@@ -252,6 +295,11 @@ def plan_approach(e_m: float, psi_rad: float, speed_mps: float, wheel_deg: float
     ``engage_approach_too_long``, ``engage_rows_do_not_fit``)."""
     v = machine.vehicle
     cfg = machine.guidance.row_lock
+    if not (math.isfinite(e_m) and math.isfinite(psi_rad) and math.isfinite(speed_mps)
+            and math.isfinite(wheel_deg)) or abs(psi_rad) > math.radians(MAX_PLAN_HEADING_DEG):
+        return Plan(None, ("engage_pose_unknown",
+                           "the vehicle's offset, heading, speed or wheel angle against the "
+                           "rows is not known well enough to plan an approach"))
     why = fit_problem(v, cfg, spacing_m)
     if why is not None:
         return Plan(None, ("engage_rows_do_not_fit", why))
@@ -260,7 +308,7 @@ def plan_approach(e_m: float, psi_rad: float, speed_mps: float, wheel_deg: float
     if now is not None:
         return Plan(None, ("engage_tyre_on_row",
                            f"the {now[0]} tyre's edge is {_clear_cm(now[1], cfg)} from the row "
-                           f"({cfg.tyre_clearance_m * 100:.0f} cm needed): line up between "
+                           f"({cfg.tyre_clearance_m * 1000:.0f} mm needed): line up between "
                            "the rows"))
     L = v.wheelbase_m
     k_max = math.tan(math.radians(min(cfg.acquire_max_wheel_angle_deg,
@@ -298,13 +346,14 @@ def plan_approach(e_m: float, psi_rad: float, speed_mps: float, wheel_deg: float
                        f"from {e_m * 100:+.0f} cm and {math.degrees(psi_rad):+.1f} deg at "
                        f"{vv:.1f} m/s the approach ({touched[2]:.0f} m) brings the "
                        f"{touched[0]} tyre's edge {_clear_cm(touched[1], cfg)} from the row "
-                       f"({cfg.tyre_clearance_m * 100:.0f} cm needed)"))
+                       f"({cfg.tyre_clearance_m * 1000:.0f} mm needed)"))
 
 
 def _clear_cm(over_m: float, cfg: RowLockConfig) -> str:
-    """A tyre's edge against the row line, for a message."""
-    d = (cfg.tyre_clearance_m - over_m) * 100
-    return f"{d:.1f} cm" if d >= 0 else f"{-d:.1f} cm over the row, not clear"
+    """A tyre's edge against the row line, for a message: whole millimetres,
+    rounded toward the row, so a refusal never reads as enough."""
+    d = math.floor((cfg.tyre_clearance_m - over_m) * 1000 + MM_ROUNDING)
+    return f"{d} mm" if d >= 0 else f"{-d} mm over the row line"
 
 
 def engage_limits(speed_mps: float, machine: MachineConfig, spacing_m: float

@@ -44,6 +44,7 @@ class RowFollow:
     :ivar approach: the approach accepted at engage, until it is over.
     :ivar s_m: distance travelled into the approach (m), at tick ``s_t_ns``.
     :ivar plan: the approach the engage rules accepted on the last tick (not engaged).
+    :ivar recent: the last frames the lock took, for the engage rules.
     """
 
     lock: RowLock = field(default_factory=RowLock)
@@ -53,6 +54,8 @@ class RowFollow:
     s_m: float = 0.0
     s_t_ns: int | None = None
     plan: Approach | None = None
+    #: (capture time, offset, heading) of the last frames the lock took
+    recent: tuple[tuple[int, float, float], ...] = ()
 
 
 @dataclass(frozen=True)
