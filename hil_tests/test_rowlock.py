@@ -347,3 +347,76 @@ def test_vision_on_another_inter_row_is_row_lock_lost_never_a_silent_switch(mode
     else:
         assert "mode_rtk" in codes and "alarm" not in codes  # RTK carries, still engaged
         assert res["disengagements"] == 0
+
+
+# ------------------------------------------------------------------ the vision guide
+
+class Scripted:
+    """A detector that returns the observations it is given, one per frame."""
+
+    def __init__(self, obs: list[object]) -> None:
+        self.obs = obs
+
+    def detect(self, frame: object) -> object:
+        return self.obs.pop(0)
+
+
+def rows_obs(line_offset_m: float, heading_rad: float, seq: int) -> object:
+    from pipeline.perception.observation import Observation
+    return Observation("rows", True, (4.5, line_offset_m + 4.5 * math.tan(heading_rad)),
+                       0.0, heading_rad, line_offset_m, 0.95, t_capture_ns=seq * NS // 5,
+                       frame_seq=seq)
+
+
+def guide_ticks(m: MachineConfig, obs: list[object], engaged_from: int | None = None,
+                wheel_deg: float = 0.0) -> list[object]:
+    from drivers.samples import WheelAngle
+    from pipeline.guidance.guides import VisionGuide
+    from pipeline.health import InputHealth
+    from pipeline.inputs import Health, Inputs
+
+    g = VisionGuide(m, Scripted(list(obs)))  # type: ignore[arg-type]
+    h = InputHealth(alive=True, new_sample=True, rate_ok=True, age_s=0.0)
+    health = Health(camera=h, gnss=h, vcu=h, was=h)
+    mem = g.initial()
+    out = []
+    for seq in range(1, len(obs) + 1):
+        t = seq * NS // 5
+        inp = Inputs(t_ns=t, frame=object(), fix=None, vcu=None,
+                     was=WheelAngle(t_rx_ns=t, seq=seq, angle_deg=wheel_deg, raw_counts=0,
+                                    valid=True))
+        engaged = engaged_from is not None and seq >= engaged_from
+        mem, est = g.update(mem, inp, health, 2.0, t, engaged=engaged)
+        out.append(est)
+    return out
+
+
+def test_the_engage_rules_wait_for_three_frames_and_hold_on_each(soy: MachineConfig) -> None:
+    m = narrow(soy)
+    clean = [rows_obs(-0.02, 0.0, s) for s in range(1, 6)]
+    ests = guide_ticks(m, clean)
+    codes = [[c for c, _ in e.entry_blockers] for e in ests]  # type: ignore[attr-defined]
+    assert codes[0] == ["row_lock_settling"] and codes[1] == ["row_lock_settling"]
+    assert codes[2:] == [[], [], []]
+    # one frame of the three puts a tyre on the row: refused until it is three old
+    bad = [rows_obs(-0.02, 0.0, 1), rows_obs(-0.02, 0.0, 2), rows_obs(-0.21, 0.0, 3),
+           rows_obs(-0.02, 0.0, 4), rows_obs(-0.02, 0.0, 5), rows_obs(-0.02, 0.0, 6)]
+    codes = [[c for c, _ in e.entry_blockers] for e in guide_ticks(m, bad)]  # type: ignore
+    assert codes[2:5] == [["engage_tyre_on_row"]] * 3 and codes[5] == []
+
+
+def test_the_tick_that_engages_already_steers_along_the_approach(
+        soy: MachineConfig, monkeypatch: pytest.MonkeyPatch) -> None:
+    # 3 deg to the left and 4 cm right of the inter-row centre: the plain law turns
+    # hard toward the centre; the approach starts along the present heading
+    from pipeline.guidance import guides
+
+    m = narrow(soy)
+    obs = [rows_obs(0.04, math.radians(-3.0), s) for s in range(1, 5)]
+    e = guide_ticks(m, obs)[-1]
+    assert not e.entry_blockers and e.target_angle_deg is not None  # type: ignore[attr-defined]
+    monkeypatch.setattr(guides, "following", lambda f: f.approach)  # the plan ignored
+    plain = guide_ticks(m, obs)[-1]
+    assert plain.target_angle_deg is not None  # type: ignore[attr-defined]
+    gentle, hard = abs(e.target_angle_deg), abs(plain.target_angle_deg)  # type: ignore
+    assert gentle < hard - 0.3, (gentle, hard)
