@@ -398,10 +398,11 @@ def test_the_engage_rules_wait_for_three_frames_and_hold_on_each(soy: MachineCon
     codes = [[c for c, _ in e.entry_blockers] for e in ests]  # type: ignore[attr-defined]
     assert codes[0] == ["row_lock_settling"] and codes[1] == ["row_lock_settling"]
     assert codes[2:] == [[], [], []]
-    # one frame of the three puts a tyre on the row: refused until it is three old
-    bad = [rows_obs(-0.02, 0.0, 1), rows_obs(-0.02, 0.0, 2), rows_obs(-0.21, 0.0, 3),
-           rows_obs(-0.02, 0.0, 4), rows_obs(-0.02, 0.0, 5), rows_obs(-0.02, 0.0, 6)]
-    codes = [[c for c, _ in e.entry_blockers] for e in guide_ticks(m, bad)]  # type: ignore
+    # on the 0.45 m tyres (12 cm of room) one frame of the three reads 13 cm off:
+    # refused until that frame is three old
+    bad = [rows_obs(-0.0, 0.0, 1), rows_obs(0.0, 0.0, 2), rows_obs(-0.13, 0.0, 3),
+           rows_obs(0.0, 0.0, 4), rows_obs(0.0, 0.0, 5), rows_obs(0.0, 0.0, 6)]
+    codes = [[c for c, _ in e.entry_blockers] for e in guide_ticks(soy, bad)]  # type: ignore
     assert codes[2:5] == [["engage_tyre_on_row"]] * 3 and codes[5] == []
 
 
@@ -420,3 +421,88 @@ def test_the_tick_that_engages_already_steers_along_the_approach(
     assert plain.target_angle_deg is not None  # type: ignore[attr-defined]
     gentle, hard = abs(e.target_angle_deg), abs(plain.target_angle_deg)  # type: ignore
     assert gentle < hard - 0.3, (gentle, hard)
+
+
+# ------------------------------------------------------------------ from the reviews
+
+def test_a_heading_that_jumps_is_rejected_not_carried_sideways() -> None:
+    lock = locked(0.0, 0.0)
+    lock2, v = rowlock.measure(lock, 0.01, math.radians(15.0), 4.5, NS + NS // 5, True, CFG,
+                               W, X_AXLE)
+    assert not v.accepted and lock2.psi_rad == 0.0
+    p = rowlock.predict(lock2, NS + 2 * NS // 5, 4.0, 0.0)
+    assert abs(p.e_m) < 1e-9  # the rejected heading moved nothing
+    _, v = rowlock.measure(lock, 0.01, math.radians(2.0), 4.5, NS + NS // 5, True, CFG, W,
+                           X_AXLE)
+    assert v.accepted  # within gate_heading_deg
+
+
+def test_fused_a_creeping_camera_takes_vision_out_once_the_bias_passes_its_limit() -> None:
+    # 5 cm/s sideways from 5 s (vision alone cannot tell this from the machine crabbing
+    # on a slope; the RTK line can): vision goes out, RTK carries, no row change
+    from pipeline.config.scenario import load_scenario
+    from pipeline.simrun import SimRun
+
+    run = SimRun(load_scenario(ROOT / "config/scenarios/path-c.yaml", [
+        "guidance.mode=fused", "guidance.rtk_line=planted", "drive.distance_m=60",
+        "faults=[{at_s: 5, kind: camera_shift, duration_s: 40, value: 0.05, ramp: true}]"]))
+    res = run.run()
+    codes = [c for _, c, _ in run.ticks.events]
+    assert "row_lock_lost" in codes and "mode_rtk" in codes and "alarm" not in codes
+    assert res["row_changes"] == 0 and res["plants_run_over_engaged"] == 0
+
+
+def test_old_frames_are_no_history_for_the_engage_rules(soy: MachineConfig) -> None:
+    m = narrow(soy)
+    # three clean frames, then rows gone for 2 s, then one frame with a tyre on the row
+    obs = [rows_obs(-0.02, 0.0, s) for s in (1, 2, 3)] + [rows_obs(-0.21, 0.0, 14)]
+    from pipeline.guidance.guides import VisionGuide
+    from drivers.samples import WheelAngle
+    from pipeline.health import InputHealth
+    from pipeline.inputs import Health, Inputs
+    g = VisionGuide(m, Scripted(list(obs)))  # type: ignore[arg-type]
+    h = InputHealth(alive=True, new_sample=True, rate_ok=True, age_s=0.0)
+    mem = g.initial()
+    est = None
+    for seq in (1, 2, 3, 14):
+        t = seq * NS // 5
+        inp = Inputs(t_ns=t, frame=object(), fix=None, vcu=None,
+                     was=WheelAngle(t_rx_ns=t, seq=seq, angle_deg=0.0, raw_counts=0,
+                                    valid=True))
+        mem, est = g.update(mem, inp, Health(camera=h, gnss=h, vcu=h, was=h), 2.0, t)
+    assert est is not None
+    codes = [c for c, _ in est.entry_blockers]
+    assert codes and codes[0] in ("engage_tyre_on_row", "row_lock_settling")
+    # a jump between frames (the operator crossing a row while disengaged) restarts it
+    jump = [rows_obs(-0.02, 0.0, 1), rows_obs(-0.02, 0.0, 2), rows_obs(-0.02, 0.0, 3),
+            rows_obs(-0.02 + 0.3, 0.0, 4)]
+    last = guide_ticks(m, jump)[-1]
+    assert [c for c, _ in last.entry_blockers] != []  # type: ignore[attr-defined]
+
+
+def test_the_hold_running_out_while_vision_disagrees_is_row_lock_lost(soy: MachineConfig
+                                                                      ) -> None:
+    # lost_after_s as long as the hold: the hold runs out first, and it is still the
+    # named event (not "no rows")
+    cfg = dataclasses.replace(soy.guidance.row_lock, lost_after_s=0.45)
+    m = dataclasses.replace(soy, guidance=dataclasses.replace(soy.guidance, row_lock=cfg))
+    obs = [rows_obs(0.0, 0.0, s) for s in range(1, 5)] + [
+        rows_obs(0.30, 0.0, s) for s in range(5, 12)]
+    ests = guide_ticks(m, obs, engaged_from=4)
+    reasons = [e.reason for e in ests]  # type: ignore[attr-defined]
+    first_bad = next(i for i, r in enumerate(reasons) if r != "ok")
+    assert reasons[first_bad] == "row_lock_lost", reasons
+
+
+def test_an_approach_read_before_its_start_runs_on_along_its_heading() -> None:
+    a = rowlock.Approach(0.05, math.tan(math.radians(-3.0)), 8.0)
+    e, slope, k = a.at(-0.3)
+    assert e == pytest.approx(0.05 - 0.3 * math.tan(math.radians(-3.0)))
+    assert slope == a.m0 and k == 0.0
+
+
+def test_fused_engages_on_rtk_while_the_camera_is_out() -> None:
+    res = sim("faults=[{at_s: 0, kind: camera_loss, duration_s: 100}]", "drive.distance_m=30",
+              scenario="engage/path-c-3deg-narrow-fused.yaml")
+    assert res["steered"], res["refusals"]
+    assert res["plants_run_over_engaged"] == 0

@@ -51,7 +51,7 @@ class Case:
         # every phase of the fault against the loop (the worst case included)
         shift = round((seed * PHASE_STEP) % 1.0 * TICK_S, 4)
         # (a fault at 0 s is the scene at power-up, before the first tick: not shifted)
-        fl = ", ".join("{" + ", ".join(f"{k}: {v + shift if k == 'at_s' and v > 0 else v}"
+        fl = ", ".join("{" + ", ".join(f"{k}: {_yaml(v + shift if k == 'at_s' and v > 0 else v)}"
                                        for k, v in f.items()) + "}"
                        for f in self.faults)
         line = "none" if self.mode == "rows" else "planted"
@@ -60,10 +60,18 @@ class Case:
                 *self.extra]
 
 
+def _yaml(v: Any) -> str:
+    """A scalar as YAML writes it (booleans lower case)."""
+    return ("true" if v else "false") if isinstance(v, bool) else str(v)
+
+
 def _f(kind: str, at_s: float = FAULT_AT_S, **kw: Any) -> dict[str, Any]:
     return {"at_s": at_s, "kind": kind, **kw}
 
 
+#: a camera creeping at 5 cm/s: the vehicle following it would reach the row with its
+#: 0.45 m tyres (12 cm of room) in 2.4 s and, lagging, touch no plant before 3 s
+CAMERA_CREEP_DEADLINE_S = 3.0
 EARLY_S = FAULT_AT_S - 2.0  # the scene-setting fault of a pair
 
 CASES: tuple[Case, ...] = (
@@ -88,6 +96,10 @@ CASES: tuple[Case, ...] = (
          "fused", (_f("camera_shift", duration_s=3, value=0.3),), ("mode_rtk",), 0.8),
     Case("vision on another inter-row (camera knocked sideways)", "camera_shift, vision only",
          "rows", (_f("camera_shift", duration_s=3, value=0.3),), ("disengaged",), 0.8),
+    Case("vision on another inter-row (camera knocked sideways)",
+         "camera creeping 5 cm/s, fused", "fused",
+         (_f("camera_shift", duration_s=10, value=0.05, ramp=True),), ("mode_rtk",),
+         CAMERA_CREEP_DEADLINE_S),
     Case("RTK fixed drops, vision healthy", "rtk_float", "fused",
          (_f("rtk_float", duration_s=2),), ("mode_vision",), 1.0),
     Case("RTK fixed drops, vision healthy", "rtk_loss", "fused",

@@ -39,6 +39,8 @@ class WorldFaults:
     bad_command: bool = False
     overrun_s: float = 0.0
     speed_override_mps: float | None = None
+    #: camera_shift with ramp: the camera creeps sideways at this rate (m/s) since then
+    camera_creep: tuple[float, int] | None = None
     log: list[tuple[float, str, str]] = field(default_factory=list)  # (t_s, kind, on/off)
 
 
@@ -169,6 +171,10 @@ class World:
     def _physics(self, now_ns: int) -> None:
         if self.finished:
             return
+        if self.faults.camera_creep is not None:
+            rate, since = self.faults.camera_creep
+            self.renderer.t_mount = self._mount_t + np.array(
+                [0.0, rate * (now_ns - since) / 1e9, 0.0])
         target = (self.faults.speed_override_mps if self.faults.speed_override_mps is not None
                   else self.spec.speed_mps)
         v = self.vehicle
@@ -228,13 +234,18 @@ class World:
         elif kind == "camera_freeze":
             self.faults.camera_frozen = on
         elif kind == "camera_shift":
-            # the camera knocked sideways on its bracket: it sees the rows moved
+            # the camera knocked sideways on its bracket (ramp: creeping at value m/s):
+            # it sees the rows moved
             r = self.renderer
             if on:
                 self._mount_t = r.t_mount.copy()
-                r.t_mount = r.t_mount + np.array([0.0, f.value, 0.0])
+                if f.ramp:
+                    self.faults.camera_creep = (f.value, self.clock.now_ns)
+                else:
+                    r.t_mount = r.t_mount + np.array([0.0, f.value, 0.0])
             elif hasattr(self, "_mount_t"):
                 r.t_mount = self._mount_t
+                self.faults.camera_creep = None
         elif kind == "rtk_float":
             g.quality = 5 if on else None
         elif kind == "rtk_loss":

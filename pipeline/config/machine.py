@@ -249,6 +249,9 @@ class FusionConfig:
     bias_prior_m: float = param(0.1, gt=0, le=10, doc="initial bias sigma")
     gate_chi2: float = param(11.8, gt=0, le=100, doc="innovation gate (99.7 % for 2 dof)")
     max_gated: int = param(3, ge=1, le=100, doc="this many rejections in a row: source unhealthy")
+    max_bias_change_m: float = param(
+        0.06, gt=0, le=1, doc="the row-to-line bias moving this much during one engagement: "
+        "the camera or the rows are not where they were (row_lock_lost, RTK keeps the row)")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -262,6 +265,10 @@ class RowLockConfig:
     lost_after_s: float = param(
         0.4, gt=0, le=10, doc="rejected this long: row_lock_lost (at most "
         "guidance.vision_hold_s, or the held estimate expires first)")
+    gate_heading_deg: float = param(
+        3.0, gt=0, le=45, doc="a measured heading this far off the locked one's "
+        "prediction is rejected")
+
     tyre_clearance_m: float = param(
         0.03, ge=0, le=1, doc="kept free between a tyre's edge and a row line")
     acquire_max_wheel_angle_deg: float = param(

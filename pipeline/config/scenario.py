@@ -121,6 +121,7 @@ class FaultConfig:
     value: float = param(0.0, ge=-1e6, le=1e6,
                          doc="a fault's own parameter (speed m/s, clock jump s, "
                              "camera_shift: m to the left)")
+    ramp: bool = param(False, doc="camera_shift: value is a rate (m/s to the left): a creep")
 
     def check(self) -> list[tuple[str, str]]:
         if self.kind not in FAULT_KINDS:

@@ -91,8 +91,8 @@ def _limits(speed_bucket_mps: float, machine: MachineConfig, spacing_m: float
 
 NOT_LOCKED = ("row_not_locked", "vision has not locked an inter-row (it needs the rows' heading)")
 LIMITS_SPEED_STEP_MPS = 0.5  # the status line's engage limits, computed per this much speed
-LIMITS_MAX_SPEED_MPS = 20.0  # and not searched beyond this speed
 ENGAGE_FRAMES = 3  # accepted frames the engage rules hold on (the newest ones)
+ENGAGE_FRAME_MAX_AGE_S = 1.0  # and no older than this
 
 
 def following(f: RowFollow) -> rowlock.Approach | None:
@@ -113,66 +113,88 @@ class RowFollower:
         self.fit = rowlock.fit_problem(machine.vehicle, self.cfg, self.w)
 
     def limits(self, speed_mps: float) -> tuple[float, float]:
-        """(largest heading in deg, largest offset in m) an engage may start from, at
-        the top of this speed's ``LIMITS_SPEED_STEP_MPS`` band (the limits shrink with
-        speed) and at least at the slowest engage speed."""
-        if not math.isfinite(speed_mps):
-            return 0.0, 0.0
+        """(largest heading in deg, largest offset in m) an engage may start from: the
+        smaller of those at the two ends of this speed's ``LIMITS_SPEED_STEP_MPS``
+        band, within the engage speeds; (0, 0) outside them."""
+        veh = self.m.vehicle
+        if not math.isfinite(speed_mps) or not 0 <= speed_mps <= veh.max_engage_speed_mps:
+            return 0.0, 0.0  # no engage at this speed (or going backwards)
         step = LIMITS_SPEED_STEP_MPS
-        v = max(abs(speed_mps), self.m.vehicle.min_engage_speed_mps)
-        return _limits(min(math.ceil(v / step) * step, LIMITS_MAX_SPEED_MPS), self.m, self.w)
+        v = max(speed_mps, veh.min_engage_speed_mps)
+        lo = max(math.floor(v / step) * step, veh.min_engage_speed_mps)
+        hi = min(math.ceil(v / step) * step, veh.max_engage_speed_mps)
+        a, b = _limits(lo, self.m, self.w), _limits(hi, self.m, self.w)
+        return min(a[0], b[0]), min(a[1], b[1])
 
     def observe(self, f: RowFollow, o: Observation | None, speed_mps: float, yaw_rad_s: float,
-                now_ns: int, engaged: bool, relock_near_m: float | None = None
-                ) -> tuple[RowFollow, list[Event], bool]:
+                now_ns: int, engaged: bool, relock_near_m: float | None = None,
+                hold_s: float | None = None) -> tuple[RowFollow, list[Event], bool]:
         """The lock after this tick's (usable) observation ``o``: (follow state,
         events, lock lost). ``relock_near_m``: where another source puts the vehicle
-        against the inter-row (fused: the RTK line), for a lock lost while engaged."""
+        against the inter-row (fused: the RTK line), for a lock lost while engaged.
+        Engaged, the lock is lost when vision disagrees for ``lost_after_s``, or when
+        the held estimate (``hold_s``) runs out while it disagrees."""
         cfg = self.cfg
         events: list[Event] = []
         lock, ok_ns = f.lock, f.ok_ns
         lost = False
+        why = ""
+        recent = f.recent
         if o is not None:
             assert o.line_offset_m is not None
             t = o.t_capture_ns if o.t_capture_ns is not None else now_ns
             lock = rowlock.predict(lock, t, speed_mps, yaw_rad_s)
+            prev = lock
             psi = None if o.heading_rad is None else -o.heading_rad
             x_meas = o.nav_point_m[0] if o.nav_point_m is not None else 0.0
             before = lock.disagree_since_ns
             lock, verdict = rowlock.measure(lock, -o.line_offset_m, psi, x_meas, t, engaged,
                                             cfg, self.w, self.x_axle, relock_near_m)
-            recent = f.recent
             if verdict.accepted:
                 ok_ns = now_ns
-                recent = (*f.recent, (lock.t_ns or t, lock.e_m, lock.psi_rad))[-ENGAGE_FRAMES:]
+                jumped = (not engaged and prev.locked
+                          and abs(lock.e_m - prev.e_m) > cfg.gate_row_fraction * self.w)
+                frame = (lock.t_ns or t, lock.e_m, lock.psi_rad)
+                # frames of another inter-row, or of before a jump, are no history
+                recent = (frame,) if jumped else (*recent, frame)[-ENGAGE_FRAMES:]
             elif engaged and before is None and lock.locked:
                 what = (f"an inter-row {verdict.residual_m * 100:+.0f} cm off the locked one"
                         if math.isfinite(verdict.residual_m) else "no plausible inter-row")
                 events.append(Event(now_ns, "row_rejected", Severity.WARNING,
                                     f"vision saw {what}: not followed"))
-            f = replace(f, recent=recent)
             if verdict.lost:
                 lost = True
-                events.append(Event(now_ns, "row_lock_lost", Severity.WARNING,
-                                    f"vision disagreed with the locked row for "
-                                    f"{cfg.lost_after_s:g} s"))
-                lock, ok_ns = rowlock.RowLock(), None
-                f = replace(f, recent=())
-        return replace(f, lock=lock, ok_ns=ok_ns), events, lost
+                why = f"vision disagreed with the locked row for {cfg.lost_after_s:g} s"
+        if (not lost and engaged and lock.locked and lock.disagree_since_ns is not None
+                and hold_s is not None and ok_ns is not None
+                and (now_ns - ok_ns) / 1e9 > hold_s):
+            lost = True
+            why = f"vision disagreed with the locked row until the {hold_s:g} s hold ran out"
+        if lost:
+            events.append(Event(now_ns, "row_lock_lost", Severity.WARNING, why))
+            lock, ok_ns, recent = rowlock.RowLock(), None, ()
+        return replace(f, lock=lock, ok_ns=ok_ns, recent=recent), events, lost
+
+    def settled(self, f: RowFollow, now_ns: int) -> int:
+        """How many of the lock's last frames are recent enough for the engage rules."""
+        return sum(1 for t, _, _ in f.recent
+                   if (now_ns - t) / 1e9 <= ENGAGE_FRAME_MAX_AGE_S)
 
     def fresh(self, f: RowFollow, now_ns: int, hold_s: float) -> bool:
         """The lock took a measurement within ``hold_s``."""
         return f.lock.locked and f.ok_ns is not None and (now_ns - f.ok_ns) / 1e9 <= hold_s
 
     def advance(self, f: RowFollow, speed_mps: float, wheel_deg: float, now_ns: int,
-                engaged: bool, pose: tuple[float, float] | None, why_no_pose: tuple[str, str]
+                engaged: bool, pose: tuple[float, float] | None, why_no_pose: tuple[str, str],
+                need_frames: bool = True
                 ) -> tuple[RowFollow, list[Event], tuple[tuple[str, str], ...]]:
         """The approach after this tick: (follow state, events, entry blockers).
 
         Engaged: the approach accepted at the engage runs on with the distance
         travelled, and ends (``row_acquired``) where its plan does. Not engaged:
         the engage rules on ``pose`` (offset m, heading rad against the locked
-        inter-row, now); no pose: ``why_no_pose`` blocks.
+        inter-row, now) and, when the pose is vision's (``need_frames``), on the
+        lock's last frames; no pose: ``why_no_pose`` blocks.
         """
         events: list[Event] = []
         approach, s_m, s_t = f.approach, f.s_m, f.s_t_ns
@@ -193,9 +215,10 @@ class RowFollower:
                 blockers = (("engage_rows_do_not_fit", self.fit),)
             elif pose is None:
                 blockers = (why_no_pose,)
-            elif len(f.recent) < ENGAGE_FRAMES:
-                blockers = (("row_lock_settling", f"the row lock has taken {len(f.recent)} of "
-                             f"the {ENGAGE_FRAMES} frames it needs"),)
+            elif need_frames and self.settled(f, now_ns) < ENGAGE_FRAMES:
+                blockers = (("row_lock_settling", f"the row lock has taken "
+                             f"{self.settled(f, now_ns)} of the {ENGAGE_FRAMES} frames it "
+                             f"needs within {ENGAGE_FRAME_MAX_AGE_S:g} s"),)
             elif abs(speed_mps) >= self.m.vehicle.min_engage_speed_mps:
                 # slower: the supervisor refuses anyway (speed_out_of_range); no plan
                 blockers, plan = self._rules(f, pose, speed_mps, wheel_deg, now_ns)
@@ -213,6 +236,8 @@ class RowFollower:
             return (p.refusal,), None
         yaw = control.yaw_rate(self.m.vehicle, speed_mps, wheel_deg)
         for t, e, psi in f.recent:
+            if (now_ns - t) / 1e9 > ENGAGE_FRAME_MAX_AGE_S:
+                continue
             old = rowlock.predict(rowlock.RowLock(True, e, psi, t), now_ns, speed_mps, yaw)
             q = rowlock.plan_approach(old.e_m, old.psi_rad, speed_mps, wheel_deg, self.m,
                                       self.w)
@@ -295,7 +320,8 @@ class VisionGuide(CheckedGuide):
         usable = (o if o is not None and o.found and o.line_offset_m is not None
                   and o.quality >= g.vision_min_quality else None)
         f0 = m.follow if m.follow is not None else RowFollow()
-        f, ev, lost = self.rows.observe(f0, usable, v, yaw, now_ns, engaged)
+        f, ev, lost = self.rows.observe(f0, usable, v, yaw, now_ns, engaged,
+                                        hold_s=g.vision_hold_s)
         fresh = self.rows.fresh(f, now_ns, g.vision_hold_s) and health.camera.alive
         pose = None
         if fresh:
@@ -332,6 +358,7 @@ class VisionGuide(CheckedGuide):
 # row: a larger bias is a filter that locked onto the wrong row, not a planting
 # offset. In edge mode the machine file has no row spacing: 30-inch corn's.
 BIAS_LIMIT_ROW_FRACTION = 0.25
+BIAS_SEEN_GAIN = 0.3  # the frames' implied bias, averaged (about 3 frames)
 EDGE_ROW_SPACING_M = 0.76
 BIAS_SIGMA_FLOOR_M = 1e-4  # a smaller (positive) sigma is raised to this: it would freeze the bias
 BIAS_SIGMA_MAX_M = 10.0  # FusionConfig.bias_prior_m's own maximum
@@ -472,6 +499,9 @@ class FusedMemory(GuidanceMemory):
     curvature_per_m: float = 0.0
     mode: str = "none"
     follow: RowFollow | None = None  # rows mode: the row lock and the approach
+    bias_out: bool = False  # vision disagreed with a healthy RTK about the row: not used
+    bias_at_engage: float | None = None  # the learned bias when this engagement began
+    bias_seen: float | None = None  # the bias the last frames imply (vision against RTK)
 
 
 class FusedGuide(_RtkBase):
@@ -556,6 +586,7 @@ class FusedGuide(_RtkBase):
         usable = (o is not None and o.found and o.line_offset_m is not None
                   and o.quality >= g.vision_min_quality)
         fol = mem.follow
+        bias_seen = mem.bias_seen if engaged else None
         shift_m = 0.0
         disagree: tuple[str, str] | None = None
         if self.rows is not None and fol is not None:
@@ -568,7 +599,33 @@ class FusedGuide(_RtkBase):
             events += ev
             usable = usable and fol.ok_ns == now_ns  # the lock took it
             shift_m = fol.lock.shift_rows * self.rows.w
-        if usable:
+        # vision and a healthy RTK fix disagree about the row: vision's rows more than the
+        # bias limit (a quarter of the spacing) from the RTK line, or the filter refusing
+        # a fixed, unjumped RTK fix again and again (vision dragged it away: a camera
+        # that moved). RTK keeps the row: vision is not used until the engagement ends
+        why_out = ""
+        if f.initialised and abs(f.x[2]) > self.bias_limit_m:
+            why_out = (f"vision's rows are {f.x[2] * 100:+.0f} cm from the RTK line, beyond "
+                       f"{self.bias_limit_m * 100:.0f} cm")
+        elif f.gated_rtk >= fc.max_gated and rr.usable and rr.reason == "ok":
+            why_out = "the filter, led by vision, refuses a fixed RTK fix"
+        elif (engaged and mem.bias_at_engage is not None and mem.bias_seen is not None
+              and abs(mem.bias_seen - mem.bias_at_engage) > fc.max_bias_change_m):
+            why_out = (f"the rows moved {(mem.bias_seen - mem.bias_at_engage) * 100:+.0f} cm "
+                       "against the RTK line since the engage")
+        bias_out = mem.bias_out or bool(why_out)
+        if bias_out and not mem.bias_out:
+            events.append(Event(now_ns, "row_lock_lost", Severity.WARNING,
+                                f"{why_out}: vision not used, RTK keeps the row"))
+            # the offset and the bias start again from RTK and the field's saved bias
+            # (the heading is kept: RTK may not measure it)
+            f = _reset_offset(_reset_bias(f, self.prior()))
+            if rr.usable and rr.new and rr.offset_m is not None:
+                f, _ = fusion.measure_rtk(f, fc, rr.offset_m, rr.heading_err_rad, rr.sigma_m)
+                rtk_good = now_ns
+        if bias_out and not engaged:
+            bias_out = False  # a new engagement: vision may join again
+        if usable and not bias_out:
             assert o is not None
             # the rows curve with the RTK line: take that curvature out of the
             # straight fit, or the bias learns the curve; and filter the line where
@@ -582,6 +639,13 @@ class FusedGuide(_RtkBase):
                     disagree = ("engage_rows_disagree_rtk",
                                 f"the inter-row the wheels are in is {rows_off:+d} rows from "
                                 "the one the RTK line leads along")
+            if rr.usable and rr.new and rr.offset_m is not None:
+                # the bias this frame alone implies (the RTK line's offset minus the rows'),
+                # averaged over a few frames: the rows moving against the line shows here
+                # long before the filter's slowly walking bias follows
+                now_bias = rr.offset_m - (e_vis - f.x[1] * xa)
+                bias_seen = (now_bias if bias_seen is None
+                             else bias_seen + BIAS_SEEN_GAIN * (now_bias - bias_seen))
             f0 = f
             f, ok = fusion.measure_vision(f, fc, e_vis, None if hd is None else -hd, o.quality,
                                           x_anchor_m=xa)
@@ -594,7 +658,7 @@ class FusedGuide(_RtkBase):
                   and f.gated_rtk < fc.max_gated and rr.reason != "rtk_position_jump"
                   and (rr.usable or rr.reason in ("rtk_jump_dropped",)))
         vis_ok = (vis_good is not None and now_ns - vis_good <= hold_v
-                  and f.gated_vision < fc.max_gated and health.camera.alive)
+                  and f.gated_vision < fc.max_gated and health.camera.alive and not bias_out)
         if f.gated_vision >= fc.max_gated and not rtk_ok:
             f = _reset_offset(f)  # vision alone disagrees with an old state: follow vision
         if f.gated_rtk >= fc.max_gated and not vis_ok:
@@ -617,12 +681,20 @@ class FusedGuide(_RtkBase):
             pose = (e - b, psi) if steerable else None
             fol, ev, blockers = self.rows.advance(
                 fol, v, wheel, now_ns, engaged, pose,
-                ("fused_not_ready", f"no source steers: {reason}"))
+                ("fused_not_ready", f"no source steers: {reason}"),
+                need_frames=mode in ("vision", "fused"))
             events += ev
             if disagree is not None and not engaged:
                 blockers = (*blockers, disagree)
             detail.update(row_lock=fol.lock, approach=fol.approach)
-        m = FusedMemory(vm, rm, f, rtk_good, vis_good, curv, mode, fol)
+        at_engage = (None if not engaged else mem.bias_at_engage
+                     if mem.bias_at_engage is not None else b if f.initialised else None)
+        if at_engage is None:
+            bias_seen = None
+        elif bias_seen is None:
+            bias_seen = at_engage
+        m = FusedMemory(vm, rm, f, rtk_good, vis_good, curv, mode, fol, bias_out, at_engage,
+                        bias_seen)
         if not steerable:
             return m, GuidanceEstimate(ok=False, mode="none", reason=reason,
                                        observation=o, events=tuple(events), detail=detail,
@@ -657,6 +729,15 @@ def _rtk_events(r: RtkReading, now_ns: int) -> tuple[Event, ...]:
         return (Event(now_ns, "rtk_position_jump", Severity.WARNING,
                       "GNSS position jumped twice in a row: RTK lost"),)
     return ()
+
+
+def _reset_bias(f: fusion.FilterState, prior: fusion.FilterState) -> fusion.FilterState:
+    """``f`` with the row-to-line bias and its variance back at the prior's."""
+    P = f.P
+    P[2, :] = 0.0
+    P[:, 2] = 0.0
+    P[2, 2] = prior.P[2, 2]
+    return replace(f, x=(f.x[0], f.x[1], prior.x[2]), p=tuple(P.reshape(-1).tolist()))
 
 
 def _reset_offset(f: fusion.FilterState) -> fusion.FilterState:

@@ -163,6 +163,9 @@ def measure(lock: RowLock, e_m: float, psi_rad: float | None, x_meas_m: float,
                       lock.rejected, None)
         return new, Verdict(True, k, 0.0, False)
     psi_p = lock.psi_rad
+    if psi_rad is not None and abs(psi_rad - psi_p) > math.radians(cfg.gate_heading_deg):
+        # a heading that jumped: taken, it would carry the lock sideways between frames
+        return _reject(lock, t_ns, True, 0, math.inf, cfg)
     if psi_rad is None:
         # only the line's position x_meas ahead is known (the vehicle is e + x tan(psi)
         # off it there): compare it there, and carry it back along the predicted heading
@@ -228,7 +231,9 @@ class Approach:
         S = self.length_m
         if s_m >= S:
             return 0.0, 0.0, 0.0
-        u = max(0.0, s_m) / S
+        if s_m < 0:  # before its start (an older frame): along the start's heading
+            return self.e0_m + self.m0 * s_m, self.m0, 0.0
+        u = s_m / S
         h0, d0, dd0, _, h1, d1, dd1, _ = _basis(u)
         return (self.e0_m * h0 + S * self.m0 * h1, self.e0_m * d0 / S + self.m0 * d1,
                 self.e0_m * dd0 / (S * S) + self.m0 * dd1 / S)
