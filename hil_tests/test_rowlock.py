@@ -456,8 +456,8 @@ def test_old_frames_are_no_history_for_the_engage_rules(soy: MachineConfig) -> N
     m = narrow(soy)
     # three clean frames, then rows gone for 2 s, then one frame with a tyre on the row
     obs = [rows_obs(-0.02, 0.0, s) for s in (1, 2, 3)] + [rows_obs(-0.21, 0.0, 14)]
-    from pipeline.guidance.guides import VisionGuide
     from drivers.samples import WheelAngle
+    from pipeline.guidance.guides import VisionGuide
     from pipeline.health import InputHealth
     from pipeline.inputs import Health, Inputs
     g = VisionGuide(m, Scripted(list(obs)))  # type: ignore[arg-type]
