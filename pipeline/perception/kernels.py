@@ -39,13 +39,104 @@ EMPTY = np.float32(-1e30)
 # --------------------------------------------------------------------------- pixel binning
 
 
-def _make_bin_loop(kind: int, op: int) -> Callable[..., tuple[int, int]]:
-    """The binning loop for one frame kind and op (both compile-time constants)."""
+#: a pixel the max loop does not bin gets this cell index (its scatter skips it)
+NO_CELL = -1
 
-    def bin_loop(frame: Any, table: Any, k_px_m: float, win: Any, base: Any, du: Any,
-                 tx: float, ty: float, tz: float, x0: float, y0: float, inv_x: float,
-                 inv_y: float, zmin: float, zmax: float, v0: int, v1: int, vstep: int,
-                 ulo: Any, uhi: Any, out: Any) -> tuple[int, int]:
+
+def _make_max_loop(kind: int) -> Callable[..., tuple[int, int]]:
+    """The elevation-map loop (``OP_MAX``) for one frame kind (a compile-time
+    constant), the same points and bits as :func:`_make_count_loop` would give.
+
+    Three passes per image row over the row's candidate span ``ulo[v] <= u <
+    uhi[v]``: z_c by table, division or as is (scalar: a table read is a
+    gather); then the window test, the point and its cell, branch-free so that
+    the compiler vectorises it (float32 throughout, counts summed as float32,
+    exact below 2**24 a row); then the max into the cells (scalar, skipping
+    :data:`NO_CELL`). Returns (pixels in their window, points binned).
+    """
+
+    def max_loop(frame: Any, table: Any, k_px_m: float, wlo: Any, whi: Any, us: Any,
+                 base: Any, du: Any, tx: float, ty: float, tz: float, x0: float, y0: float,
+                 inv_x: float, inv_y: float, zmin: float, zmax: float, v0: int, v1: int,
+                 vstep: int, ulo: Any, uhi: Any, out: Any) -> tuple[int, int]:
+        nl = out.shape[1]
+        fnf = np.float32(out.shape[0])
+        fnl = np.float32(nl)
+        flat = out.reshape(-1)
+        w = frame.shape[1]
+        zc_row = np.empty(w, np.float32)
+        cell_row = np.empty(w, np.int32)
+        z_row = np.empty(w, np.float32)
+        dx = du[0]
+        dy = du[1]
+        dz = du[2]
+        one = np.float32(1.0)
+        zero = np.float32(0.0)
+        no_cell = np.float32(NO_CELL)
+        valid = 0
+        binned = 0
+        for v in range(v0, v1, vstep):
+            a = ulo[v]
+            n = uhi[v] - a
+            if n <= 0:
+                continue
+            # views from 0: the compiler then knows that no index is negative
+            raw_v = frame[v, a:a + n]
+            lo_v = wlo[v, a:a + n]
+            hi_v = whi[v, a:a + n]
+            u_v = us[a:a + n]
+            zc_v = zc_row[:n]
+            cell_v = cell_row[:n]
+            z_v = z_row[:n]
+            for i in range(n):
+                if kind == KIND_TABLE:
+                    zc_v[i] = table[raw_v[i]]
+                elif kind == KIND_DISPARITY:
+                    zc_v[i] = k_px_m / raw_v[i]
+                else:
+                    zc_v[i] = raw_v[i]
+            bx = base[v, 0]
+            by = base[v, 1]
+            bz = base[v, 2]
+            n_valid = zero
+            n_binned = zero
+            for i in range(n):
+                raw = raw_v[i]
+                ok = (raw >= lo_v[i]) & (raw <= hi_v[i])
+                zc = zc_v[i]
+                fu = u_v[i]
+                z = tz + zc * (bz + fu * dz)
+                x = tx + zc * (bx + fu * dx)
+                y = ty + zc * (by + fu * dy)
+                fi = (x - x0) * inv_x
+                fj = (y - y0) * inv_y
+                inside = (ok & (z >= zmin) & (z <= zmax) & (fi >= 0) & (fi < fnf) & (fj >= 0)
+                          & (fj < fnl))
+                n_valid += one if ok else zero
+                n_binned += one if inside else zero
+                cell = np.floor(fi) * fnl + np.floor(fj)  # exact: integers below 2**24
+                cell_v[i] = np.int32(cell if inside else no_cell)
+                z_v[i] = z
+            valid += int(n_valid)
+            binned += int(n_binned)
+            for i in range(n):
+                k = cell_v[i]
+                if k != NO_CELL:
+                    flat[k] = max(flat[k], z_v[i])
+        return valid, binned
+
+    return max_loop
+
+
+def _make_count_loop(kind: int, op: int) -> Callable[..., tuple[int, int]]:
+    """The counting loop (``OP_COUNT``, ``OP_COUNT_RANGE2``) for one frame kind and op
+    (compile-time constants), one pass per pixel; the arguments of
+    :func:`_make_max_loop` (``us`` unused)."""
+
+    def count_loop(frame: Any, table: Any, k_px_m: float, wlo: Any, whi: Any, us: Any,
+                   base: Any, du: Any, tx: float, ty: float, tz: float, x0: float, y0: float,
+                   inv_x: float, inv_y: float, zmin: float, zmax: float, v0: int, v1: int,
+                   vstep: int, ulo: Any, uhi: Any, out: Any) -> tuple[int, int]:
         nf = out.shape[0]
         nl = out.shape[1]
         flat = out.reshape(-1)
@@ -60,7 +151,7 @@ def _make_bin_loop(kind: int, op: int) -> Callable[..., tuple[int, int]]:
             bz = base[v, 2]
             for u in range(ulo[v], uhi[v]):
                 raw = frame[v, u]
-                if raw < win[v, u, 0] or raw > win[v, u, 1]:
+                if raw < wlo[v, u] or raw > whi[v, u]:
                     continue
                 if kind == KIND_TABLE:
                     zc = table[raw]
@@ -78,37 +169,38 @@ def _make_bin_loop(kind: int, op: int) -> Callable[..., tuple[int, int]]:
                 if z >= zmin and z <= zmax and fi >= 0 and fi < nf and fj >= 0 and fj < nl:
                     k = int(fi) * nl + int(fj)
                     binned += 1
-                    if op == OP_MAX:
-                        flat[k] = max(flat[k], z)
-                    elif op == OP_COUNT:
+                    if op == OP_COUNT:
                         flat[k] += 1.0
                     else:
                         flat[k] += (x - tx) * (x - tx) + (y - ty) * (y - ty)
         return valid, binned
 
-    return bin_loop
+    return count_loop
 
 
 def _make_bin_parallel(inner: Callable[..., tuple[int, int]], op: int
                        ) -> Callable[..., tuple[int, int]]:
-    """Image rows dealt round-robin to ``outs.shape[0]`` threads, each into its own
-    map, then merged (max or sum) into ``out``."""
+    """Image rows dealt round-robin to ``parts.shape[0]`` threads, each into its own
+    map (filled here with the op's empty value), then merged (max or sum) into
+    ``out``: the same map whatever the thread count for max and counts."""
 
-    def bin_parallel(frame: Any, table: Any, k_px_m: float, win: Any, base: Any, du: Any,
-                     tx: float, ty: float, tz: float, x0: float, y0: float, inv_x: float,
-                     inv_y: float, zmin: float, zmax: float, v0: int, v1: int, ulo: Any,
-                     uhi: Any, outs: Any, out: Any) -> tuple[int, int]:
-        nt = outs.shape[0]
+    def bin_parallel(frame: Any, table: Any, k_px_m: float, wlo: Any, whi: Any, us: Any,
+                     base: Any, du: Any, tx: float, ty: float, tz: float, x0: float,
+                     y0: float, inv_x: float, inv_y: float, zmin: float, zmax: float, v0: int,
+                     v1: int, ulo: Any, uhi: Any, parts: Any, out: Any) -> tuple[int, int]:
+        nt = parts.shape[0]
         valid = np.zeros(nt, np.int64)
         binned = np.zeros(nt, np.int64)
         for c in prange(nt):
-            a, b = inner(frame, table, k_px_m, win, base, du, tx, ty, tz, x0, y0, inv_x,
-                         inv_y, zmin, zmax, v0 + c, v1, nt, ulo, uhi, outs[c])
+            part = parts[c]
+            part[:] = EMPTY if op == OP_MAX else 0.0
+            a, b = inner(frame, table, k_px_m, wlo, whi, us, base, du, tx, ty, tz, x0, y0,
+                         inv_x, inv_y, zmin, zmax, v0 + c, v1, nt, ulo, uhi, part)
             valid[c] = a
             binned[c] = b
         flat = out.reshape(-1)
         for c in range(nt):
-            part = outs[c].reshape(-1)
+            part = parts[c].reshape(-1)
             for k in range(flat.shape[0]):
                 if op == OP_MAX:
                     flat[k] = max(flat[k], part[k])
@@ -125,7 +217,8 @@ _BIN_JIT: dict[tuple[int, int, bool], Callable[..., tuple[int, int]]] = {}
 def _bin_jit(kind: int, op: int, parallel: bool = False) -> Callable[..., tuple[int, int]]:
     fn = _BIN_JIT.get((kind, op, parallel))
     if fn is None:
-        inner = jit(_make_bin_loop(kind, op), fastmath=True)
+        loop = _make_max_loop(kind) if op == OP_MAX else _make_count_loop(kind, op)
+        inner = jit(loop, fastmath=True)
         fn = jit_parallel(_make_bin_parallel(inner, op)) if parallel else inner
         _BIN_JIT[(kind, op, parallel)] = fn
     return fn
@@ -338,6 +431,10 @@ _search_jit = jit(_search_loop)
 # --------------------------------------------------------------------------- backends
 
 
+#: a compiled binning loop and the arguments it takes before the frame's own
+_BinCall = tuple[Callable[..., tuple[int, int]], tuple[Any, ...]]
+
+
 class Kernels:
     """One backend's kernels behind one interface (this one: numpy)."""
 
@@ -390,23 +487,38 @@ class NumbaKernels(Kernels):
     def __init__(self, threads: int = 1) -> None:
         self.threads = max(1, threads)
         self._parts: dict[tuple[int, ...], npt.NDArray[np.float32]] = {}
+        self._calls: dict[tuple[int, Any, float, float, int], tuple[Any, _BinCall]] = {}
 
-    def bin_points(self, frame: npt.NDArray[Any], unit: Any, proj: Any, cell_x: float,
-                   cell_y: float, op: int, out: npt.NDArray[np.float32]) -> tuple[int, int]:
+    def _bin_call(self, proj: Any, unit: Any, cell_x: float, cell_y: float, op: int
+                  ) -> _BinCall:
+        """The loop and its leading arguments for one projection, unit, cell size and
+        op, built once: the windows split into contiguous lo and hi, u as float32."""
+        key = (id(proj), unit, cell_x, cell_y, op)
+        got = self._calls.get(key)
+        if got is not None and got[0] is proj:
+            return got[1]
         kind, table, win = proj.windows(unit)
         t, b = proj.t32, proj.box
         f32 = np.float32
-        args = (frame, table, f32(proj.k_px_m), win, proj.base, proj.du, t[0], t[1], t[2],
+        us = np.arange(win.shape[1], dtype=np.float32)
+        args = (table, f32(proj.k_px_m), np.ascontiguousarray(win[..., 0]),
+                np.ascontiguousarray(win[..., 1]), us, proj.base, proj.du, t[0], t[1], t[2],
                 f32(b.x_min), f32(b.y_min), f32(1.0 / cell_x), f32(1.0 / cell_y),
                 f32(b.z_min), f32(b.z_max), proj.v0, proj.v1)
+        call = (_bin_jit(kind, op, self.threads > 1), args)
+        self._calls[key] = (proj, call)  # proj held, so that its id is not reused
+        return call
+
+    def bin_points(self, frame: npt.NDArray[Any], unit: Any, proj: Any, cell_x: float,
+                   cell_y: float, op: int, out: npt.NDArray[np.float32]) -> tuple[int, int]:
+        fn, args = self._bin_call(proj, unit, cell_x, cell_y, op)
         if self.threads == 1:
-            return _bin_jit(kind, op)(*args, 1, proj.ulo, proj.uhi, out)
+            return fn(frame, *args, 1, proj.ulo, proj.uhi, out)
         shape = (self.threads, *out.shape)
         parts = self._parts.get(shape)
         if parts is None:
             parts = self._parts[shape] = np.empty(shape, np.float32)
-        parts[:] = EMPTY if op == OP_MAX else 0.0
-        return _bin_jit(kind, op, True)(*args, proj.ulo, proj.uhi, parts, out)
+        return fn(frame, *args, proj.ulo, proj.uhi, parts, out)
 
     def median3(self, m: npt.NDArray[np.float32], raw: npt.NDArray[np.float64],
                 out: npt.NDArray[np.float64]) -> None:
