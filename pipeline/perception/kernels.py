@@ -268,38 +268,38 @@ def _median3_loop(m: Any, raw: Any, out: Any) -> None:
     """Median along axis 0 over the non-blank of (i-1, i, i+1); border cells use
     the neighbours they have; all blank stays blank (NaN). ``m`` is the map as
     built (float32, :data:`EMPTY` = blank); ``raw`` receives it as float64 with
-    NaN for blanks, ``out`` the smoothed map."""
+    NaN for blanks, ``out`` the smoothed map.
+
+    Branch-free over a map row, so that the compiler vectorises it: of two
+    non-blank cells the mean, of one the cell itself, both as the sum of the
+    non-blank (blanks as 0.0, which adds exactly: a height is never -0.0); of
+    three the min/max median."""
     nf = m.shape[0]
     nl = m.shape[1]
     for i in range(nf):
+        mi = m[i]
+        ri = raw[i]
         for j in range(nl):
-            raw[i, j] = m[i, j] if m[i, j] != EMPTY else np.nan
+            ri[j] = mi[j] if mi[j] != EMPTY else np.nan
+    blank = np.empty(nl)
+    blank[:] = np.nan
     for i in range(nf):
+        ra = raw[i]
+        rb = raw[i - 1] if i > 0 else blank
+        rc = raw[i + 1] if i + 1 < nf else blank
+        oi = out[i]
         for j in range(nl):
-            a = raw[i, j]
-            b = raw[i - 1, j] if i > 0 else np.nan
-            c = raw[i + 1, j] if i + 1 < nf else np.nan
-            n = 0
-            s0 = 0.0
-            s1 = 0.0
-            s2 = 0.0
-            for w in (b, a, c):
-                if w == w:
-                    if n == 0:
-                        s0 = w
-                    elif n == 1:
-                        s1 = w
-                    else:
-                        s2 = w
-                    n += 1
-            if n == 0:
-                out[i, j] = np.nan
-            elif n == 1:
-                out[i, j] = s0
-            elif n == 2:
-                out[i, j] = 0.5 * (s0 + s1)
-            else:
-                out[i, j] = max(min(s0, s1), min(max(s0, s1), s2))
+            a = ra[j]
+            b = rb[j]
+            c = rc[j]
+            va = a == a
+            vb = b == b
+            vc = c == c
+            n = np.int8(va) + np.int8(vb) + np.int8(vc)
+            total = (b if vb else 0.0) + (a if va else 0.0) + (c if vc else 0.0)
+            med = max(min(b, a), min(max(b, a), c))
+            mean = 0.5 * total if n == 2 else total
+            oi[j] = med if n == 3 else (mean if n > 0 else np.nan)
 
 
 _median3_jit = jit(_median3_loop)
