@@ -41,6 +41,8 @@ EMPTY = np.float32(-1e30)
 
 #: a pixel the max loop does not bin gets this cell index (its scatter skips it)
 NO_CELL = -1
+#: the max loop updates the cells of a row from this many stretches in turn
+SCATTER_WAYS = 4
 
 
 def _make_max_loop(kind: int) -> Callable[..., tuple[int, int]]:
@@ -52,7 +54,8 @@ def _make_max_loop(kind: int) -> Callable[..., tuple[int, int]]:
     gather); then the window test, the point and its cell, branch-free so that
     the compiler vectorises it (float32 throughout, counts summed as float32,
     exact below 2**24 a row); then the max into the cells (scalar, skipping
-    :data:`NO_CELL`). Returns (pixels in their window, points binned).
+    :data:`NO_CELL`; the max does not depend on the order). Returns (pixels in
+    their window, points binned).
     """
 
     def max_loop(frame: Any, table: Any, k_px_m: float, wlo: Any, whi: Any, us: Any,
@@ -119,7 +122,15 @@ def _make_max_loop(kind: int) -> Callable[..., tuple[int, int]]:
                 z_v[i] = z
             valid += int(n_valid)
             binned += int(n_binned)
-            for i in range(n):
+            # SCATTER_WAYS stretches of the row in turn: neighbouring pixels often
+            # share a cell, and one read-max-write would wait on the one before
+            q = n // SCATTER_WAYS
+            for i in range(q):
+                for s in range(SCATTER_WAYS):
+                    k = cell_v[i + s * q]
+                    if k != NO_CELL:
+                        flat[k] = max(flat[k], z_v[i + s * q])
+            for i in range(q * SCATTER_WAYS, n):
                 k = cell_v[i]
                 if k != NO_CELL:
                     flat[k] = max(flat[k], z_v[i])
@@ -488,21 +499,27 @@ class NumbaKernels(Kernels):
         self.threads = max(1, threads)
         self._parts: dict[tuple[int, ...], npt.NDArray[np.float32]] = {}
         self._calls: dict[tuple[int, Any, float, float, int], tuple[Any, _BinCall]] = {}
+        self._split: dict[tuple[int, Any], tuple[Any, npt.NDArray[Any], npt.NDArray[Any],
+                                                 npt.NDArray[np.float32]]] = {}
 
     def _bin_call(self, proj: Any, unit: Any, cell_x: float, cell_y: float, op: int
                   ) -> _BinCall:
         """The loop and its leading arguments for one projection, unit, cell size and
-        op, built once: the windows split into contiguous lo and hi, u as float32."""
+        op, built once; the windows split into contiguous lo and hi once per
+        projection and unit."""
         key = (id(proj), unit, cell_x, cell_y, op)
         got = self._calls.get(key)
         if got is not None and got[0] is proj:
             return got[1]
         kind, table, win = proj.windows(unit)
+        split = self._split.get((id(proj), unit))
+        if split is None or split[0] is not proj:
+            split = self._split[(id(proj), unit)] = (
+                proj, np.ascontiguousarray(win[..., 0]), np.ascontiguousarray(win[..., 1]),
+                np.arange(win.shape[1], dtype=np.float32))
         t, b = proj.t32, proj.box
         f32 = np.float32
-        us = np.arange(win.shape[1], dtype=np.float32)
-        args = (table, f32(proj.k_px_m), np.ascontiguousarray(win[..., 0]),
-                np.ascontiguousarray(win[..., 1]), us, proj.base, proj.du, t[0], t[1], t[2],
+        args = (table, f32(proj.k_px_m), *split[1:], proj.base, proj.du, t[0], t[1], t[2],
                 f32(b.x_min), f32(b.y_min), f32(1.0 / cell_x), f32(1.0 / cell_y),
                 f32(b.z_min), f32(b.z_max), proj.v0, proj.v1)
         call = (_bin_jit(kind, op, self.threads > 1), args)
