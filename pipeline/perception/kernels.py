@@ -272,6 +272,29 @@ def _bin_numpy(frame: Any, kind: int, table: Any, k_px_m: float, win: Any, base:
     return int(zc.size), int(keep.sum())
 
 
+# --------------------------------------------------------------------------- frame check
+
+
+def _any_nonzero_loop(a: Any) -> bool:
+    for v in range(a.shape[0]):
+        row = a[v]
+        for u in range(row.shape[0]):
+            if row[u] != 0:
+                return True
+    return False
+
+
+_any_nonzero_jit = jit(_any_nonzero_loop)
+
+
+def any_nonzero(a: npt.NDArray[Any]) -> bool:
+    """Whether any element of the 2-D array ``a`` is non-zero; compiled, it stops at
+    the first (numpy's ``any`` reads the whole frame)."""
+    if HAVE_NUMBA and a.ndim == 2:
+        return bool(_any_nonzero_jit(a))
+    return bool(a.any())
+
+
 # --------------------------------------------------------------------------- 1x3 median
 
 
@@ -568,6 +591,8 @@ def warm_up(k: Kernels, projections: tuple[Any, ...] = (), ops: tuple[int, ...] 
             ) -> None:
     """Compile (or load from the on-disk cache) what the service will call, so that
     the first tick does not pay for it."""
+    for proj in projections:  # check_frame's, whichever the backend
+        any_nonzero(np.zeros((proj.cal.height_px, proj.cal.width_px), np.uint16))
     if not isinstance(k, NumbaKernels):
         return
     from drivers.samples import DepthUnit

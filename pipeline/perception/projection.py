@@ -18,7 +18,7 @@ import numpy.typing as npt
 from drivers import geometry
 from drivers.samples import UNIT_DTYPES, CameraCalibration, DepthFrame, DepthUnit
 from drivers.settings import Mount
-from pipeline.perception.kernels import KIND_DEPTH, KIND_DISPARITY, KIND_TABLE
+from pipeline.perception.kernels import KIND_DEPTH, KIND_DISPARITY, KIND_TABLE, any_nonzero
 from pipeline.perception.observation import PerceptionInputError
 
 SUBPX = 8.0  # OAK-D subpixel disparity: 3 fractional bits
@@ -206,7 +206,7 @@ def check_frame(frame: DepthFrame, cal: CameraCalibration) -> None:
             raise PerceptionInputError("frame has NaN or inf pixels")
         if not (a > 0).any():
             raise PerceptionInputError("all pixels are invalid")
-    elif not a.any():
+    elif not any_nonzero(a):
         raise PerceptionInputError("all pixels are invalid")
 
 
