@@ -14,6 +14,11 @@ camera from a soybean field and a standing-corn block at 640x400 and
 1280x800. Each row checks that both give the same map (cells within 1 mm) or
 grid, and the same delay or edge column.
 
+Then where rows' time goes at 640x400 (soybean), on one and two threads: each
+stage of ``RowDetector.detect`` timed on its own, the stages and the whole
+call interleaved run by run, medians; "Python glue" is the whole call less
+the stages (detect's and maps()' own arrays, counts and the observation).
+
     python bench/perception.py [--runs 200] [--baseline-runs 15]
 """
 
@@ -44,7 +49,8 @@ from drivers.sim.field import Field, FieldSpec
 from drivers.sim.render import Pose, StereoRenderer
 from pipeline.config.machine import MachineConfig, load_machine
 from pipeline.perception.edge import EdgeDetector
-from pipeline.perception.kernels import backend, warm_up
+from pipeline.perception.kernels import EMPTY, OP_MAX, backend, warm_up
+from pipeline.perception.projection import check_frame
 from pipeline.perception.rows import RowDetector, crop_model, search_order
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -140,6 +146,53 @@ def baseline_edge(raw: np.ndarray, cal: CameraCalibration, m: MachineConfig
     return dens, float(np.argmax(gp) + lo)
 
 
+def rows_stages(det: RowDetector, fr: DepthFrame, runs: int) -> dict[str, float]:
+    """Median ms of each stage of ``det.detect(fr)`` (a frame where rows are found),
+    the stages and the whole call interleaved in every run."""
+    cfg, k, proj = det.cfg, det.k, det.proj
+    nf, nl = cfg.map_cells_forward, cfg.map_cells_lateral
+    obs = det.detect(fr)
+    acc = obs.detail.accepted
+    assert acc is not None, "the stage table needs a frame where rows are found"
+    m = np.full((nf, nl), EMPTY, np.float32)
+    smooth = obs.detail.smooth_map
+    order, rows = det.order, det.heading_rows
+    best, tau = np.empty(order.size), np.empty(order.size)
+
+    def binning() -> None:  # as maps() does it
+        out = np.full((nf, nl), EMPTY, np.float32)
+        k.bin_points(fr.data, fr.unit, proj, cfg.cell_m, cfg.cell_m, OP_MAX, out)
+
+    def median() -> None:
+        k.median3(m, np.empty((nf, nl)), np.empty((nf, nl)))
+
+    def search() -> None:
+        k.search(smooth, det.model, det.n_delays, det.min_valid, order, cfg.threshold, True,
+                 best, tau, det._c)
+
+    def heading_search() -> None:
+        k.search(smooth, det.model, det.n_delays, det.min_valid, rows, cfg.threshold, False,
+                 best, tau, det._c)
+
+    stages = {"input checks": partial(check_frame, fr, det.cal), "binning": binning,
+              "1x3 median": median, "correlation search": search,
+              "heading sections: correlation": heading_search,
+              "heading": partial(det.heading, smooth, acc), "detect": partial(det.detect, fr)}
+    k.bin_points(fr.data, fr.unit, proj, cfg.cell_m, cfg.cell_m, OP_MAX, m)
+    ts: dict[str, list[float]] = {name: [] for name in stages}
+    for _ in range(runs):
+        for name, fn in stages.items():
+            t0 = time.perf_counter()
+            fn()
+            ts[name].append(time.perf_counter() - t0)
+    ms = {name: float(np.median(v) * 1e3) for name, v in ts.items()}
+    ms["heading sections: line fit (Python)"] = (ms.pop("heading")
+                                                 - ms["heading sections: correlation"])
+    ms["Python glue"] = ms["detect"] - sum(v for n, v in ms.items() if n != "detect")
+    ms["detect"] = ms.pop("detect")
+    return ms
+
+
 def frames(m: MachineConfig, fld: Field, size: tuple[int, int], pose: Pose
            ) -> tuple[CameraCalibration, DepthFrame]:
     fb = m.camera.calibration.fallback
@@ -163,6 +216,7 @@ def main() -> None:
                            plant_height_m=2.4, plant_height_sd_m=0.15, canopy_width_m=0.55,
                            plant_spacing_m=0.2, edge_offset_m=3.04), seed=2)
     rows_out = []
+    stage_ms = {}
     for size in ((640, 400), (1280, 800)):
         cal, fr = frames(tractor, soy, size, Pose(10.0, 0.06, 0.0, 0.02))
         cfg = tractor.perception.rows
@@ -179,6 +233,8 @@ def main() -> None:
                                       tractor.camera.min_disparity_px, kern)
             results[name] = (median_ms(partial(det.detect, fr), a.runs),
                              median_ms(partial(search_only.detect, fr), a.runs), obs, det)
+            if size == (640, 400):
+                stage_ms[name] = rows_stages(det, fr, a.runs)
         base_ms = median_ms(partial(baseline_rows, fr.data, cal, tractor), a.baseline_runs)
         stat, bi, btau = baseline_rows(fr.data, cal, tractor)
         obs, det = results["1 thread"][2], results["1 thread"][3]
@@ -228,6 +284,16 @@ def main() -> None:
     print("same work: what the baseline does (rows: map, smoothing, centre-out search; edge:"
           " the whole method on 000's 37 x 50 grid); full: rows with the heading estimate.")
     print("goal: >= 50x at 640x400, single-threaded.")
+    print()
+    names = list(stage_ms)
+    print(f"{'rows 640x400: where detect() goes':44}" + "".join(f"{n:>19}" for n in names))
+    for stage in stage_ms[names[0]]:
+        cells = "".join(f"{stage_ms[n][stage]:10.3f} ms "
+                        f"{stage_ms[n][stage] / stage_ms[n]['detect']:5.0%}" for n in names)
+        print(f"{stage:44}{cells}")
+    print("binning: the map filled, pixels to points, the box test and the max per cell; 1x3 "
+          "median: with the raw map's NaN blanks; heading: the sections' correlation, then "
+          "the line through their points.")
 
 
 if __name__ == "__main__":
