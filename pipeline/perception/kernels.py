@@ -43,19 +43,22 @@ EMPTY = np.float32(-1e30)
 NO_CELL = -1
 #: the max loop updates the cells of a row from this many stretches in turn
 SCATTER_WAYS = 4
+#: float32 holds every integer up to this: the max loop's limit on cells and on pixels a row
+F32_EXACT_INT = 2**24
 
 
 def _make_max_loop(kind: int) -> Callable[..., tuple[int, int]]:
     """The elevation-map loop (``OP_MAX``) for one frame kind (a compile-time
-    constant), the same points and bits as :func:`_make_count_loop` would give.
+    constant): the points, cells and heights of the one-pass loop
+    (:func:`_make_count_loop`'s arithmetic), bit for bit.
 
     Three passes per image row over the row's candidate span ``ulo[v] <= u <
     uhi[v]``: z_c by table, division or as is (scalar: a table read is a
     gather); then the window test, the point and its cell, branch-free so that
-    the compiler vectorises it (float32 throughout, counts summed as float32,
-    exact below 2**24 a row); then the max into the cells (scalar, skipping
-    :data:`NO_CELL`; the max does not depend on the order). Returns (pixels in
-    their window, points binned).
+    the compiler vectorises it (float32 throughout; counts summed as float32
+    and cell numbers computed as float32, exact below :data:`F32_EXACT_INT`);
+    then the max into the cells (scalar, skipping :data:`NO_CELL`; the max does
+    not depend on the order). Returns (pixels in their window, points binned).
     """
 
     def max_loop(frame: Any, table: Any, k_px_m: float, wlo: Any, whi: Any, us: Any,
@@ -117,7 +120,7 @@ def _make_max_loop(kind: int) -> Callable[..., tuple[int, int]]:
                           & (fj < fnl))
                 n_valid += one if ok else zero
                 n_binned += one if inside else zero
-                cell = np.floor(fi) * fnl + np.floor(fj)  # exact: integers below 2**24
+                cell = np.floor(fi) * fnl + np.floor(fj)  # exact: below F32_EXACT_INT
                 cell_v[i] = np.int32(cell if inside else no_cell)
                 z_v[i] = z
             valid += int(n_valid)
@@ -551,6 +554,9 @@ class NumbaKernels(Kernels):
 
     def bin_points(self, frame: npt.NDArray[Any], unit: Any, proj: Any, cell_x: float,
                    cell_y: float, op: int, out: npt.NDArray[np.float32]) -> tuple[int, int]:
+        if op == OP_MAX and max(out.size, frame.shape[1]) > F32_EXACT_INT:
+            raise ValueError(f"the max loop counts cells and pixels a row in float32: at "
+                             f"most {F32_EXACT_INT}")
         fn, args = self._bin_call(proj, unit, cell_x, cell_y, op)
         if self.threads == 1:
             return fn(frame, *args, 1, proj.ulo, proj.uhi, out)
