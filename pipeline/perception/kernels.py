@@ -39,7 +39,7 @@ EMPTY = np.float32(-1e30)
 # --------------------------------------------------------------------------- pixel binning
 
 
-#: a pixel the max loop does not bin gets this cell index (its scatter skips it)
+#: a pixel the max loop does not bin gets this cell index (negative: its scatter skips it)
 NO_CELL = -1
 #: the max loop updates the cells of a row from this many stretches in turn
 SCATTER_WAYS = 4
@@ -128,14 +128,16 @@ def _make_max_loop(kind: int) -> Callable[..., tuple[int, int]]:
             # SCATTER_WAYS stretches of the row in turn: neighbouring pixels often
             # share a cell, and one read-max-write would wait on the one before
             q = n // SCATTER_WAYS
+            # (k >= 0 rather than k != NO_CELL: the compiler then drops the
+            # negative-index wrap-around of every update)
             for i in range(q):
                 for s in range(SCATTER_WAYS):
                     k = cell_v[i + s * q]
-                    if k != NO_CELL:
+                    if k >= 0:
                         flat[k] = max(flat[k], z_v[i + s * q])
             for i in range(q * SCATTER_WAYS, n):
                 k = cell_v[i]
-                if k != NO_CELL:
+                if k >= 0:
                     flat[k] = max(flat[k], z_v[i])
         return valid, binned
 
