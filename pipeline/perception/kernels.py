@@ -39,13 +39,120 @@ EMPTY = np.float32(-1e30)
 # --------------------------------------------------------------------------- pixel binning
 
 
-def _make_bin_loop(kind: int, op: int) -> Callable[..., tuple[int, int]]:
-    """The binning loop for one frame kind and op (both compile-time constants)."""
+#: a pixel the max loop does not bin gets this cell index (negative: its scatter skips it)
+NO_CELL = -1
+#: the max loop updates the cells of a row from this many stretches in turn
+SCATTER_WAYS = 4
+#: float32 holds every integer up to this: the max loop's limit on cells and on pixels a row
+F32_EXACT_INT = 2**24
 
-    def bin_loop(frame: Any, table: Any, k_px_m: float, win: Any, base: Any, du: Any,
-                 tx: float, ty: float, tz: float, x0: float, y0: float, inv_x: float,
-                 inv_y: float, zmin: float, zmax: float, v0: int, v1: int, vstep: int,
-                 ulo: Any, uhi: Any, out: Any) -> tuple[int, int]:
+
+def _make_max_loop(kind: int) -> Callable[..., tuple[int, int]]:
+    """The elevation-map loop (``OP_MAX``) for one frame kind (a compile-time
+    constant): the points, cells and heights of the one-pass loop
+    (:func:`_make_count_loop`'s arithmetic), bit for bit.
+
+    Three passes per image row over the row's candidate span ``ulo[v] <= u <
+    uhi[v]``: z_c by table, division or as is (scalar: a table read is a
+    gather); then the window test, the point and its cell, branch-free so that
+    the compiler vectorises it (float32 throughout; counts summed as float32
+    and cell numbers computed as float32, exact below :data:`F32_EXACT_INT`);
+    then the max into the cells (scalar, skipping :data:`NO_CELL`; the max does
+    not depend on the order). Returns (pixels in their window, points binned).
+    """
+
+    def max_loop(frame: Any, table: Any, k_px_m: float, wlo: Any, whi: Any, us: Any,
+                 base: Any, du: Any, tx: float, ty: float, tz: float, x0: float, y0: float,
+                 inv_x: float, inv_y: float, zmin: float, zmax: float, v0: int, v1: int,
+                 vstep: int, ulo: Any, uhi: Any, out: Any) -> tuple[int, int]:
+        nl = out.shape[1]
+        fnf = np.float32(out.shape[0])
+        fnl = np.float32(nl)
+        flat = out.reshape(-1)
+        w = frame.shape[1]
+        zc_row = np.empty(w, np.float32)
+        cell_row = np.empty(w, np.int32)
+        z_row = np.empty(w, np.float32)
+        dx = du[0]
+        dy = du[1]
+        dz = du[2]
+        one = np.float32(1.0)
+        zero = np.float32(0.0)
+        no_cell = np.float32(NO_CELL)
+        valid = 0
+        binned = 0
+        for v in range(v0, v1, vstep):
+            a = ulo[v]
+            n = uhi[v] - a
+            if n <= 0:
+                continue
+            # views from 0: the compiler then knows that no index is negative
+            raw_v = frame[v, a:a + n]
+            lo_v = wlo[v, a:a + n]
+            hi_v = whi[v, a:a + n]
+            u_v = us[a:a + n]
+            zc_v = zc_row[:n]
+            cell_v = cell_row[:n]
+            z_v = z_row[:n]
+            for i in range(n):
+                if kind == KIND_TABLE:
+                    zc_v[i] = table[raw_v[i]]
+                elif kind == KIND_DISPARITY:
+                    zc_v[i] = k_px_m / raw_v[i]
+                else:
+                    zc_v[i] = raw_v[i]
+            bx = base[v, 0]
+            by = base[v, 1]
+            bz = base[v, 2]
+            n_valid = zero
+            n_binned = zero
+            for i in range(n):
+                raw = raw_v[i]
+                ok = (raw >= lo_v[i]) & (raw <= hi_v[i])
+                zc = zc_v[i]
+                fu = u_v[i]
+                z = tz + zc * (bz + fu * dz)
+                x = tx + zc * (bx + fu * dx)
+                y = ty + zc * (by + fu * dy)
+                fi = (x - x0) * inv_x
+                fj = (y - y0) * inv_y
+                inside = (ok & (z >= zmin) & (z <= zmax) & (fi >= 0) & (fi < fnf) & (fj >= 0)
+                          & (fj < fnl))
+                n_valid += one if ok else zero
+                n_binned += one if inside else zero
+                cell = np.floor(fi) * fnl + np.floor(fj)  # exact: below F32_EXACT_INT
+                cell_v[i] = np.int32(cell if inside else no_cell)
+                z_v[i] = z
+            valid += int(n_valid)
+            binned += int(n_binned)
+            # SCATTER_WAYS stretches of the row in turn: neighbouring pixels often
+            # share a cell, and one read-max-write would wait on the one before
+            q = n // SCATTER_WAYS
+            # (k >= 0 rather than k != NO_CELL: the compiler then drops the
+            # negative-index wrap-around of every update)
+            for i in range(q):
+                for s in range(SCATTER_WAYS):
+                    k = cell_v[i + s * q]
+                    if k >= 0:
+                        flat[k] = max(flat[k], z_v[i + s * q])
+            for i in range(q * SCATTER_WAYS, n):
+                k = cell_v[i]
+                if k >= 0:
+                    flat[k] = max(flat[k], z_v[i])
+        return valid, binned
+
+    return max_loop
+
+
+def _make_count_loop(kind: int, op: int) -> Callable[..., tuple[int, int]]:
+    """The counting loop (``OP_COUNT``, ``OP_COUNT_RANGE2``) for one frame kind and op
+    (compile-time constants), one pass per pixel; the arguments of
+    :func:`_make_max_loop` (``us`` unused)."""
+
+    def count_loop(frame: Any, table: Any, k_px_m: float, wlo: Any, whi: Any, us: Any,
+                   base: Any, du: Any, tx: float, ty: float, tz: float, x0: float, y0: float,
+                   inv_x: float, inv_y: float, zmin: float, zmax: float, v0: int, v1: int,
+                   vstep: int, ulo: Any, uhi: Any, out: Any) -> tuple[int, int]:
         nf = out.shape[0]
         nl = out.shape[1]
         flat = out.reshape(-1)
@@ -60,7 +167,7 @@ def _make_bin_loop(kind: int, op: int) -> Callable[..., tuple[int, int]]:
             bz = base[v, 2]
             for u in range(ulo[v], uhi[v]):
                 raw = frame[v, u]
-                if raw < win[v, u, 0] or raw > win[v, u, 1]:
+                if raw < wlo[v, u] or raw > whi[v, u]:
                     continue
                 if kind == KIND_TABLE:
                     zc = table[raw]
@@ -78,37 +185,38 @@ def _make_bin_loop(kind: int, op: int) -> Callable[..., tuple[int, int]]:
                 if z >= zmin and z <= zmax and fi >= 0 and fi < nf and fj >= 0 and fj < nl:
                     k = int(fi) * nl + int(fj)
                     binned += 1
-                    if op == OP_MAX:
-                        flat[k] = max(flat[k], z)
-                    elif op == OP_COUNT:
+                    if op == OP_COUNT:
                         flat[k] += 1.0
                     else:
                         flat[k] += (x - tx) * (x - tx) + (y - ty) * (y - ty)
         return valid, binned
 
-    return bin_loop
+    return count_loop
 
 
 def _make_bin_parallel(inner: Callable[..., tuple[int, int]], op: int
                        ) -> Callable[..., tuple[int, int]]:
-    """Image rows dealt round-robin to ``outs.shape[0]`` threads, each into its own
-    map, then merged (max or sum) into ``out``."""
+    """Image rows dealt round-robin to ``parts.shape[0]`` threads, each into its own
+    map (filled here with the op's empty value), then merged (max or sum) into
+    ``out``: the same map whatever the thread count for max and counts."""
 
-    def bin_parallel(frame: Any, table: Any, k_px_m: float, win: Any, base: Any, du: Any,
-                     tx: float, ty: float, tz: float, x0: float, y0: float, inv_x: float,
-                     inv_y: float, zmin: float, zmax: float, v0: int, v1: int, ulo: Any,
-                     uhi: Any, outs: Any, out: Any) -> tuple[int, int]:
-        nt = outs.shape[0]
+    def bin_parallel(frame: Any, table: Any, k_px_m: float, wlo: Any, whi: Any, us: Any,
+                     base: Any, du: Any, tx: float, ty: float, tz: float, x0: float,
+                     y0: float, inv_x: float, inv_y: float, zmin: float, zmax: float, v0: int,
+                     v1: int, ulo: Any, uhi: Any, parts: Any, out: Any) -> tuple[int, int]:
+        nt = parts.shape[0]
         valid = np.zeros(nt, np.int64)
         binned = np.zeros(nt, np.int64)
         for c in prange(nt):
-            a, b = inner(frame, table, k_px_m, win, base, du, tx, ty, tz, x0, y0, inv_x,
-                         inv_y, zmin, zmax, v0 + c, v1, nt, ulo, uhi, outs[c])
+            part = parts[c]
+            part[:] = EMPTY if op == OP_MAX else 0.0
+            a, b = inner(frame, table, k_px_m, wlo, whi, us, base, du, tx, ty, tz, x0, y0,
+                         inv_x, inv_y, zmin, zmax, v0 + c, v1, nt, ulo, uhi, part)
             valid[c] = a
             binned[c] = b
         flat = out.reshape(-1)
         for c in range(nt):
-            part = outs[c].reshape(-1)
+            part = parts[c].reshape(-1)
             for k in range(flat.shape[0]):
                 if op == OP_MAX:
                     flat[k] = max(flat[k], part[k])
@@ -125,7 +233,8 @@ _BIN_JIT: dict[tuple[int, int, bool], Callable[..., tuple[int, int]]] = {}
 def _bin_jit(kind: int, op: int, parallel: bool = False) -> Callable[..., tuple[int, int]]:
     fn = _BIN_JIT.get((kind, op, parallel))
     if fn is None:
-        inner = jit(_make_bin_loop(kind, op), fastmath=True)
+        loop = _make_max_loop(kind) if op == OP_MAX else _make_count_loop(kind, op)
+        inner = jit(loop, fastmath=True)
         fn = jit_parallel(_make_bin_parallel(inner, op)) if parallel else inner
         _BIN_JIT[(kind, op, parallel)] = fn
     return fn
@@ -168,6 +277,29 @@ def _bin_numpy(frame: Any, kind: int, table: Any, k_px_m: float, win: Any, base:
     return int(zc.size), int(keep.sum())
 
 
+# --------------------------------------------------------------------------- frame check
+
+
+def _any_nonzero_loop(a: Any) -> bool:
+    for v in range(a.shape[0]):
+        row = a[v]
+        for u in range(row.shape[0]):
+            if row[u] != 0:
+                return True
+    return False
+
+
+_any_nonzero_jit = jit(_any_nonzero_loop)
+
+
+def any_nonzero(a: npt.NDArray[Any]) -> bool:
+    """Whether any element of the 2-D array ``a`` is non-zero; compiled, it stops at
+    the first (numpy's ``any`` reads the whole frame)."""
+    if HAVE_NUMBA and a.ndim == 2:
+        return bool(_any_nonzero_jit(a))
+    return bool(a.any())
+
+
 # --------------------------------------------------------------------------- 1x3 median
 
 
@@ -175,38 +307,38 @@ def _median3_loop(m: Any, raw: Any, out: Any) -> None:
     """Median along axis 0 over the non-blank of (i-1, i, i+1); border cells use
     the neighbours they have; all blank stays blank (NaN). ``m`` is the map as
     built (float32, :data:`EMPTY` = blank); ``raw`` receives it as float64 with
-    NaN for blanks, ``out`` the smoothed map."""
+    NaN for blanks, ``out`` the smoothed map.
+
+    Branch-free over a map row, so that the compiler vectorises it: of two
+    non-blank cells the mean, of one the cell itself, both as the sum of the
+    non-blank (blanks as 0.0, which adds exactly: a height is never -0.0); of
+    three the min/max median."""
     nf = m.shape[0]
     nl = m.shape[1]
     for i in range(nf):
+        mi = m[i]
+        ri = raw[i]
         for j in range(nl):
-            raw[i, j] = m[i, j] if m[i, j] != EMPTY else np.nan
+            ri[j] = mi[j] if mi[j] != EMPTY else np.nan
+    blank = np.empty(nl)
+    blank[:] = np.nan
     for i in range(nf):
+        ra = raw[i]
+        rb = raw[i - 1] if i > 0 else blank
+        rc = raw[i + 1] if i + 1 < nf else blank
+        oi = out[i]
         for j in range(nl):
-            a = raw[i, j]
-            b = raw[i - 1, j] if i > 0 else np.nan
-            c = raw[i + 1, j] if i + 1 < nf else np.nan
-            n = 0
-            s0 = 0.0
-            s1 = 0.0
-            s2 = 0.0
-            for w in (b, a, c):
-                if w == w:
-                    if n == 0:
-                        s0 = w
-                    elif n == 1:
-                        s1 = w
-                    else:
-                        s2 = w
-                    n += 1
-            if n == 0:
-                out[i, j] = np.nan
-            elif n == 1:
-                out[i, j] = s0
-            elif n == 2:
-                out[i, j] = 0.5 * (s0 + s1)
-            else:
-                out[i, j] = max(min(s0, s1), min(max(s0, s1), s2))
+            a = ra[j]
+            b = rb[j]
+            c = rc[j]
+            va = a == a
+            vb = b == b
+            vc = c == c
+            n = np.int8(va) + np.int8(vb) + np.int8(vc)
+            total = (b if vb else 0.0) + (a if va else 0.0) + (c if vc else 0.0)
+            med = max(min(b, a), min(max(b, a), c))
+            mean = 0.5 * total if n == 2 else total
+            oi[j] = med if n == 3 else (mean if n > 0 else np.nan)
 
 
 _median3_jit = jit(_median3_loop)
@@ -338,6 +470,10 @@ _search_jit = jit(_search_loop)
 # --------------------------------------------------------------------------- backends
 
 
+#: a compiled binning loop and the arguments it takes before the frame's own
+_BinCall = tuple[Callable[..., tuple[int, int]], tuple[Any, ...]]
+
+
 class Kernels:
     """One backend's kernels behind one interface (this one: numpy)."""
 
@@ -390,23 +526,47 @@ class NumbaKernels(Kernels):
     def __init__(self, threads: int = 1) -> None:
         self.threads = max(1, threads)
         self._parts: dict[tuple[int, ...], npt.NDArray[np.float32]] = {}
+        self._calls: dict[tuple[int, Any, float, float, int], tuple[Any, _BinCall]] = {}
+        self._split: dict[tuple[int, Any], tuple[Any, npt.NDArray[Any], npt.NDArray[Any],
+                                                 npt.NDArray[np.float32]]] = {}
+
+    def _bin_call(self, proj: Any, unit: Any, cell_x: float, cell_y: float, op: int
+                  ) -> _BinCall:
+        """The loop and its leading arguments for one projection, unit, cell size and
+        op, built once; the windows split into contiguous lo and hi once per
+        projection and unit."""
+        key = (id(proj), unit, cell_x, cell_y, op)
+        got = self._calls.get(key)
+        if got is not None and got[0] is proj:
+            return got[1]
+        kind, table, win = proj.windows(unit)
+        split = self._split.get((id(proj), unit))
+        if split is None or split[0] is not proj:
+            split = self._split[(id(proj), unit)] = (
+                proj, np.ascontiguousarray(win[..., 0]), np.ascontiguousarray(win[..., 1]),
+                np.arange(win.shape[1], dtype=np.float32))
+        t, b = proj.t32, proj.box
+        f32 = np.float32
+        args = (table, f32(proj.k_px_m), *split[1:], proj.base, proj.du, t[0], t[1], t[2],
+                f32(b.x_min), f32(b.y_min), f32(1.0 / cell_x), f32(1.0 / cell_y),
+                f32(b.z_min), f32(b.z_max), proj.v0, proj.v1)
+        call = (_bin_jit(kind, op, self.threads > 1), args)
+        self._calls[key] = (proj, call)  # proj held, so that its id is not reused
+        return call
 
     def bin_points(self, frame: npt.NDArray[Any], unit: Any, proj: Any, cell_x: float,
                    cell_y: float, op: int, out: npt.NDArray[np.float32]) -> tuple[int, int]:
-        kind, table, win = proj.windows(unit)
-        t, b = proj.t32, proj.box
-        f32 = np.float32
-        args = (frame, table, f32(proj.k_px_m), win, proj.base, proj.du, t[0], t[1], t[2],
-                f32(b.x_min), f32(b.y_min), f32(1.0 / cell_x), f32(1.0 / cell_y),
-                f32(b.z_min), f32(b.z_max), proj.v0, proj.v1)
+        if op == OP_MAX and max(out.size, frame.shape[1]) > F32_EXACT_INT:
+            raise ValueError(f"the max loop counts cells and pixels a row in float32: at "
+                             f"most {F32_EXACT_INT}")
+        fn, args = self._bin_call(proj, unit, cell_x, cell_y, op)
         if self.threads == 1:
-            return _bin_jit(kind, op)(*args, 1, proj.ulo, proj.uhi, out)
+            return fn(frame, *args, 1, proj.ulo, proj.uhi, out)
         shape = (self.threads, *out.shape)
         parts = self._parts.get(shape)
         if parts is None:
             parts = self._parts[shape] = np.empty(shape, np.float32)
-        parts[:] = EMPTY if op == OP_MAX else 0.0
-        return _bin_jit(kind, op, True)(*args, proj.ulo, proj.uhi, parts, out)
+        return fn(frame, *args, proj.ulo, proj.uhi, parts, out)
 
     def median3(self, m: npt.NDArray[np.float32], raw: npt.NDArray[np.float64],
                 out: npt.NDArray[np.float64]) -> None:
@@ -439,6 +599,8 @@ def warm_up(k: Kernels, projections: tuple[Any, ...] = (), ops: tuple[int, ...] 
             ) -> None:
     """Compile (or load from the on-disk cache) what the service will call, so that
     the first tick does not pay for it."""
+    for proj in projections:  # check_frame's, whichever the backend
+        any_nonzero(np.zeros((proj.cal.height_px, proj.cal.width_px), np.uint16))
     if not isinstance(k, NumbaKernels):
         return
     from drivers.samples import DepthUnit
