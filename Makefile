@@ -74,6 +74,7 @@ mutation: $(VENV)/.test
 bench: $(VENV)/.test system-deps
 	$(PY) bench/loop.py
 	$(PY) bench/perception.py
+	$(PY) bench/rowlock.py
 	$(PY) bench/daemon_loss.py --runs 5
 	$(PY) bench/shutdown.py --runs 5
 
