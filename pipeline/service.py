@@ -33,6 +33,7 @@ from drivers.base import GnssReceiver, SteeringVCU, StereoCamera, WheelAngleSens
 from drivers.clock import Clock
 from drivers.errors import DriverError
 from drivers.samples import SteeringCommand
+from pipeline.guidance.guides import RowFollower
 from pipeline.notify import Notifier
 from pipeline.ratekeeper import RateKeeper
 from pipeline.safety import SupervisorState
@@ -246,14 +247,14 @@ class Service:
 
     def _row_status(self, out: Outputs) -> str:
         """The row lock and the engage limits at this speed (rows mode), or ""."""
-        limits = getattr(self.pipeline.guide, "engage_limits", None)
-        if not callable(limits) or getattr(self.pipeline.guide, "rows", None) is None:
+        rows = getattr(self.pipeline.guide, "rows", None)
+        if not isinstance(rows, RowFollower):
             return ""  # no rows: no row lock
         d = out.guidance.detail if isinstance(out.guidance.detail, dict) else {}
         lock = d.get("row_lock")
         txt = " row=" + ("-" if lock is None or not lock.locked else
                          f"locked({lock.accepted} taken/{lock.rejected} rejected)")
-        h_deg, o_m = limits(out.speed_mps or 0.0)
+        h_deg, o_m = rows.limits(out.speed_mps or 0.0)
         return f"{txt} engage_within=+-{h_deg:.1f}deg/+-{o_m:.2f}m"
 
     def run(self, duration_s: float | None = None, install_signals: bool = True) -> int:

@@ -190,7 +190,6 @@ class SimRun:
                                recorder=self.recorder)
         self.ticks = TickLog()
         self.hang_ends_ns: list[int] = []
-        self.plants_run_over_engaged = 0  # set by metrics(): under a tyre while ENGAGED
         self.service.hooks.append(self._on_tick)
         if self.machine.guidance.rtk.record_path is not None:
             self.service.hooks.append(PathRecorder(self.machine.guidance.rtk.record_path,
@@ -315,15 +314,16 @@ def _lateral_errors(run: SimRun) -> tuple[np.ndarray, np.ndarray]:
     return np.array(dist), np.array(err)
 
 
-def _run_over(run: SimRun) -> tuple[int, float | None]:
-    """Crop plants under a tyre, and the smallest tyre-to-row clearance (m)."""
+def _run_over(run: SimRun) -> tuple[int, int, float | None]:
+    """Crop plants under a tyre, those of them while ENGAGED, and the smallest
+    tyre-to-row clearance (m)."""
     from scipy.spatial import cKDTree
 
     w = run.world
     plants: Plants = w.field.plants
     crop = plants.row != Plants.WEED_ROW
     if not crop.any():
-        return 0, None
+        return 0, 0, None
     pts = np.column_stack([plants.x[crop], plants.y[crop]])
     odo = np.array(w.truth.odo)
     after = odo >= SETTLE_M
@@ -337,7 +337,7 @@ def _run_over(run: SimRun) -> tuple[int, float | None]:
         keep[list(cut)] = False
         pts = pts[keep]
         if not len(pts):
-            return 0, None
+            return 0, 0, None
     tree = cKDTree(pts)
     wheels = w.truth.wheels(w.geometry)  # (n, 8)
     r = w.tyre_width_m / 2 + STEM_RADIUS_M
@@ -354,7 +354,6 @@ def _run_over(run: SimRun) -> tuple[int, float | None]:
             hit.update(idx)
         for idx in tree.query_ball_point(wheels[after & engaged][:, 2 * k: 2 * k + 2], r):
             hit_engaged.update(idx)
-    run.plants_run_over_engaged = len(hit_engaged)
     # clearance: tyre edge to the nearest row line (rows planted along the path)
     clear = math.inf
     sp = w.spec.field.row_spacing_m
@@ -371,7 +370,7 @@ def _run_over(run: SimRun) -> tuple[int, float | None]:
             clear = min(clear, nearest - w.tyre_width_m / 2)
     if w.spec.field.edge_offset_m is not None:
         clear = math.inf  # a combine runs over cut rows: no clearance to keep
-    return len(hit), (None if not math.isfinite(clear) else clear)
+    return len(hit), len(hit_engaged), (None if not math.isfinite(clear) else clear)
 
 
 ACK_TO_ENGAGE_S = 0.6  # the simulated operator's second press after acknowledging
@@ -589,7 +588,7 @@ def metrics(run: SimRun) -> dict[str, Any]:
     dis = sum(1 for a, b in zip(engaged[first:], engaged[first + 1:], strict=False) if a and not b)
     n_after = max(1, len(t.found) - first)
     avail = sum(t.found[first:]) / n_after if t.found else 0.0
-    run_over, clearance = _run_over(run)
+    run_over, run_over_engaged, clearance = _run_over(run)
     out: dict[str, Any] = {
         "rms_m": float(np.sqrt(np.mean(e ** 2))) if e.size else None,
         "mean_m": float(np.mean(e)) if e.size else None,
@@ -598,7 +597,7 @@ def metrics(run: SimRun) -> dict[str, Any]:
         "max_abs_m": float(np.max(np.abs(e))) if e.size else None,
         "rms_vs_rows_m": float(np.sqrt(np.mean(e_rows ** 2))) if e_rows.size else None,
         "plants_run_over": run_over,
-        "plants_run_over_engaged": run.plants_run_over_engaged,
+        "plants_run_over_engaged": run_over_engaged,
         "min_row_clearance_m": clearance,
         "vision_availability": round(float(avail), 4),
         "disengagements": dis,

@@ -130,6 +130,7 @@ class World:
         self.renderer = StereoRenderer(cal, self.camera_mount, noise_px=spec.camera_noise_px,
                                        min_disparity_px=min_disparity_px, seed=spec.seed,
                                        render_scale=spec.render_scale)
+        self._mount_t = self.renderer.t_mount.copy()  # camera_shift moves it from here
         self.plane = TangentPlane(*FIELD_ORIGIN)
         self.gnss = SimGnss(clock, self.plane, antenna, self.pose_speed_at, spec.seed,
                             spec.gnss_rtk_sigma_m, spec.gnss_dual_antenna)
@@ -238,12 +239,11 @@ class World:
             # it sees the rows moved
             r = self.renderer
             if on:
-                self._mount_t = r.t_mount.copy()
                 if f.ramp:
                     self.faults.camera_creep = (f.value, self.clock.now_ns)
                 else:
                     r.t_mount = r.t_mount + np.array([0.0, f.value, 0.0])
-            elif hasattr(self, "_mount_t"):
+            else:
                 r.t_mount = self._mount_t
                 self.faults.camera_creep = None
         elif kind == "rtk_float":

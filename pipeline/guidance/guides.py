@@ -165,9 +165,9 @@ class RowFollower:
             if verdict.lost:
                 lost = True
                 why = f"vision disagreed with the locked row for {cfg.lost_after_s:g} s"
-        if (not lost and engaged and lock.locked and lock.disagree_since_ns is not None
-                and hold_s is not None and ok_ns is not None
-                and (now_ns - ok_ns) / 1e9 > hold_s):
+        if (not lost and engaged and lock.disagree_since_ns is not None
+                and hold_s is not None and not self.fresh(replace(f, lock=lock, ok_ns=ok_ns),
+                                                          now_ns, hold_s)):
             lost = True
             why = f"vision disagreed with the locked row until the {hold_s:g} s hold ran out"
         if lost:
@@ -175,10 +175,10 @@ class RowFollower:
             lock, ok_ns, recent = rowlock.RowLock(), None, ()
         return replace(f, lock=lock, ok_ns=ok_ns, recent=recent), events, lost
 
-    def settled(self, f: RowFollow, now_ns: int) -> int:
-        """How many of the lock's last frames are recent enough for the engage rules."""
-        return sum(1 for t, _, _ in f.recent
-                   if (now_ns - t) / 1e9 <= ENGAGE_FRAME_MAX_AGE_S)
+    @staticmethod
+    def recent(f: RowFollow, now_ns: int) -> list[tuple[int, float, float]]:
+        """The lock's last frames young enough for the engage rules."""
+        return [fr for fr in f.recent if (now_ns - fr[0]) / 1e9 <= ENGAGE_FRAME_MAX_AGE_S]
 
     def fresh(self, f: RowFollow, now_ns: int, hold_s: float) -> bool:
         """The lock took a measurement within ``hold_s``."""
@@ -215,10 +215,10 @@ class RowFollower:
                 blockers = (("engage_rows_do_not_fit", self.fit),)
             elif pose is None:
                 blockers = (why_no_pose,)
-            elif need_frames and self.settled(f, now_ns) < ENGAGE_FRAMES:
+            elif need_frames and len(self.recent(f, now_ns)) < ENGAGE_FRAMES:
                 blockers = (("row_lock_settling", f"the row lock has taken "
-                             f"{self.settled(f, now_ns)} of the {ENGAGE_FRAMES} frames it "
-                             f"needs within {ENGAGE_FRAME_MAX_AGE_S:g} s"),)
+                             f"{len(self.recent(f, now_ns))} of the {ENGAGE_FRAMES} frames "
+                             f"it needs within {ENGAGE_FRAME_MAX_AGE_S:g} s"),)
             elif abs(speed_mps) >= self.m.vehicle.min_engage_speed_mps:
                 # slower: the supervisor refuses anyway (speed_out_of_range); no plan
                 blockers, plan = self._rules(f, pose, speed_mps, wheel_deg, now_ns)
@@ -235,9 +235,7 @@ class RowFollower:
         if p.refusal is not None:
             return (p.refusal,), None
         yaw = control.yaw_rate(self.m.vehicle, speed_mps, wheel_deg)
-        for t, e, psi in f.recent:
-            if (now_ns - t) / 1e9 > ENGAGE_FRAME_MAX_AGE_S:
-                continue
+        for t, e, psi in self.recent(f, now_ns):
             old = rowlock.predict(rowlock.RowLock(True, e, psi, t), now_ns, speed_mps, yaw)
             q = rowlock.plan_approach(old.e_m, old.psi_rad, speed_mps, wheel_deg, self.m,
                                       self.w)
@@ -278,11 +276,6 @@ class VisionGuide(CheckedGuide):
         self.steer = Steerer(machine)
         self.rows = (RowFollower(machine) if machine.perception.mode == "rows"
                      and machine.perception.rows is not None else None)
-
-    def engage_limits(self, speed_mps: float) -> tuple[float, float]:
-        """The largest heading (deg) and offset (m) an engage may start from at
-        this speed (rows mode; (0, 0) otherwise): for the status line."""
-        return (0.0, 0.0) if self.rows is None else self.rows.limits(speed_mps)
 
     def initial(self) -> GuidanceMemory:
         return VisionMemory(follow=RowFollow() if self.rows is not None else None)
@@ -512,11 +505,6 @@ class FusedGuide(_RtkBase):
         self.detector = detector
         self.rows = (RowFollower(machine) if machine.perception.mode == "rows"
                      and machine.perception.rows is not None else None)
-
-    def engage_limits(self, speed_mps: float) -> tuple[float, float]:
-        """The largest heading (deg) and offset (m) an engage may start from at
-        this speed (rows mode; (0, 0) otherwise): for the status line."""
-        return (0.0, 0.0) if self.rows is None else self.rows.limits(speed_mps)
 
     def initial(self) -> GuidanceMemory:
         return FusedMemory(filt=self.prior(),

@@ -152,16 +152,12 @@ def measure(lock: RowLock, e_m: float, psi_rad: float | None, x_meas_m: float,
         k = round((e_m - relock_near_m) / w)
         if abs(e_m - k * w - relock_near_m) > cfg.gate_row_fraction * w:
             return lock, Verdict(False, k, e_m - k * w - relock_near_m, False)
-        new = RowLock(True, e_m - k * w, psi_rad, t_ns, t_ns, k, lock.accepted + 1,
-                      lock.rejected, None)
-        return new, Verdict(True, k, 0.0, False)
+        return _lock_on(lock, e_m, psi_rad, t_ns, k, w)
     if not engaged:
         if psi_rad is None:
             return lock, Verdict(False, 0, 0.0, False)
-        k = nearest_axle_shift(e_m, psi_rad, x_axle_m, w)
-        new = RowLock(True, e_m - k * w, psi_rad, t_ns, t_ns, k, lock.accepted + 1,
-                      lock.rejected, None)
-        return new, Verdict(True, k, 0.0, False)
+        return _lock_on(lock, e_m, psi_rad, t_ns, nearest_axle_shift(e_m, psi_rad, x_axle_m, w),
+                        w)
     psi_p = lock.psi_rad
     if psi_rad is not None and abs(psi_rad - psi_p) > math.radians(cfg.gate_heading_deg):
         # a heading that jumped: taken, it would carry the lock sideways between frames
@@ -182,6 +178,14 @@ def measure(lock: RowLock, e_m: float, psi_rad: float | None, x_meas_m: float,
                       disagree_since_ns=None)
         return new, Verdict(True, k, resid, False)
     return _reject(lock, t_ns, True, k, resid, cfg)
+
+
+def _lock_on(lock: RowLock, e_m: float, psi_rad: float, t_ns: int, k: int, w: float
+             ) -> tuple[RowLock, Verdict]:
+    """A new lock on the inter-row ``k`` spacings from the measured one."""
+    new = RowLock(True, e_m - k * w, psi_rad, t_ns, t_ns, k, lock.accepted + 1,
+                  lock.rejected, None)
+    return new, Verdict(True, k, 0.0, False)
 
 
 def _reject(lock: RowLock, t_ns: int, counts: bool, k: int, resid: float,
@@ -312,7 +316,7 @@ def plan_approach(e_m: float, psi_rad: float, speed_mps: float, wheel_deg: float
     now = tyre_violation(e_m, psi_rad, tys)
     if now is not None:
         return Plan(None, ("engage_tyre_on_row",
-                           f"the {now[0]} tyre's edge is {_clear_cm(now[1], cfg)} from the row "
+                           f"the {now[0]} tyre's edge is {_clearance(now[1], cfg)} from the row "
                            f"({cfg.tyre_clearance_m * 1000:.0f} mm needed): line up between "
                            "the rows"))
     L = v.wheelbase_m
@@ -323,7 +327,6 @@ def plan_approach(e_m: float, psi_rad: float, speed_mps: float, wheel_deg: float
     m0 = math.tan(psi_rad)
     ratio = (cfg.acquire_max_m / cfg.acquire_min_m) ** (1.0 / (APPROACH_CANDIDATES - 1))
     touched: tuple[str, float, float] | None = None
-    dynamic_ok = False
     tried = 0
     for i in range(APPROACH_CANDIDATES):
         S = cfg.acquire_min_m * ratio ** i
@@ -333,7 +336,6 @@ def plan_approach(e_m: float, psi_rad: float, speed_mps: float, wheel_deg: float
             worst_j = max(worst_j, abs(e_m * b[3] / (S * S * S) + m0 * b[7] / (S * S)))
         if worst_k > k_max or vv * worst_j > rate:
             continue
-        dynamic_ok = True
         tried += 1
         hit = closed_loop(Approach(e_m, m0, S), speed_mps, wheel_deg, machine, tys)
         if hit is None:
@@ -342,7 +344,7 @@ def plan_approach(e_m: float, psi_rad: float, speed_mps: float, wheel_deg: float
             touched = (hit[0], hit[1], S)
         if tried >= SIM_CANDIDATES:
             break
-    if not dynamic_ok:
+    if tried == 0:  # no length within the curvature and rate limits
         return Plan(None, ("engage_approach_too_long",
                            f"from {e_m * 100:+.0f} cm and {math.degrees(psi_rad):+.1f} deg the "
                            f"approach at {vv:.1f} m/s needs more than {cfg.acquire_max_m:g} m"))
@@ -350,11 +352,11 @@ def plan_approach(e_m: float, psi_rad: float, speed_mps: float, wheel_deg: float
     return Plan(None, ("engage_approach_touches",
                        f"from {e_m * 100:+.0f} cm and {math.degrees(psi_rad):+.1f} deg at "
                        f"{vv:.1f} m/s the approach ({touched[2]:.0f} m) brings the "
-                       f"{touched[0]} tyre's edge {_clear_cm(touched[1], cfg)} from the row "
+                       f"{touched[0]} tyre's edge {_clearance(touched[1], cfg)} from the row "
                        f"({cfg.tyre_clearance_m * 1000:.0f} mm needed)"))
 
 
-def _clear_cm(over_m: float, cfg: RowLockConfig) -> str:
+def _clearance(over_m: float, cfg: RowLockConfig) -> str:
     """A tyre's edge against the row line, for a message: whole millimetres,
     rounded toward the row, so a refusal never reads as enough."""
     d = math.floor((cfg.tyre_clearance_m - over_m) * 1000 + MM_ROUNDING)
