@@ -51,7 +51,6 @@ class Observation:
     reason: str = field(default="ok", metadata={"recorded": False})
 
 
-REASON_OK = "ok"
 #: why the row detector found nothing, in the order it tests them: no cross-section
 #: has enough filled cells for one window; the map is covered by crop (a closed
 #: canopy: no troughs between the rows); the height spread across the rows is
