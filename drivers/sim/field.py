@@ -186,7 +186,13 @@ def plant_rows(spec: FieldSpec, path: CentrePath, rng: np.random.Generator,
             keep &= ~((s_all >= g0) & (s_all < g0 + spec.gap_length_m))
     for g0, g1 in spec.gaps:
         keep &= ~((s_all >= g0) & (s_all < g1))
-    xs, ys, hs, rs, rows, ss = [], [], [], [], [], []
+    xs: list[F64] = []
+    ys: list[F64] = []
+    hs: list[F64] = []
+    rs: list[F64] = []
+    rows: list[npt.NDArray[np.int32]] = []
+    ss: list[F64] = []
+    columns: tuple[list[Any], ...] = (xs, ys, hs, rs, rows, ss)
     half = spec.canopy_width_m / 2
     floor = min(PLANT_FLOOR_M, 0.5 * spec.plant_height_m)
     missing = set(spec.missing_rows)
@@ -216,8 +222,7 @@ def plant_rows(spec: FieldSpec, path: CentrePath, rng: np.random.Generator,
         # between rows: centred on an inter-row line, away from the crop
         lane = rng.integers(-n_rows + 1, n_rows, n) * spec.row_spacing_m
         lat = lane + rng.uniform(-0.15, 0.15, n) * spec.row_spacing_m
-        for a, b in zip((xs, ys, hs, rs, rows, ss), _weeds(spec, path, rng, ws, lat),
-                        strict=True):
+        for a, b in zip(columns, _weeds(spec, path, rng, ws, lat), strict=True):
             a.append(b)
     if spec.weeds_in_rows_per_m2 > 0:
         r2 = rng if rng_in_rows is None else rng_in_rows
@@ -227,8 +232,7 @@ def plant_rows(spec: FieldSpec, path: CentrePath, rng: np.random.Generator,
         # within a row: the centre anywhere across the row's band (its canopy width)
         lat = ((r2.integers(-n_rows, n_rows, n) + 0.5) * spec.row_spacing_m
                + r2.uniform(-half, half, n))
-        for a, b in zip((xs, ys, hs, rs, rows, ss), _weeds(spec, path, r2, ws, lat),
-                        strict=True):
+        for a, b in zip(columns, _weeds(spec, path, r2, ws, lat), strict=True):
             a.append(b)
     if not xs:  # a bare field
         e = np.zeros(0)
