@@ -28,6 +28,7 @@ from drivers.errors import (
 from drivers.samples import (
     UNIT_DTYPES,
     CameraCalibration,
+    CorrectionStatus,
     DepthFrame,
     GnssFix,
     SteeringCommand,
@@ -202,6 +203,13 @@ class GnssReceiver(Device):
     def stats(self) -> dict[str, int]:
         """Reader counters: sentences, fixes, rejected by reason."""
         return dict(self.counters)
+
+    def corrections(self) -> CorrectionStatus | None:
+        """The RTK correction stream's state, or None when this driver has none."""
+        return self._guard("corrections", self._corrections)
+
+    def _corrections(self) -> CorrectionStatus | None:
+        return None
 
     @abstractmethod
     def _latest(self) -> GnssFix | None: ...

@@ -146,6 +146,39 @@ class GnssFix:
         return self.lat_deg is not None and self.lon_deg is not None and self.quality > 0
 
 
+class CorrectionState(enum.Enum):
+    """Where the RTK correction stream (NTRIP client or simulated source) is."""
+
+    OFF = "off"  # none configured: the receiver gets its corrections some other way
+    CONNECTING = "connecting"  # opening the connection, sending the request
+    STREAMING = "streaming"  # RTCM3 frames arrive and are written to the receiver
+    STALLED = "stalled"  # connected, but nothing came for longer than the timeout
+    BACKOFF = "backoff"  # waiting to reconnect after a lost or failed connection
+    REFUSED = "refused"  # login or mountpoint refused: no retries until the config changes
+
+
+@dataclass(frozen=True)
+class CorrectionStatus:
+    """The correction stream at ``t_ns`` (host monotonic clock), for the status line,
+    the recording and the step.
+
+    :ivar age_s: since the last complete RTCM3 frame was written to the receiver, s
+        (``inf`` before the first).
+    :ivar bytes_per_s: RTCM3 bytes forwarded per second over the last few seconds.
+    :ivar frames: RTCM3 frames forwarded since the start.
+    :ivar reconnects: connections made after the first one.
+    :ivar message: the last error or refusal, for the operator (never a password).
+    """
+
+    t_ns: int
+    state: CorrectionState
+    age_s: float
+    bytes_per_s: float
+    frames: int = 0
+    reconnects: int = 0
+    message: str = ""
+
+
 def all_finite(*values: float | None) -> bool:
     """Every value given is finite or None (absent): the check at every boundary
     where a number from outside enters."""

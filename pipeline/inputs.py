@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from drivers.samples import DepthFrame, GnssFix, VcuStatus, WheelAngle
+from drivers.samples import CorrectionStatus, DepthFrame, GnssFix, VcuStatus, WheelAngle
 from pipeline.health import InputHealth
 
 
@@ -19,6 +19,8 @@ class Inputs:
     :ivar operator_disengage: the operator asked to disengage.
     :ivar overruns: deadlines missed in a row before this tick.
     :ivar errors: ``"kind:ErrorName"`` for every input that raised this tick.
+    :ivar corrections: the RTK correction stream's state (None: the GNSS driver has
+        no correction source).
     """
 
     t_ns: int
@@ -30,6 +32,7 @@ class Inputs:
     operator_disengage: bool = False
     overruns: int = 0
     errors: tuple[str, ...] = ()
+    corrections: CorrectionStatus | None = None
 
 
 @dataclass(frozen=True)
