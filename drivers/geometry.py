@@ -32,6 +32,7 @@ import math
 import numpy as np
 import numpy.typing as npt
 
+from drivers import detmath
 from drivers.samples import CameraCalibration
 from drivers.settings import Mount
 
@@ -58,12 +59,8 @@ def rot_z(a: float) -> F64:
 
 def mount_rotation(roll_deg: float, tilt_deg: float, pan_deg: float) -> F64:
     """Camera-to-vehicle rotation for the given mount angles (degrees)."""
-    return (
-        rot_z(math.radians(pan_deg))
-        @ rot_y(math.radians(tilt_deg))
-        @ rot_x(math.radians(roll_deg))
-        @ R0
-    )
+    return detmath.chain(rot_z(math.radians(pan_deg)), rot_y(math.radians(tilt_deg)),
+                         rot_x(math.radians(roll_deg)), R0)
 
 
 def mount_transform(mount: Mount) -> tuple[F64, F64]:
@@ -88,7 +85,7 @@ def camera_rays(cal: CameraCalibration) -> F64:
 def vehicle_rays(cal: CameraCalibration, mount: Mount) -> F64:
     """Per-pixel rays rotated into the vehicle frame (length such that z_c = 1)."""
     R, _ = mount_transform(mount)
-    return camera_rays(cal) @ R.T
+    return detmath.rotate_rows(camera_rays(cal), R)
 
 
 def flat_ground_depth(cal: CameraCalibration, mount: Mount, ground_z_m: float = 0.0) -> F64:

@@ -27,6 +27,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from drivers.detmath import SingularMatrix, chain, inv, matmul
 from drivers.samples import all_finite
 from pipeline.config.machine import FusionConfig
 from pipeline.guidance.rtk import wrap
@@ -88,7 +89,7 @@ def predict(s: FilterState, cfg: FusionConfig, now_ns: int, speed_mps: float,
     q = np.diag([(cfg.process_offset_mps ** 2) * dt,
                  (math.radians(cfg.process_heading_deg_s) ** 2) * dt,
                  (cfg.bias_walk_m_per_s ** 2) * dt])
-    P = F @ s.P @ F.T + q
+    P = chain(F, s.P, F.T) + q  # not BLAS: the same bits on every CPU
     return replace(s, x=(e2, psi2, b), p=tuple(P.ravel().tolist()), t_ns=now_ns)
 
 
@@ -109,21 +110,21 @@ def update(s: FilterState, z: np.ndarray, H: np.ndarray, R: np.ndarray, gate: fl
         return s, False, math.inf
     x = np.array(s.x)
     P = s.P
-    nu = z - H @ x
+    nu = z - matmul(H, x)
     if H.shape[0] >= 2 and abs(H[1, 1]) > 0:
         nu[1] = wrap(float(nu[1]))
-    S = H @ P @ H.T + R
+    S = chain(H, P, H.T) + R
     try:
-        Si = np.linalg.inv(S)
-    except np.linalg.LinAlgError:
+        Si = inv(S)
+    except SingularMatrix:
         return s, False, math.inf
     with np.errstate(over="ignore", invalid="ignore"):  # an overflow is inf: refused below
-        d2 = float(nu @ Si @ nu)
+        d2 = float(matmul(matmul(nu, Si), nu))
     if not math.isfinite(d2) or (s.initialised and not d2 <= gate):
         return s, False, d2  # written so that a NaN is a rejection, never an accept
-    K = P @ H.T @ Si
-    x2 = x + K @ nu
-    P2 = (np.eye(N) - K @ H) @ P
+    K = chain(P, H.T, Si)
+    x2 = x + matmul(K, nu)
+    P2 = matmul(np.eye(N) - matmul(K, H), P)
     P2 = 0.5 * (P2 + P2.T)
     return replace(s, x=(float(x2[0]), float(x2[1]), float(x2[2])),
                    p=tuple(P2.ravel().tolist()), initialised=True), True, d2

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from drivers import detmath
 from drivers.jit import jit
 from drivers.samples import CameraCalibration, DepthFrame
 from drivers.settings import Mount
@@ -89,10 +90,11 @@ def fit_line(x: F64, y: F64, w: F64) -> tuple[float, float, float]:
     sw = float(w.sum())
     xm, ym = float((w * x).sum() / sw), float((w * y).sum() / sw)
     dx, dy = x - xm, y - ym
-    cov = np.array([[(w * dx * dx).sum(), (w * dx * dy).sum()],
-                    [(w * dx * dy).sum(), (w * dy * dy).sum()]]) / sw
-    _, vecs = np.linalg.eigh(cov)
-    a, b = float(vecs[0, 0]), float(vecs[1, 0])  # normal: the smallest eigenvector
+    # the normal: the covariance's smallest eigenvector, in closed form (LAPACK's
+    # eigh differs in the last bits between CPUs)
+    a, b = detmath.smallest_eigvec_sym2(float((w * dx * dx).sum()) / sw,
+                                        float((w * dx * dy).sum()) / sw,
+                                        float((w * dy * dy).sum()) / sw)
     return a, b, -(a * xm + b * ym)
 
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from drivers import geometry
+from drivers import detmath, geometry
 from drivers.samples import UNIT_DTYPES, CameraCalibration, DepthFrame, DepthUnit
 from drivers.settings import Mount
 from pipeline.perception.kernels import KIND_DEPTH, KIND_DISPARITY, KIND_TABLE, any_nonzero
@@ -76,7 +76,7 @@ class Projection:
         self.R = R
         self.t = t
         self.t32 = t.astype(np.float32)
-        rays64 = geometry.camera_rays(cal) @ R.T
+        rays64 = detmath.rotate_rows(geometry.camera_rays(cal), R)
         rows_v = np.arange(cal.height_px, dtype=np.float64)
         self.du = (R[:, 0] / cal.fx_px).astype(np.float32)
         base = (R[:, 0][None, :] * (-cal.cx_px / cal.fx_px)
@@ -230,7 +230,7 @@ def frame_to_vehicle_points(frame: DepthFrame, cal: CameraCalibration, mount: Mo
     R, t = geometry.mount_transform(mount)
     ok = zc > 0
     rays = geometry.camera_rays(cal)[ok]
-    return t + (rays * zc[ok][:, None]) @ R.T
+    return t + detmath.rotate_rows(rays * zc[ok][:, None], R)
 
 
 def points_in_box(proj: Projection, frame: DepthFrame) -> npt.NDArray[np.float64]:

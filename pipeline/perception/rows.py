@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from drivers import detmath
 from drivers.samples import CameraCalibration, DepthFrame
 from drivers.settings import Mount
 from pipeline.config.machine import RowsConfig
@@ -65,8 +66,8 @@ def _line_fit(x: F64, y: F64) -> tuple[float, float]:
     """Least-squares y = a + b x."""
     xm, ym = x.mean(), y.mean()
     dx = x - xm
-    sxx = float(dx @ dx)
-    b = float(dx @ (y - ym)) / sxx if sxx > 0 else 0.0
+    sxx = detmath.dot(dx, dx)  # not BLAS: the same bits on every CPU
+    b = detmath.dot(dx, y - ym) / sxx if sxx > 0 else 0.0
     return float(ym - b * xm), b
 
 
