@@ -13,7 +13,7 @@ import logging
 import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar, Protocol, TypeVar
 
 import numpy as np
 
@@ -177,6 +177,12 @@ class StereoCamera(Device):
     def _latest(self) -> DepthFrame | None: ...
 
 
+class CorrectionSource(Protocol):
+    """Anything that reports a correction stream's state at a time (host clock, ns)."""
+
+    def status(self, now_ns: int) -> CorrectionStatus: ...
+
+
 class GnssReceiver(Device):
     """A GNSS receiver; fixes are merged from the sentences of one epoch."""
 
@@ -204,12 +210,17 @@ class GnssReceiver(Device):
         """Reader counters: sentences, fixes, rejected by reason."""
         return dict(self.counters)
 
+    #: where the receiver's corrections come from (an NTRIP client, the simulator's
+    #: link); None: this driver knows of none
+    correction_source: CorrectionSource | None = None
+
     def corrections(self) -> CorrectionStatus | None:
         """The RTK correction stream's state, or None when this driver has none."""
         return self._guard("corrections", self._corrections)
 
     def _corrections(self) -> CorrectionStatus | None:
-        return None
+        src = self.correction_source
+        return None if src is None else src.status(self.clock.monotonic_ns())
 
     @abstractmethod
     def _latest(self) -> GnssFix | None: ...

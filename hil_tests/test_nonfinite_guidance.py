@@ -187,7 +187,12 @@ def test_a_fix_with_a_nan_is_rejected_whole_and_counted(field: str) -> None:
     mem2, r2 = read_fix(m.guidance.rtk, frame, line, ant, mem, bad, True, 2 * NS)
     assert not r2.usable and r2.reason == "rtk_bad_fix" and r2.offset_m is None
     assert mem2.bad_fixes == 1
-    assert dataclasses.replace(mem2, bad_fixes=0, last_seq=mem.last_seq) == mem  # unpolluted
+    # nothing of it reaches the position memory (the hysteresis and the alarm do see a
+    # bad fix: RTK fixed must hold again before it is used)
+    kept = {k: getattr(mem, k) for k in ("degraded_seen", "fixed_since_ns", "alarm_cur",
+                                         "alarm_changes", "alarm_state", "alarm_ns")}
+    assert dataclasses.replace(mem2, bad_fixes=0, last_seq=mem.last_seq, **kept) == mem
+    assert mem2.degraded_seen and mem2.fixed_since_ns is None
     mem3, _ = read_fix(m.guidance.rtk, frame, line, ant, mem2, bad, True, 3 * NS)
     assert mem3.bad_fixes == 1  # the same fix read again is not counted again
 

@@ -73,6 +73,13 @@ def _f(kind: str, at_s: float = FAULT_AT_S, **kw: Any) -> dict[str, Any]:
 #: 0.45 m tyres (12 cm of room) in 2.4 s and, lagging, touch no plant before 3 s
 CAMERA_CREEP_DEADLINE_S = 3.0
 EARLY_S = FAULT_AT_S - 2.0  # the scene-setting fault of a pair
+#: an NTRIP outage longer than the simulated receiver's 5 s hold of RTK fixed, and the
+#: run after it long enough to see RTK fixed held for rtk.fixed_hold_s and fused again
+NTRIP_OUTAGE_S = 8.0
+NTRIP_AFTER_S = 6.0
+#: fused again at most this long after the hold: the next correction (1 s), the next
+#: tick (0.2 s)
+NTRIP_REFIX_SLACK_S = 1.2
 
 CASES: tuple[Case, ...] = (
     Case("VCU heartbeat lost or rebooted", "vcu_loss", "fused", (_f("vcu_loss"),),
@@ -115,6 +122,12 @@ CASES: tuple[Case, ...] = (
          (_f("rtk_age", duration_s=12),), ("disengaged",), 10.0, until_s=FAULT_AT_S + 12),
     Case("NMEA stale or bad checksums", "nmea_garbage", "fused",
          (_f("nmea_garbage", duration_s=2),), ("disengaged",), 0.4),
+    Case("RTCM corrections stop (NTRIP outage)", "ntrip_outage, fused", "fused",
+         (_f("ntrip_outage", duration_s=NTRIP_OUTAGE_S),), ("mode_vision",), 1.0,
+         until_s=FAULT_AT_S + NTRIP_OUTAGE_S + NTRIP_AFTER_S),
+    Case("RTCM corrections stop (NTRIP outage)", "ntrip_outage, RTK only", "rtk",
+         (_f("ntrip_outage", duration_s=NTRIP_OUTAGE_S),), ("disengaged",), 1.0,
+         until_s=FAULT_AT_S + NTRIP_OUTAGE_S + 1.0),
     Case("NMEA stale or bad checksums", "gnss_silence", "rtk",
          (_f("gnss_silence", duration_s=2),), ("disengaged",), 0.4),
     # one jumped epoch: dropped by the tick that reads it (or never read: the tick takes
@@ -195,6 +208,12 @@ def judge(case: Case, r: dict[str, Any]) -> str | None:
         return None
     if case.deadline_s is not None and (t is None or t > case.deadline_s + 1e-9):
         return f"reaction after {t} s, deadline {case.deadline_s} s"
+    if r.get("kind") == "ntrip_outage" and r["reaction"] == "mode_vision":
+        # back to fused only once RTK fixed held for the hysteresis, and not much later
+        back, hold = r.get("fused_again_s"), r["fixed_hold_s"]
+        if back is None or not hold <= back <= hold + NTRIP_REFIX_SLACK_S:
+            return (f"fused again {back} s after the corrections came back, expected "
+                    f"{hold}-{hold + NTRIP_REFIX_SLACK_S} s")
     return None
 
 
@@ -205,6 +224,9 @@ def run_case(case: Case, seed: int) -> Outcome:
     res = run_scenario(BASE, case.overrides(seed))
     reactions = res.get("reaction_times_s") or []
     r = reactions[-1] if reactions else {"reaction": None, "reaction_s": None}
+    if case.expect == ("mode_vision",) and res.get("disengagements"):
+        return Outcome(case, seed, r.get("reaction"), r.get("reaction_s"), r,
+                       f"{res['disengagements']} disengagements: RTK's loss must not end it")
     if case.row == "NaN or out-of-range command" and not res.get("commands_finite", True):
         return Outcome(case, seed, r["reaction"], r["reaction_s"], r,
                        "a non-finite command reached the VCU")

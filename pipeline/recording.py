@@ -51,12 +51,22 @@ import numpy as np
 
 from drivers.mcap_frames import TOPIC as FRAME_TOPIC
 from drivers.mcap_frames import frame_from_message, frame_message
-from drivers.samples import CameraCalibration, DepthFrame, GnssFix, VcuState, VcuStatus, WheelAngle
+from drivers.samples import (
+    CameraCalibration,
+    CorrectionState,
+    CorrectionStatus,
+    DepthFrame,
+    GnssFix,
+    VcuState,
+    VcuStatus,
+    WheelAngle,
+)
 from pipeline.config.machine import MachineConfig, RecordingConfig, to_plain
 
 __all__ = ["FIX_TOPIC", "FRAME_TOPIC", "RECORDER_BLOCKING_TIMEOUT_S",
            "RECORDER_CLOSE_TIMEOUT_S", "RECORDER_STALL_S", "TICK_TOPIC", "VCU_TOPIC",
-           "WAS_TOPIC", "Recorder", "RecorderStats", "Recording", "iter_ticks",
+           "WAS_TOPIC", "Recorder", "RecorderStats", "Recording", "corrections_from_plain",
+           "iter_ticks",
            "outputs_plain", "plain", "read"]
 
 log = logging.getLogger("rowpilot.recording")
@@ -150,6 +160,16 @@ def vcu_from_plain(d: dict[str, Any]) -> VcuStatus:
     for k in ("actual_angle_deg", "pwm_duty_pct", "heartbeat_age_s"):
         kw[k] = _num(kw[k])
     return VcuStatus(**kw)
+
+
+def corrections_from_plain(d: dict[str, Any] | None) -> CorrectionStatus | None:
+    """The tick's correction stream state back (None: none recorded, or an older file)."""
+    if d is None:
+        return None
+    return CorrectionStatus(t_ns=int(d["t_ns"]), state=CorrectionState(d["state"]),
+                            age_s=_num(d["age_s"]), bytes_per_s=_num(d["bytes_per_s"]),
+                            frames=int(d["frames"]), reconnects=int(d["reconnects"]),
+                            message=str(d["message"]))
 
 
 def was_from_plain(d: dict[str, Any]) -> WheelAngle:
@@ -496,7 +516,8 @@ class Recorder:
                            "vcu_seq": refs[VCU_TOPIC], "was_seq": refs[WAS_TOPIC],
                            "operator_engage": inputs.operator_engage,
                            "operator_disengage": inputs.operator_disengage,
-                           "overruns": inputs.overruns, "errors": list(inputs.errors)},
+                           "overruns": inputs.overruns, "errors": list(inputs.errors),
+                           "corrections": plain(inputs.corrections)},
                 "outputs": outputs_plain(outputs)}
         self._add(TICK_TOPIC, t, tick)
         self.stats.ticks += 1

@@ -36,6 +36,7 @@ from pipeline.recording import (
     VCU_TOPIC,
     WAS_TOPIC,
     Recording,
+    corrections_from_plain,
     iter_ticks,
     outputs_plain,
     read,
@@ -177,7 +178,8 @@ def _ticks(rec: Recording) -> Iterator[tuple[dict[str, Any], dict[str, Any], Inp
                          vcu=named[VCU_TOPIC], was=named[WAS_TOPIC],
                          operator_engage=bool(i["operator_engage"]),
                          operator_disengage=bool(i["operator_disengage"]),
-                         overruns=int(i["overruns"]), errors=tuple(i["errors"]))
+                         overruns=int(i["overruns"]), errors=tuple(i["errors"]),
+                         corrections=corrections_from_plain(i.get("corrections")))
             for key in ("tick", "outputs"):
                 if key not in msg:
                     raise KeyError(key)

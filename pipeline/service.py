@@ -20,6 +20,7 @@ import contextlib
 import dataclasses
 import inspect
 import logging
+import math
 import signal
 import threading
 import time
@@ -32,7 +33,7 @@ from typing import Any, Protocol
 from drivers.base import GnssReceiver, SteeringVCU, StereoCamera, WheelAngleSensor
 from drivers.clock import Clock
 from drivers.errors import DriverError
-from drivers.samples import SteeringCommand
+from drivers.samples import CorrectionStatus, SteeringCommand
 from pipeline.guidance.guides import RowFollower
 from pipeline.notify import Notifier
 from pipeline.ratekeeper import RateKeeper
@@ -95,6 +96,7 @@ class Service:
         self.counters: Counter[str] = Counter()
         self.state: State = pipeline.initial_state()
         self.last_outputs: Outputs | None = None
+        self.last_corrections: CorrectionStatus | None = None
         self.compute_s: deque[float] = deque(maxlen=COMPUTE_WINDOW_TICKS)
         self.rate: RateKeeper | None = None
         self.actions: list[str] = []  # the order of shutdown actions (tests read it)
@@ -150,13 +152,14 @@ class Service:
         vcu = read("vcu", d.vcu.status)
         was = read("was", d.was.latest)
         fix = read("gnss", d.gnss.latest)
+        corrections = read("gnss_corrections", d.gnss.corrections)
         frame = read("camera", d.camera.latest)
         engage, self._engage_request = self._engage_request, False
         disengage, self._disengage_request = self._disengage_request, False
         overruns = self.rate.consecutive_overruns if self.rate is not None else 0
         return Inputs(t_ns=now_ns, frame=frame, fix=fix, vcu=vcu, was=was,
                       operator_engage=engage, operator_disengage=disengage,
-                      overruns=overruns, errors=tuple(errors))
+                      overruns=overruns, errors=tuple(errors), corrections=corrections)
 
     def act(self, out: Outputs) -> None:
         """Send the command and the heartbeat (the heartbeat even when the command
@@ -210,6 +213,7 @@ class Service:
             stage = "act_error"
             self.act(out)
             self.last_outputs = out
+            self.last_corrections = inputs.corrections
             for ev in out.events:
                 self.counters[f"event:{ev.code}"] += 1
                 log.info("event %s (%s): %s", ev.code, ev.severity.value, ev.message)
@@ -242,8 +246,17 @@ class Service:
         blockers = ",".join(out.decision.blockers) or "-"
         return (f"tick={out.tick} state={out.decision.state.value} mode={g.mode}/{g.reason} "
                 f"offset={off} q={q} angle={out.command.target_angle_deg:+.2f}deg "
-                f"speed={spd}mps inputs={alive} blockers={blockers}{self._row_status(out)} "
+                f"speed={spd}mps inputs={alive} blockers={blockers}{self._row_status(out)}"
+                f"{self._correction_status()} "
                 f"overruns={rk.overruns if rk else 0} jitter_ms={p50:.2f}/{p99:.2f}/{mx:.2f}")
+
+    def _correction_status(self) -> str:
+        """The RTK correction stream: state, age of the last frame, bytes/s (or "")."""
+        c = self.last_corrections
+        if c is None:
+            return ""
+        age = f"{c.age_s:.1f}s" if math.isfinite(c.age_s) else "-"
+        return f" rtcm={c.state.value}/age={age}/{c.bytes_per_s:.0f}Bps"
 
     def _row_status(self, out: Outputs) -> str:
         """The row lock and the engage limits at this speed (rows mode), or ""."""

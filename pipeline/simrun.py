@@ -128,6 +128,7 @@ def world_spec(scen: Scenario) -> WorldSpec:
                      accel_mps2=d.accel_mps2, render_scale=s.render_scale,
                      camera_noise_px=s.camera_noise_px, gnss_rtk_sigma_m=s.gnss_rtk_sigma_m,
                      gnss_dual_antenna=s.gnss_dual_antenna,
+                     gnss_correction_timeout_s=s.gnss_correction_timeout_s,
                      slip_per_roll=s.wheel_slip_per_roll,
                      start_ns=int(s.start_s * NS_PER_S),
                      pose_at_s=(sc.operator.engage_at_s or 0.0) if d.pose_at == "engage"
@@ -392,6 +393,7 @@ REACTIONS: dict[str, tuple[str, float | None]] = {
     "reverse": ("speed", 0.2), "bad_command": ("refuse", 0.0), "clock_jump": ("none", None),
     "stranger_engage": ("uncommanded", STRANGER_DEADLINE_S), "switch_held": ("held", None),
     "camera_shift": ("camera", CAMERA_SHIFT_DEADLINE_S),
+    "ntrip_outage": ("rtk", 1.0),
 }
 STILL_S = 2.0  # "no effect": nothing changes for this long
 OVERRUN_LATE_NS = 1_000_000  # a tick this soon after a hang started late
@@ -414,6 +416,19 @@ def _reaction(run: SimRun, f: Any) -> dict[str, Any]:
         # passes TABLE_CORRECTION_AGE_S, and the clock starts there
         onset += int((TABLE_CORRECTION_AGE_S - CORRECTION_AGE_BASE_S) * NS_PER_S)
         out["age_exceeded_s"] = round((onset - t0) / NS_PER_S, 3)
+    if kind == "ntrip_outage":
+        # the stream stops at the fault; the receiver holds RTK fixed on its last
+        # correction for its timeout, then goes float: the clock starts there
+        link = w.gnss.link
+        last = link.last_frame_ns(onset)
+        onset = last + int(w.gnss.correction_timeout_s * NS_PER_S)
+        out["float_at_s"] = round((onset - t0) / NS_PER_S, 3)
+        if f.duration_s > 0:  # and after it: how long until fused again (the hysteresis)
+            end = t0 + int((f.at_s + f.duration_s) * NS_PER_S)
+            back = next((tn for tn, md in zip(t.t_ns, t.mode, strict=True)
+                         if tn >= end and md == "fused"), None)
+            out["fused_again_s"] = None if back is None else round((back - end) / NS_PER_S, 3)
+            out["fixed_hold_s"] = run.machine.guidance.rtk.fixed_hold_s
     ticks = [(tn, st, md) for tn, st, md in zip(t.t_ns, t.state, t.mode, strict=True)
              if tn >= onset]
     if ticks:

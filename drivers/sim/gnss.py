@@ -7,6 +7,12 @@ centre (the lever arm turned by yaw, roll and pitch), with noise of the fix
 quality: white plus a slow random walk for RTK fixed (1-2 cm), decimetres
 for float, metres for DGPS and autonomous. Fix quality, correction age,
 silence, garbage and position jumps follow the scenario's fault timeline.
+
+Corrections come over a simulated link (:class:`SimCorrectionLink`, an NTRIP
+stream at 1 Hz): the receiver holds RTK fixed only while they arrive, and goes
+float once their age passes its own timeout (``correction_timeout_s``), as a
+receiver does. An ``ntrip_outage`` stops the link; the link reports the state
+the production NTRIP client would (:class:`drivers.samples.CorrectionStatus`).
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ from pynmeagps import GET, NMEAMessage
 
 from drivers.geodesy import TangentPlane
 from drivers.nmea import checksum
+from drivers.samples import CorrectionState, CorrectionStatus
 from drivers.settings import Antenna
 from drivers.sim.clock import SimClock
 from drivers.sim.render import Pose
@@ -37,6 +44,49 @@ WALK_TAU_S = 20.0
 
 
 CORRECTION_AGE_BASE_S = 1.0  # the correction age just after a correction arrived
+CORRECTION_PERIOD_S = 1.0  # the simulated caster sends one RTCM3 epoch per second
+SIM_RTCM_BYTES_PER_S = 620.0  # MSM4 for GPS+GLONASS+Galileo, about 600 B per epoch
+LINK_STALL_S = 3.0  # the simulated client calls a silent stream stalled after this
+LINK_BACKOFF_S = 6.0  # and is reconnecting (back-off) after this
+
+
+@dataclass
+class SimCorrectionLink:
+    """The simulated NTRIP stream to the receiver. ``lost_since_ns``: the stream
+    stopped then (an outage); None: corrections arrive every CORRECTION_PERIOD_S."""
+
+    t0_ns: int
+    lost_since_ns: int | None = None
+    outages: int = 0
+
+    def set_outage(self, on: bool, now_ns: int) -> None:
+        if on and self.lost_since_ns is None:
+            self.lost_since_ns = now_ns
+            self.outages += 1
+        elif not on:
+            self.lost_since_ns = None
+
+    def last_frame_ns(self, now_ns: int) -> int:
+        """When the last correction epoch reached the receiver."""
+        period = int(CORRECTION_PERIOD_S * 1e9)
+        t = min(now_ns, self.lost_since_ns) if self.lost_since_ns is not None else now_ns
+        return self.t0_ns + (t - self.t0_ns) // period * period
+
+    def status(self, now_ns: int) -> CorrectionStatus:
+        """What the production client would report at ``now_ns``."""
+        last = self.last_frame_ns(now_ns)
+        frames = (last - self.t0_ns) // int(CORRECTION_PERIOD_S * 1e9)
+        age = (now_ns - last) / 1e9
+        if self.lost_since_ns is None:
+            return CorrectionStatus(now_ns, CorrectionState.STREAMING, age,
+                                    SIM_RTCM_BYTES_PER_S, frames, self.outages)
+        silent = (now_ns - self.lost_since_ns) / 1e9
+        state = (CorrectionState.STREAMING if silent < LINK_STALL_S else
+                 CorrectionState.STALLED if silent < LINK_BACKOFF_S else
+                 CorrectionState.BACKOFF)
+        return CorrectionStatus(now_ns, state, age, 0.0, frames, self.outages,
+                                "simulated outage" if state is not CorrectionState.STREAMING
+                                else "")
 
 
 @dataclass
@@ -59,7 +109,8 @@ class SimGnss:
     def __init__(self, clock: SimClock, plane: TangentPlane, antenna: Antenna,
                  pose_at: Callable[[int], tuple[Pose, float]], seed: int,
                  rtk_sigma_m: float = 0.012, dual_antenna: bool = False,
-                 speed_at: Callable[[int], float] | None = None) -> None:
+                 speed_at: Callable[[int], float] | None = None,
+                 correction_timeout_s: float = 5.0) -> None:
         self.clock = clock
         self.plane = plane
         self.antenna = antenna
@@ -78,6 +129,8 @@ class SimGnss:
         self.walk: dict[int, np.ndarray] = {}
         self.epochs = 0
         self.t0_ns = clock.now_ns
+        self.correction_timeout_s = correction_timeout_s
+        self.link = SimCorrectionLink(clock.now_ns)
         self.task = clock.every(1.0 / RATE_HZ, self._emit, "gnss", phase_s=0.004)
         self.last_truth: tuple[float, float] | None = None
 
@@ -103,7 +156,14 @@ class SimGnss:
         pose, speed = self.pose_at(now_ns)
         x, y, z = self.antenna_world(pose)
         self.last_truth = (x, y)
-        q = 4 if f.quality is None else f.quality
+        age = CORRECTION_AGE_BASE_S + 0.1 * (self.epochs % 10)  # a correction every second
+        if f.corrections_lost_ns is not None:  # the receiver keeps its fix on old ones
+            age = CORRECTION_AGE_BASE_S + (now_ns - f.corrections_lost_ns) / 1e9
+        lost = self.link.lost_since_ns
+        if lost is not None:  # no corrections arrive: the age grows, and past the
+            age = (now_ns - self.link.last_frame_ns(now_ns)) / 1e9  # timeout: float
+        q = f.quality if f.quality is not None else (
+            5 if lost is not None and age > self.correction_timeout_s else 4)
         if q == 0:
             self._write(self._sentences(now_ns, None, 0, 0.0, 0.0, 99.0))
             return
@@ -117,9 +177,6 @@ class SimGnss:
         nn = y + n[1]
         up = z + float(self.rng.standard_normal()) * sigma * 2
         lat, lon, h = self.plane.to_geodetic(e, nn, up)
-        age = CORRECTION_AGE_BASE_S + 0.1 * (self.epochs % 10)  # a correction every second
-        if f.corrections_lost_ns is not None:
-            age = CORRECTION_AGE_BASE_S + (now_ns - f.corrections_lost_ns) / 1e9
         self._write(self._sentences(now_ns, (lat, lon, h), q, speed, pose.yaw, age, sigma,
                                     pose.roll))
 

@@ -86,6 +86,7 @@ class WorldSpec:
     #: (roll, tilt, pan) in degrees: the simulated camera sits at the machine's
     #: mount plus this, while perception keeps the machine's mount
     camera_mount_error_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    gnss_correction_timeout_s: float = 5.0  # the receiver's RTK fixed without corrections
 
 
 def true_mount(mount: Mount, error_deg: tuple[float, float, float]) -> Mount:
@@ -133,7 +134,8 @@ class World:
         self._mount_t = self.renderer.t_mount.copy()  # camera_shift moves it from here
         self.plane = TangentPlane(*FIELD_ORIGIN)
         self.gnss = SimGnss(clock, self.plane, antenna, self.pose_speed_at, spec.seed,
-                            spec.gnss_rtk_sigma_m, spec.gnss_dual_antenna)
+                            spec.gnss_rtk_sigma_m, spec.gnss_dual_antenna,
+                            correction_timeout_s=spec.gnss_correction_timeout_s)
         self.faults = WorldFaults()
         self.truth = Truth()
         self._hist_t: list[int] = []
@@ -152,8 +154,10 @@ class World:
         self.camera = cam
 
     def attach_gnss_driver(self, drv: Any) -> None:
-        """Make every write wait until the production driver has parsed it."""
+        """Make every write wait until the production driver has parsed it, and let the
+        driver report the simulated correction link."""
         self.gnss_driver = drv
+        drv.correction_source = self.gnss.link
 
         def sync(total: int) -> None:
             if not drv.is_open:
@@ -252,6 +256,8 @@ class World:
             g.quality = 1 if on else None
         elif kind == "rtk_age":
             g.corrections_lost_ns = self.clock.now_ns if on else None
+        elif kind == "ntrip_outage":
+            self.gnss.link.set_outage(on, self.clock.now_ns)
         elif kind == "nmea_garbage":
             g.garbage = on
         elif kind == "gnss_silence":

@@ -229,6 +229,12 @@ class RtkConfig:
     jump_threshold_m: float = param(0.30, gt=0.01, le=100, doc="beyond prediction: a jump")
     min_course_speed_mps: float = param(0.3, gt=0, le=5, doc="below: course over ground unused")
     lost_after_s: float = param(0.6, gt=0, le=10, doc="no usable fixed fix this long: RTK lost")
+    fixed_hold_s: float = param(
+        3.0, ge=0, le=120, doc="after anything but RTK fixed (float, no fix, old corrections, "
+        "silence, a jump), RTK fixed must hold this long before it is used again")
+    alarm_min_interval_s: float = param(
+        5.0, ge=0, le=600, doc="the operator's RTK alarm at most once per this period; "
+        "the changes in between are summed into the next")
     record_path: Path | None = param(None, doc="append the control point's track here (CSV)")
     record_spacing_m: float = param(0.5, gt=0.05, le=50)
     bias_file: Path | None = param(None, doc="the learned row-to-line bias, per field")

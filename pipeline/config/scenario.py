@@ -26,7 +26,7 @@ FAULT_KINDS = (
     "camera_loss", "camera_freeze", "rtk_float", "rtk_loss", "rtk_age", "nmea_garbage",
     "gnss_silence", "position_jump", "vcu_loss", "vcu_reboot", "loop_overrun", "was_stuck",
     "was_open", "operator_override", "overspeed", "reverse", "bad_command", "clock_jump",
-    "stranger_engage", "switch_held", "camera_shift",
+    "stranger_engage", "switch_held", "camera_shift", "ntrip_outage",
 )
 
 
@@ -154,6 +154,9 @@ class SimConfig:
     camera_rate_hz: float = param(15.0, gt=0, le=60)
     gnss_rtk_sigma_m: float = param(0.012, ge=0, le=1, doc="RTK fixed noise, 1 sigma")
     gnss_dual_antenna: bool = param(False)
+    gnss_correction_timeout_s: float = param(
+        5.0, gt=0, le=120, doc="the simulated receiver holds RTK fixed this long after its "
+        "last correction, then float (an ntrip_outage)")
     wheel_slip_per_roll: float = param(0.0, ge=0, le=1, doc="side slip per unit slope")
     start_s: float = param(10.0, ge=0, le=1000, doc="simulated clock at the start")
     camera_mount_error: MountErrorConfig = param(

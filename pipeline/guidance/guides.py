@@ -446,7 +446,7 @@ class _RtkBase(CheckedGuide):
     def read(self, mem: RtkMemory, inp: Inputs, health: Health, now_ns: int
              ) -> tuple[RtkMemory, RtkReading]:
         return read_fix(self.m.guidance.rtk, self.frame, self.line, self.m.gnss.antenna, mem,
-                        inp.fix, health.gnss.alive, now_ns)
+                        inp.fix, health.gnss.alive, now_ns, inp.corrections)
 
 
 class RtkGuide(_RtkBase):
@@ -707,6 +707,13 @@ def rtk_ok_now(r: RtkReading) -> bool:
 
 
 def _rtk_events(r: RtkReading, now_ns: int) -> tuple[Event, ...]:
+    alarm = () if r.alarm is None else (
+        Event(now_ns, r.alarm[0], Severity.WARNING if r.alarm[0] == "rtk_degraded"
+              else Severity.INFO, r.alarm[1]),)
+    return alarm + _fix_events(r, now_ns)
+
+
+def _fix_events(r: RtkReading, now_ns: int) -> tuple[Event, ...]:
     if r.reason == "rtk_bad_fix" and r.new:
         return (Event(now_ns, "rtk_bad_fix", Severity.WARNING,
                       "GNSS fix with a non-finite or impossible value: rejected"),)

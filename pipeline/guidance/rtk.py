@@ -11,6 +11,18 @@ and is dropped (two in a row: RTK lost). A fix with a non-finite or
 impossible number in any field used here (position, speed, course, heading,
 roll, sigmas, correction age) is rejected whole (``rtk_bad_fix``) and counted
 in ``RtkMemory.bad_fixes``; nothing of it reaches the memory.
+
+With a correction stream configured (an NTRIP client), its own age of the last
+RTCM3 frame must be within the limit too (``rtk_no_corrections``): the receiver
+may go on saying "fixed" for a while after its corrections stopped.
+
+Hysteresis: once the receiver has said anything but RTK fixed (float, DGPS, no
+fix, old corrections, silence, a position jump), RTK fixed must hold for
+``fixed_hold_s`` before the fix is usable again (``rtk_settling``), so a fix
+flapping beside trees does not flap the steering mode. A receiver that has said
+nothing but fixed since the start is trusted at once. The operator's alarm
+(``rtk_degraded`` / ``rtk_restored`` events) comes at most once per
+``alarm_min_interval_s``; the changes in between are summed into the next one.
 """
 
 from __future__ import annotations
@@ -18,7 +30,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 
-from drivers.samples import GnssFix
+from drivers.samples import CorrectionState, CorrectionStatus, GnssFix
 from drivers.settings import Antenna
 from pipeline.config.machine import RtkConfig
 from pipeline.guidance.lines import LocalFrame, Polyline
@@ -45,6 +57,12 @@ class RtkMemory:
     hint: int | None = None
     course_prev_deg: float | None = None
     bad_fixes: int = 0  # fixes rejected for a non-finite or impossible value
+    degraded_seen: bool = False  # the receiver has said something other than RTK fixed
+    fixed_since_ns: int | None = None  # the current run of RTK fixed began then
+    alarm_state: str = ""  # the operator was last told: "fixed", "degraded" ("": nothing)
+    alarm_ns: int | None = None  # and when
+    alarm_cur: str = ""  # what the alarm would say now
+    alarm_changes: int = 0  # changes of alarm_cur since the last alarm
 
 
 @dataclass(frozen=True)
@@ -64,6 +82,7 @@ class RtkReading:
     t_ns: int | None = None
     reverse: bool = False
     jump: bool = False
+    alarm: tuple[str, str] | None = None  # (event code, message) for the operator
 
 
 def control_point(x: float, y: float, yaw: float | None, ant: Antenna, roll_rad: float
@@ -112,10 +131,56 @@ def fix_problem(fix: GnssFix) -> str | None:
     return None
 
 
+#: reasons that say nothing about the fix's quality: they neither start the hold
+#: nor reach the operator's alarm
+NEUTRAL_REASONS = frozenset({"ok", "rtk_jump_dropped", "rtk_no_line"})
+
+
 def read_fix(cfg: RtkConfig, frame: LocalFrame | None, line: Polyline | None, ant: Antenna,
-             mem: RtkMemory, fix: GnssFix | None, alive: bool, now_ns: int
-             ) -> tuple[RtkMemory, RtkReading]:
-    """One tick of RTK (pure)."""
+             mem: RtkMemory, fix: GnssFix | None, alive: bool, now_ns: int,
+             corrections: CorrectionStatus | None = None) -> tuple[RtkMemory, RtkReading]:
+    """One tick of RTK (pure): the fix against the line, then the hysteresis on RTK
+    fixed and the operator's alarm."""
+    m, r = _read_fix(cfg, frame, line, ant, mem, fix, alive, now_ns, corrections)
+    if r.reason == "rtk_stale" and mem.last_seq is None:
+        pass  # no fix yet at the start: not a loss
+    elif r.reason not in NEUTRAL_REASONS:
+        m = replace(m, degraded_seen=True, fixed_since_ns=None)
+    if r.usable:
+        since = m.fixed_since_ns if m.fixed_since_ns is not None else now_ns
+        m = replace(m, fixed_since_ns=since)
+        if m.degraded_seen and now_ns - since < int(cfg.fixed_hold_s * 1e9):
+            r = replace(r, usable=False, reason="rtk_settling")
+        else:
+            m = replace(m, last_good_ns=now_ns)
+    return _alarm(cfg, m, r, now_ns)
+
+
+def _alarm(cfg: RtkConfig, m: RtkMemory, r: RtkReading, now_ns: int
+           ) -> tuple[RtkMemory, RtkReading]:
+    """The operator's RTK alarm, rate-limited to one per ``alarm_min_interval_s``."""
+    cur = ("fixed" if r.usable else m.alarm_cur if r.reason in NEUTRAL_REASONS
+           or r.reason == "rtk_settling" or (r.reason == "rtk_stale" and m.last_seq is None)
+           else "degraded")
+    changes = m.alarm_changes + (1 if cur != m.alarm_cur and m.alarm_cur else 0)
+    m = replace(m, alarm_cur=cur, alarm_changes=changes)
+    if not cur or cur == m.alarm_state:
+        return m, r
+    if not m.alarm_state:  # the first state of the run: shown in the status, no alarm
+        return replace(m, alarm_state=cur, alarm_ns=now_ns, alarm_changes=0), r
+    if m.alarm_ns is not None and now_ns - m.alarm_ns < int(cfg.alarm_min_interval_s * 1e9):
+        return m, r  # too soon after the last one: summed into the next
+    more = (f" ({changes} changes in {(now_ns - (m.alarm_ns or now_ns)) / 1e9:.0f} s)"
+            if changes > 1 else "")
+    alarm = (("rtk_restored", f"RTK fixed again{more}") if cur == "fixed" else
+             ("rtk_degraded", f"RTK not usable: {r.reason}{more}"))
+    return (replace(m, alarm_state=cur, alarm_ns=now_ns, alarm_changes=0),
+            replace(r, alarm=alarm))
+
+
+def _read_fix(cfg: RtkConfig, frame: LocalFrame | None, line: Polyline | None, ant: Antenna,
+              mem: RtkMemory, fix: GnssFix | None, alive: bool, now_ns: int,
+              corrections: CorrectionStatus | None) -> tuple[RtkMemory, RtkReading]:
     def lost(reason: str, m: RtkMemory) -> tuple[RtkMemory, RtkReading]:
         return m, RtkReading(False, reason)
 
@@ -189,5 +254,7 @@ def read_fix(cfg: RtkConfig, frame: LocalFrame | None, line: Polyline | None, an
         return m, replace(base, reason=reason)
     if fix.age_s is not None and fix.age_s > cfg.max_correction_age_s:
         return m, replace(base, reason="rtk_correction_age")
-    m = replace(m, last_good_ns=now_ns)
+    if (corrections is not None and corrections.state is not CorrectionState.OFF
+            and not corrections.age_s <= cfg.max_correction_age_s):
+        return m, replace(base, reason="rtk_no_corrections")
     return m, replace(base, usable=True, reason="ok")
