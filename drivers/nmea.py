@@ -7,9 +7,22 @@ tests all go through it. Policy:
 * a checksum is required and must match; a sentence without one is rejected;
 * only printable ASCII between ``$`` and ``*``; fields are checked for
   syntax and range (a latitude of 95 degrees is rejected, not clamped);
-* any talker (GP, GN, GL, GA, GB, GQ, GI, BD ...); GGA, RMC, VTG, GST, HDT
-  and THS are decoded, and Trimble's ``PTNL,AVR`` (a dual antenna's roll);
-  other valid sentences are counted and ignored;
+* numbers follow the NMEA grammar, not Python's: ASCII digits with one optional
+  decimal point, a sign only in fields that can be negative (``float()`` would
+  take ``1_0``, `` 1``, ``1e3``, ``inf``, ``nan``; ``int()`` Unicode digits);
+* any talker (GP, GN, GL, GA, GB, GQ, GI, BD ...); GGA, RMC, GNS, GSA, VTG,
+  GST, HDT and THS are decoded, and Trimble's ``PTNL,AVR`` (a dual antenna's
+  roll); other valid sentences are counted and ignored;
+* a fix only when the receiver says it has one: GGA quality 1-5 (not 0 none,
+  6 dead reckoning, 7 manual, 8 simulator) with satellites in use not 0 (an
+  empty field is fine); RMC status A, mode not N/E/M/S, NMEA 4.1 navigational
+  status not U; GNS with at least one constellation in a fix mode; a GSA of
+  the epoch not fix type 1. One sentence of an epoch saying no fix withdraws
+  the epoch's fix (counted: ``nofix:<reason>``, ``disagree:fix``), and the
+  reader's ``latest`` is None from then on;
+* the epoch must advance: a GGA/RMC/GNS older than the last epoch with a fix
+  (by RMC date where known, else by time of day with the midnight rollover) is
+  rejected (``rejected:stale_epoch``); the same time refines the epoch;
 * binary data between sentences (UBX, RTCM3, SiRF) is skipped; a ``$`` inside
   a partial line restarts the line, so a truncated sentence never merges with
   the next one.
@@ -24,6 +37,7 @@ independent cross-check.
 
 from __future__ import annotations
 
+import datetime
 import math
 from collections import Counter
 from collections.abc import Iterator
@@ -34,9 +48,17 @@ from drivers.samples import GnssFix
 KNOT_MPS = 1852.0 / 3600.0
 KMH_MPS = 1000.0 / 3600.0
 MAX_LINE_BYTES = 256  # longer than any NMEA sentence, even high-precision ones
-DECODED = frozenset({"GGA", "RMC", "VTG", "GST", "HDT", "THS"})
+DECODED = frozenset({"GGA", "RMC", "GNS", "GSA", "VTG", "GST", "HDT", "THS"})
+POSITION_KINDS = frozenset({"GGA", "RMC", "GNS"})  # each opens or refines an epoch
 #: RMC/GNS mode indicator to GGA quality
 MODE_QUALITY = {"N": 0, "A": 1, "D": 2, "P": 3, "R": 4, "F": 5, "E": 6, "M": 7, "S": 8}
+#: the GGA qualities that are a position fix: 1 autonomous, 2 differential, 3 PPS/precise,
+#: 4 RTK fixed, 5 RTK float. Not 0 (none), 6 (dead reckoning: estimated, not measured),
+#: 7 (manual input) or 8 (simulator).
+FIX_QUALITIES = frozenset({1, 2, 3, 4, 5})
+#: how precise a fix quality is, for "the less precise of two wins" (higher = better)
+QUALITY_RANK = {1: 1, 2: 2, 3: 3, 5: 4, 4: 5}
+NAV_STATUS = frozenset({"S", "C", "U", "V", ""})  # NMEA 4.1 RMC/GNS navigational status
 
 
 class NmeaError(ValueError):
@@ -108,13 +130,34 @@ def _need(fields: tuple[str, ...], n: int, kind: str) -> None:
         raise NmeaError("truncated", f"{kind} has {len(fields)} fields, needs {n}")
 
 
+ASCII_DIGITS = frozenset("0123456789")
+
+
+def _digits(s: str) -> bool:
+    """One or more ASCII digits (``str.isdigit`` also takes Unicode digits)."""
+    return s != "" and all(c in ASCII_DIGITS for c in s)
+
+
+def _decimal(s: str, signed: bool) -> bool:
+    """The NMEA number grammar: an optional sign (only where the field allows a
+    negative value), ASCII digits with at most one decimal point and a digit on at
+    least one side of it. Nothing else: no blanks, ``_``, exponent, ``inf``,
+    ``nan`` or hex, all of which Python's ``float()`` takes."""
+    if signed and s[:1] in ("+", "-"):
+        s = s[1:]
+    head, _, frac = s.partition(".")
+    if head == "" and frac == "":
+        return False
+    return all(part == "" or _digits(part) for part in (head, frac))
+
+
 def _float(s: str, what: str, lo: float = -math.inf, hi: float = math.inf) -> float | None:
+    """A decimal field; a sign is allowed only when the range has negative values."""
     if s == "":
         return None
-    try:
-        v = float(s)
-    except ValueError as exc:
-        raise NmeaError("field", f"{what}: {s!r} is not a number") from exc
+    if not _decimal(s, signed=lo < 0):
+        raise NmeaError("field", f"{what}: {s!r} is not a number")
+    v = float(s)  # safe: the grammar above is a subset of what float() reads exactly
     if not math.isfinite(v) or not lo <= v <= hi:
         raise NmeaError("field", f"{what}: {s!r} out of range")
     return v
@@ -123,7 +166,7 @@ def _float(s: str, what: str, lo: float = -math.inf, hi: float = math.inf) -> fl
 def _int(s: str, what: str, lo: int, hi: int) -> int | None:
     if s == "":
         return None
-    if not s.isdigit():
+    if not _digits(s):
         raise NmeaError("field", f"{what}: {s!r} is not an integer")
     v = int(s)
     if not lo <= v <= hi:
@@ -136,7 +179,7 @@ def _time(s: str) -> str | None:
     if s == "":
         return None
     head, _, frac = s.partition(".")
-    if len(head) != 6 or not head.isdigit() or (frac and not frac.isdigit()):
+    if len(head) != 6 or not _digits(head) or (frac and not _digits(frac)):
         raise NmeaError("field", f"time {s!r} is not hhmmss.ss")
     hh, mm, ss = int(head[:2]), int(head[2:4]), int(head[4:])
     if hh > 23 or mm > 59 or ss > 60:
@@ -154,7 +197,7 @@ def _angle(value: str, hemi: str, deg_digits: int, what: str) -> float | None:
     if value == "" or hemi == "":
         raise NmeaError("field", f"{what}: value and hemisphere must both be present")
     head, _, frac = value.partition(".")
-    if len(head) != deg_digits + 2 or not head.isdigit() or (frac and not frac.isdigit()):
+    if len(head) != deg_digits + 2 or not _digits(head) or (frac and not _digits(frac)):
         raise NmeaError("field", f"{what}: {value!r} is not {'d' * deg_digits}mm.mmm")
     deg = int(head[:deg_digits])
     minutes = float(head[deg_digits:] + ("." + frac if frac else ""))
@@ -176,12 +219,16 @@ def _date(s: str) -> str | None:
     """ddmmyy to ``20yy-mm-dd`` (RMC)."""
     if s == "":
         return None
-    if len(s) != 6 or not s.isdigit():
+    if len(s) != 6 or not _digits(s):
         raise NmeaError("field", f"date {s!r} is not ddmmyy")
     dd, mm, yy = int(s[:2]), int(s[2:4]), int(s[4:])
     if not (1 <= dd <= 31 and 1 <= mm <= 12):
         raise NmeaError("field", f"date {s!r} out of range")
     year = 2000 + yy if yy < 80 else 1900 + yy
+    try:
+        datetime.date(year, mm, dd)
+    except ValueError as exc:  # 31 April, 29 February of 2026
+        raise NmeaError("field", f"date {s!r} does not exist") from exc
     return f"{year:04d}-{mm:02d}-{dd:02d}"
 
 
@@ -190,7 +237,13 @@ def _date(s: str) -> str | None:
 
 @dataclass(frozen=True)
 class Decoded:
-    """The values of one sentence that matter for guidance (None = absent)."""
+    """The values of one sentence that matter for guidance (None = absent).
+
+    ``no_fix``: for GGA, RMC, GNS and GSA, why the receiver says it has no
+    position fix (a counter key, e.g. ``gga_quality_0``); None when it says
+    it has one. ``quality`` of an RMC or GNS is its mode indicator's GGA
+    equivalent (None: no mode field, an NMEA < 2.3 receiver).
+    """
 
     talker: str
     kind: str
@@ -211,6 +264,26 @@ class Decoded:
     sigma_alt_m: float | None = None
     roll_deg: float | None = None
     valid: bool = True
+    no_fix: str | None = None
+
+
+def _gga_no_fix(q: int, sats: int | None, lat: float | None, lon: float | None) -> str | None:
+    if q not in FIX_QUALITIES:
+        return f"gga_quality_{q}"
+    if sats == 0:  # "1,00,": a position the receiver computed from no satellite
+        return "gga_no_satellites"
+    if lat is None or lon is None:
+        return "gga_no_position"
+    return None
+
+
+def _nav_status(f: tuple[str, ...], i: int, kind: str) -> str:
+    """NMEA 4.1's navigational status (RMC, GNS): S safe, C caution, U unsafe,
+    V not valid = the receiver gives no status (u-blox always sends V)."""
+    nav = f[i] if len(f) > i else ""
+    if nav not in NAV_STATUS:
+        raise NmeaError("field", f"{kind} navigational status {nav!r}")
+    return nav
 
 
 def decode(s: Sentence) -> Decoded | None:
@@ -226,11 +299,14 @@ def decode(s: Sentence) -> Decoded | None:
     if k == "GGA":
         _need(f, 14, k)
         q = _int(f[5], "quality", 0, 8)
+        q = 0 if q is None else q
+        lat, lon = _angle(f[1], f[2], 2, "latitude"), _angle(f[3], f[4], 3, "longitude")
+        sats = _int(f[6], "satellites", 0, 255)
         return Decoded(
-            s.talker, k, time_utc=_time(f[0]), lat_deg=_angle(f[1], f[2], 2, "latitude"),
-            lon_deg=_angle(f[3], f[4], 3, "longitude"), quality=0 if q is None else q,
-            satellites=_int(f[6], "satellites", 0, 255), hdop=_float(f[7], "hdop", 0, 100),
+            s.talker, k, time_utc=_time(f[0]), lat_deg=lat, lon_deg=lon, quality=q,
+            satellites=sats, hdop=_float(f[7], "hdop", 0, 100),
             alt_m=_float(f[8], "altitude", -2000, 100000), age_s=_float(f[12], "age", 0, 1e6),
+            no_fix=_gga_no_fix(q, sats, lat, lon),
         )
     if k == "RMC":
         _need(f, 11, k)
@@ -238,15 +314,35 @@ def decode(s: Sentence) -> Decoded | None:
         if status not in ("A", "V", ""):
             raise NmeaError("field", f"RMC status {status!r}")
         mode = f[11] if len(f) > 11 else ""
+        if mode[:1] not in MODE_QUALITY and mode != "":
+            raise NmeaError("field", f"RMC mode {mode!r}")
+        nav = _nav_status(f, 12, k)
         knots = _float(f[6], "speed", 0, 1000)
+        lat, lon = _angle(f[2], f[3], 2, "latitude"), _angle(f[4], f[5], 3, "longitude")
+        mq = MODE_QUALITY.get(mode[:1]) if mode else None
+        no_fix: str | None = None
+        if status != "A":
+            no_fix = f"rmc_status_{status or 'empty'}"
+        elif mq is not None and mq not in FIX_QUALITIES:
+            no_fix = f"rmc_mode_{mode[:1]}"
+        elif nav == "U":
+            no_fix = "rmc_unsafe"
+        elif lat is None or lon is None:
+            no_fix = "rmc_no_position"
         return Decoded(
-            s.talker, k, time_utc=_time(f[0]), lat_deg=_angle(f[2], f[3], 2, "latitude"),
-            lon_deg=_angle(f[4], f[5], 3, "longitude"),
+            s.talker, k, time_utc=_time(f[0]), lat_deg=lat, lon_deg=lon,
             speed_mps=None if knots is None else knots * KNOT_MPS,
             course_deg=_float(f[7], "course", 0, 360), date=_date(f[8]),
-            quality=MODE_QUALITY.get(mode[:1]) if status == "A" else 0,
-            valid=status == "A",
+            quality=mq if status == "A" else 0, valid=status == "A", no_fix=no_fix,
         )
+    if k == "GNS":
+        return _gns(s.talker, f)
+    if k == "GSA":
+        # selection (M/A), fix type (1 none, 2 2-D, 3 3-D), 12 PRNs, PDOP, HDOP, VDOP
+        # [, system id]: one per constellation on multi-GNSS receivers
+        _need(f, 2, k)
+        fix_type = _int(f[1], "GSA fix type", 1, 3)
+        return Decoded(s.talker, k, no_fix="gsa_no_fix" if fix_type == 1 else None)
     if k == "VTG":
         _need(f, 8, k)
         knots = _float(f[4], "speed", 0, 1000)
@@ -272,6 +368,36 @@ def decode(s: Sentence) -> Decoded | None:
     ok = f[1] in ("A", "E")
     return Decoded(s.talker, k, heading_deg=_float(f[0], "heading", 0, 360) if ok else None,
                    valid=ok)
+
+
+def _gns(talker: str, f: tuple[str, ...]) -> Decoded:
+    """``GNS,time,lat,N,lon,E,mode,sats,hdop,alt,sep,age,station[,navstatus]``: one
+    mode character per constellation (GPS, GLONASS, Galileo, BeiDou, ...), e.g.
+    ``AN`` = GPS autonomous, GLONASS none. The epoch's quality is the best
+    constellation's; all of them N/E/M/S is no fix."""
+    _need(f, 12, "GNS")
+    mode = f[5]
+    if any(c not in MODE_QUALITY for c in mode):
+        raise NmeaError("field", f"GNS mode {mode!r}")
+    nav = _nav_status(f, 12, "GNS")
+    lat, lon = _angle(f[1], f[2], 2, "latitude"), _angle(f[3], f[4], 3, "longitude")
+    sats = _int(f[6], "satellites", 0, 255)
+    fixes = [MODE_QUALITY[c] for c in mode if MODE_QUALITY[c] in FIX_QUALITIES]
+    q = max(fixes, key=QUALITY_RANK.__getitem__) if fixes else (
+        MODE_QUALITY[mode[0]] if mode else 0)
+    no_fix: str | None = None
+    if not fixes:
+        no_fix = "gns_mode_" + (mode or "empty")[:1]  # N, E, M, S: every constellation's
+    elif nav == "U":
+        no_fix = "gns_unsafe"
+    elif sats == 0:
+        no_fix = "gns_no_satellites"
+    elif lat is None or lon is None:
+        no_fix = "gns_no_position"
+    return Decoded(talker, "GNS", time_utc=_time(f[0]), lat_deg=lat, lon_deg=lon,
+                   alt_m=_float(f[8], "altitude", -2000, 100000), quality=q, satellites=sats,
+                   hdop=_float(f[7], "hdop", 0, 100), age_s=_float(f[10], "age", 0, 1e6),
+                   no_fix=no_fix)
 
 
 AVR_QUALITY_OK = (2, 3)  # RTK float, RTK fixed: the antennas' baseline is resolved
@@ -346,37 +472,94 @@ class LineSplitter:
         return None
 
 
+DAY_MS = 86_400_000
+#: without a date, a time earlier than the epoch's is the next day's only when the
+#: epoch is this close before midnight and the new time this close after it
+ROLLOVER_WINDOW_MS = 3_600_000
+#: this many consecutive epochs, each newer than the last but all older than the
+#: current one, and the receiver's clock has evidently been reset: follow it (a
+#: single bad time tag must not lock the reader out until the clock catches up)
+RESYNC_EPOCHS = 10
+
+
+def _ms_of_day(t: str) -> int:
+    """``hh:mm:ss.sss`` (as :func:`_time` writes it) to milliseconds."""
+    return (int(t[0:2]) * 3600 + int(t[3:5]) * 60 + int(t[6:8])) * 1000 + int(t[9:12])
+
+
+def _day(date: str) -> int:
+    """``yyyy-mm-dd`` (as :func:`_date` writes it, a real date) to a day number."""
+    return datetime.date.fromisoformat(date).toordinal()
+
+
 @dataclass
 class FixAssembler:
-    """Merges decoded sentences into one :class:`GnssFix` per epoch.
+    """Merges decoded sentences into one :class:`GnssFix` per epoch, and only
+    when the receiver says it has a fix.
 
-    The first position-bearing sentence of an epoch (GGA or RMC; the epoch
-    is the UTC time tag) creates the fix; later sentences of the same epoch
-    refine it (GGA's quality and altitude win over RMC's mode). VTG, HDT and
-    THS carry no time and join the current epoch. GST joins the epoch of its
-    time tag. :meth:`add` returns the current epoch's fix whenever it changed,
-    so a consumer always has the newest, most complete fix; ``completed``
-    returns each epoch's final fix once the next epoch starts.
+    The epoch is the UTC time tag of GGA, RMC and GNS. A sentence with a newer
+    time opens the next epoch (completing the last one); the same time refines
+    it; an older one is stale (a late, repeated or replayed sentence) and is
+    rejected and counted (``rejected:stale_epoch``), as is a position sentence
+    saying "fix" without a time tag (``rejected:no_time``). Newer means: later
+    on the RMC date when both epochs have one; otherwise later in the day, or
+    earlier but across midnight (23:59:59.9 then 00:00:00.0, both within
+    :data:`ROLLOVER_WINDOW_MS` of it). After :data:`RESYNC_EPOCHS` stale epochs
+    in a row that advance among themselves the reader follows the receiver's
+    clock (``epoch_resync``).
+
+    An epoch has a fix only while every position sentence of it (GGA, RMC, GNS,
+    and a GSA in it) says so: one that says no fix (``nofix:<reason>``, e.g.
+    ``nofix:gga_quality_0``) withdraws it for the whole epoch, and a conflict
+    between sentences is counted (``disagree:fix``). Of the fix's quality, GGA's
+    is the receiver's word: an RMC or GNS mode indicator gives it only until the
+    epoch's GGA comes (Trimble receivers send RMC mode D with GGA quality 4 for
+    an RTK fixed solution, so "the lower one" would lose every RTK fix); two mode
+    indicators that differ give the less precise one. Differences are counted
+    (``disagree:quality``). An RMC without a mode field (NMEA < 2.3) says fix but
+    not which: quality 1 until a GGA or GNS of the epoch tells. VTG, HDT and THS
+    carry no time and join the current epoch. GST joins the epoch of its time
+    tag. :meth:`add` returns the current epoch's fix whenever it changed, so a
+    consumer always has the newest, most complete fix; ``completed`` returns each
+    epoch's final fix once the next epoch starts; :attr:`fix` is the current
+    epoch's fix (None: no fix now).
     """
 
     seq: int = 0
     date: str | None = None
+    counters: Counter[str] = field(default_factory=Counter)
     _fix: GnssFix | None = None
     _epoch: str | None = None
+    _epoch_date: str | None = None
+    # the last epoch that had a fix when it opened: what "newer" is measured from
+    # (a receiver without a fix may send its clock's guess, e.g. 23:59:52 at cold boot)
+    _ref_ms: int | None = None
+    _ref_day: int | None = None
+    _no_fix: str | None = None  # why the current epoch has no fix
+    _quality_from: str = "none"  # the fix's quality is from: "gga", "mode" (RMC/GNS), "none"
+    _stale_ms: int | None = None  # the last stale epoch, and how many in a row
+    _stale_run: int = 0
     _gst: Decoded | None = None
     _heading: float | None = None
     _roll: float | None = None
     _heading_epoch: str | None = None
     _roll_epoch: str | None = None
 
+    @property
+    def fix(self) -> GnssFix | None:
+        """The current epoch's fix, None while the receiver says it has none."""
+        return self._fix
+
     def _new_fix(self, d: Decoded, t_rx_ns: int) -> GnssFix:
         self.seq += 1
         gst = self._gst if self._gst is not None and self._gst.time_utc == d.time_utc else None
+        self._quality_from = "gga" if d.kind == "GGA" else "none" if d.quality is None \
+            else "mode"
         # (a VTG joins the epoch it comes in: one from before this epoch is not used)
         return GnssFix(
             t_rx_ns=t_rx_ns, seq=self.seq, time_utc=d.time_utc, lat_deg=d.lat_deg,
-            lon_deg=d.lon_deg, alt_m=d.alt_m, quality=d.quality or 0, satellites=d.satellites,
-            hdop=d.hdop, age_s=d.age_s,
+            lon_deg=d.lon_deg, alt_m=d.alt_m, quality=1 if d.quality is None else d.quality,
+            satellites=d.satellites, hdop=d.hdop, age_s=d.age_s,
             speed_mps=d.speed_mps, course_deg=d.course_deg,
             heading_deg=self._heading,
             sigma_lat_m=gst.sigma_lat_m if gst else None,
@@ -385,35 +568,135 @@ class FixAssembler:
             roll_deg=self._roll,
         )
 
+    def _order(self, d: Decoded) -> str:
+        """``same`` (the current epoch), ``new`` or ``stale``: where a time-tagged
+        sentence stands against the last epoch that had a fix."""
+        assert d.time_utc is not None
+        if d.time_utc == self._epoch and (None in (d.date, self._epoch_date)
+                                          or d.date == self._epoch_date):
+            return "same"
+        ref = self._ref_ms
+        if ref is None:
+            return "new"
+        ms = _ms_of_day(d.time_utc)
+        if d.date is not None and self._ref_day is not None:
+            newer = _day(d.date) * DAY_MS + ms > self._ref_day * DAY_MS + ref
+            return "new" if newer else "stale"
+        ref_late, new_early = ref >= DAY_MS - ROLLOVER_WINDOW_MS, ms < ROLLOVER_WINDOW_MS
+        if ms <= ref:
+            return "new" if ref_late and new_early else "stale"
+        # later in the day, unless it is yesterday's evening after midnight
+        return "stale" if ref < ROLLOVER_WINDOW_MS and ms >= DAY_MS - ROLLOVER_WINDOW_MS \
+            else "new"
+
+    def rejects(self, d: Decoded) -> str | None:
+        """The reason :meth:`add` would reject ``d`` (pure), None if it takes it."""
+        if d.kind not in POSITION_KINDS:
+            return None
+        if d.time_utc is None:
+            return "no_time" if d.no_fix is None else None
+        if self._order(d) != "stale":
+            return None
+        ms = _ms_of_day(d.time_utc)
+        newer = self._stale_ms is None or ms > self._stale_ms
+        if newer and self._stale_run + 1 >= RESYNC_EPOCHS:
+            return None
+        return "stale_epoch"
+
+    def _open_epoch(self, d: Decoded, t_rx_ns: int, order: str
+                    ) -> tuple[GnssFix | None, GnssFix | None]:
+        completed = self._fix
+        # a heading or roll joins the epoch it came in and the next one (it usually
+        # follows the GGA); one the last epoch did not renew is gone
+        if self._heading_epoch != self._epoch:
+            self._heading = None
+        if self._roll_epoch != self._epoch:
+            self._roll = None
+        self._epoch, self._epoch_date = d.time_utc, d.date
+        self._stale_ms, self._stale_run = None, 0
+        self._no_fix = d.no_fix
+        if d.no_fix is not None:
+            self._fix = None
+            return None, completed
+        if d.time_utc is not None:
+            ms = _ms_of_day(d.time_utc)
+            if d.date is not None:
+                self._ref_day = _day(d.date)
+            elif order == "resync":
+                self._ref_day = None
+            elif self._ref_day is not None and self._ref_ms is not None and ms < self._ref_ms:
+                self._ref_day += 1  # across midnight
+            self._ref_ms = ms
+        self._fix = self._new_fix(d, t_rx_ns)
+        return self._fix, completed
+
+    def _refine(self, d: Decoded) -> GnssFix | None:
+        """A position sentence of the current epoch."""
+        f = self._fix
+        if d.date is not None and self._epoch_date is None:
+            self._epoch_date = d.date
+            if f is not None:
+                self._ref_day = _day(d.date)
+        if d.no_fix is not None:
+            if f is not None:
+                self.counters["disagree:fix"] += 1
+            self._fix, self._no_fix = None, self._no_fix or d.no_fix
+            return None
+        if f is None:
+            if self._no_fix is not None:  # another sentence of this epoch said no fix
+                self.counters["disagree:fix"] += 1
+            return None
+        q = f.quality
+        if d.kind == "GGA":  # GGA's quality is the receiver's grade of the fix
+            if self._quality_from == "mode" and d.quality != q:
+                self.counters["disagree:quality"] += 1
+            q, self._quality_from = d.quality or 0, "gga"
+        elif d.quality is not None and self._quality_from != "gga":
+            if self._quality_from == "mode" and d.quality != q:  # RMC and GNS differ
+                self.counters["disagree:quality"] += 1
+                q = min(q, d.quality, key=QUALITY_RANK.__getitem__)
+            else:
+                q = d.quality
+            self._quality_from = "mode"
+        if d.kind == "RMC":
+            f = replace(f, quality=q, speed_mps=d.speed_mps, course_deg=d.course_deg)
+        else:  # GGA, GNS: the position, its height and quality, the satellites
+            f = replace(f, lat_deg=d.lat_deg, lon_deg=d.lon_deg, alt_m=d.alt_m, quality=q,
+                        satellites=d.satellites, hdop=d.hdop, age_s=d.age_s, talker=d.talker)
+        self._fix = f
+        return f
+
     def add(self, d: Decoded, t_rx_ns: int) -> tuple[GnssFix | None, GnssFix | None]:
         """Feed one sentence. Returns (updated current fix or None, completed fix or None)."""
-        completed: GnssFix | None = None
+        why = self.rejects(d)
+        if why is not None:
+            self.counters[f"rejected:{why}"] += 1
+            if why == "stale_epoch" and d.time_utc is not None:
+                ms = _ms_of_day(d.time_utc)
+                if self._stale_ms is None or ms > self._stale_ms:
+                    self._stale_ms, self._stale_run = ms, self._stale_run + 1
+            return None, None
+        if d.no_fix is not None:
+            self.counters[f"nofix:{d.no_fix}"] += 1
         if d.date is not None:
             self.date = d.date
-        if d.kind in ("GGA", "RMC"):
-            if d.time_utc != self._epoch or self._fix is None:
-                completed = self._fix
-                # a heading or roll joins the epoch it came in and the next one (it
-                # usually follows the GGA); one the last epoch did not renew is gone
-                if self._heading_epoch != self._epoch:
-                    self._heading = None
-                if self._roll_epoch != self._epoch:
-                    self._roll = None
-                self._epoch = d.time_utc
-                if d.kind == "RMC" and not d.valid:
-                    self._fix = None
-                    return None, completed
-                self._fix = self._new_fix(d, t_rx_ns)
-                return self._fix, completed
-            f = self._fix
-            if d.kind == "GGA":
-                f = replace(f, lat_deg=d.lat_deg, lon_deg=d.lon_deg, alt_m=d.alt_m,
-                            quality=d.quality or 0, satellites=d.satellites, hdop=d.hdop,
-                            age_s=d.age_s, talker=d.talker)
-            elif d.valid:
-                f = replace(f, speed_mps=d.speed_mps, course_deg=d.course_deg)
-            self._fix = f
-            return f, None
+        if d.kind in POSITION_KINDS:
+            if d.time_utc is None:  # "no fix", without saying when: no fix from now on
+                completed, self._fix = self._fix, None
+                self._no_fix = d.no_fix
+                return None, completed
+            order = self._order(d)
+            if order == "stale":
+                self.counters["epoch_resync"] += 1
+                order = "resync"
+            if order != "same" or (self._fix is None and self._no_fix is None):
+                return self._open_epoch(d, t_rx_ns, order)
+            return self._refine(d), None
+        if d.kind == "GSA":
+            if d.no_fix is not None and self._fix is not None:
+                self.counters["disagree:fix"] += 1
+                self._fix, self._no_fix = None, d.no_fix
+            return None, None
         if d.kind == "VTG":
             if not d.valid:
                 return None, None
@@ -454,13 +737,22 @@ class NmeaReader:
     """Bytes in, fixes out, with counters: the whole receive path.
 
     ``counters``: ``sentences`` (accepted), ``ignored`` (valid but unused
-    kinds), ``rejected:<reason>``, ``skipped_bytes``, ``fixes`` (epochs).
+    kinds), ``rejected:<reason>``, ``skipped_bytes``, ``fixes`` (epochs with
+    a fix), ``nofix:<reason>``, ``disagree:fix``, ``disagree:quality``,
+    ``epoch_resync``. Every line the splitter yields is counted exactly once as
+    ``sentences``, ``ignored`` or one ``rejected:<reason>``. ``latest`` is the
+    newest fix, None from the moment the receiver says it has none.
     """
 
     splitter: LineSplitter = field(default_factory=LineSplitter)
     assembler: FixAssembler = field(default_factory=FixAssembler)
     latest: GnssFix | None = None
     accepted: list[bytes] | None = None  # with a list here, every accepted line is kept
+
+    def __post_init__(self) -> None:
+        # one set of counters (the driver hands this one object on)
+        self.splitter.counters.update(self.assembler.counters)
+        self.assembler.counters = self.splitter.counters
 
     @property
     def counters(self) -> Counter[str]:
@@ -481,17 +773,20 @@ class NmeaReader:
         try:
             s = split(line)
             d = decode(s)
+            if d is not None and self.assembler.rejects(d) is None:
+                c["sentences"] += 1
+                if self.accepted is not None:
+                    self.accepted.append(line)
+            if d is None:
+                c["ignored"] += 1
+                return None, None
+            fix, completed = self.assembler.add(d, t_rx_ns)
         except NmeaError as exc:
             c[f"rejected:{exc.reason}"] += 1
             return None, None
-        if d is None:
-            c["ignored"] += 1
-            return None, None
-        c["sentences"] += 1
-        if self.accepted is not None:
-            self.accepted.append(line)
-        fix, completed = self.assembler.add(d, t_rx_ns)
-        if fix is not None:
+        if d.kind in POSITION_KINDS or d.kind == "GSA":
+            self.latest = self.assembler.fix if fix is None else fix
+        elif fix is not None:
             self.latest = fix
         if completed is not None:
             c["fixes"] += 1
@@ -504,7 +799,6 @@ class NmeaReader:
             self.counters["fixes"] += 1
             return [last]
         return []
-
 
 def format_sentence(body: str) -> str:
     """``$body*HH\\r\\n`` with the checksum (for tests and mocks)."""

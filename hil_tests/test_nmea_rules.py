@@ -135,13 +135,15 @@ def test_a_void_rmc_starts_no_fix() -> None:
     assert fix is None and r.latest is None
 
 
-def test_a_void_rmc_in_a_fix_s_epoch_does_not_change_its_motion() -> None:
+def test_a_void_rmc_in_a_fix_s_epoch_withdraws_the_fix() -> None:
     r = NmeaReader()
     r.feed_line(format_sentence(
         "GPRMC,123519,A,4807.038,N,01131.000,E,010.0,084.4,150626,003.1,W,A").encode(), 1)
+    assert r.latest is not None
     fix, _ = r.feed_line(format_sentence(
         "GPRMC,123519,V,4807.038,N,01131.000,E,050.0,184.4,150626,003.1,W").encode(), 2)
-    assert fix is not None and fix.course_deg == 84.4
+    assert fix is None and r.latest is None and r.finish() == []
+    assert r.counters["disagree:fix"] == 1 and r.counters["nofix:rmc_status_V"] == 1
 
 
 def test_an_rmc_status_other_than_a_v_or_empty_is_refused() -> None:
@@ -313,7 +315,7 @@ def test_number_errors_say_what_and_why() -> None:
     assert str(e.value) == "heading: '400' out of range"
     with pytest.raises(NmeaError) as e:
         dec("GPHDT,inf,T")
-    assert str(e.value) == "heading: 'inf' out of range"
+    assert str(e.value) == "heading: 'inf' is not a number"
 
 
 # ------------------------------------------------------------------ angles and times
@@ -504,12 +506,12 @@ def test_rmc_starts_the_epoch_and_gga_of_the_same_epoch_takes_over_the_position(
     assert fix.course_deg == 84.4  # RMC's motion stays
 
 
-def test_a_void_rmc_in_the_epoch_leaves_the_motion_alone() -> None:
+def test_a_void_rmc_in_the_epoch_withdraws_its_fix() -> None:
     a = FixAssembler()
     a.add(sentence(RMC.format(t="120000")), 1)
     fix, _ = a.add(sentence(RMC.format(t="120000").replace(",A,", ",V,")
                             .replace("084.4", "184.4")), 2)
-    assert fix is not None and fix.course_deg == 84.4
+    assert fix is None and a.fix is None and a.counters["disagree:fix"] == 1
 
 
 def test_the_next_epoch_completes_the_last_one_with_a_new_sequence_number() -> None:
@@ -639,11 +641,14 @@ def test_a_roll_value_without_its_label_is_not_a_roll() -> None:
     assert d is not None and d.roll_deg is None and not d.valid
 
 
-def test_an_epoch_opened_by_rmc_keeps_its_speed_and_a_missing_mode_is_quality_zero() -> None:
+def test_an_epoch_opened_by_rmc_keeps_its_speed_and_a_missing_mode_is_quality_one() -> None:
+    # status A without a mode field (NMEA < 2.3): a fix, of the least precise kind
     a = FixAssembler()
     fix, _ = a.add(sentence(RMC.format(t="120000").rsplit(",", 1)[0] + ","), 1)
     assert fix is not None and fix.speed_mps == pytest.approx(10.0 * 1852 / 3600)
-    assert fix.quality == 0
+    assert fix.quality == 1
+    fix, _ = a.add(sentence(GGA.format(t="120000")), 2)
+    assert fix is not None and fix.quality == 4 and a.counters["disagree:quality"] == 0
 
 
 def test_gga_in_an_rmc_epoch_brings_its_quality_and_whole_position() -> None:
@@ -652,8 +657,9 @@ def test_gga_in_an_rmc_epoch_brings_its_quality_and_whole_position() -> None:
     fix, _ = a.add(sentence(GGA.format(t="120000").replace("01131.5000", "01132.0000")), 2)
     assert fix is not None and fix.quality == 4
     assert fix.lon_deg == pytest.approx(11 + 32.0 / 60)
+    assert a.counters["disagree:quality"] == 1  # RMC said A; GGA's quality is the grade
     fix, _ = a.add(sentence(GGA.format(t="120000").replace(",4,12,", ",0,12,")), 3)
-    assert fix is not None and fix.quality == 0
+    assert fix is None and a.fix is None
 
 
 def test_gst_in_its_epoch_brings_all_three_sigmas() -> None:
@@ -726,3 +732,240 @@ def test_the_stream_counters_add_up() -> None:
         r.feed((format_sentence(GGA.format(t=t)) + gsv + "$GPHDT,1,T*00\r\n").encode(), 1)
     c = r.counters
     assert (c["sentences"], c["ignored"], c["rejected:checksum"], c["fixes"]) == (3, 3, 3, 2)
+
+
+# ------------------------------------------------------------ issue 17: only real, fresh fixes
+
+GGA_T = "GNGGA,{t},4807.0380,N,01131.5000,E,{q},{n},0.9,545.4,M,46.9,M,1.5,0000"
+
+
+def feed(r: NmeaReader, *bodies: str) -> list[object]:
+    out: list[object] = []
+    for b in bodies:
+        out += r.feed(format_sentence(b).encode(), 0)
+    return out
+
+
+@pytest.mark.parametrize("value", ["1_0", " 1", "1 ", "1e3", "1E3", "inf", "nan", "+1", "0x1A",
+                                   "1.2.3", ".", "", "\u0661\u0662", "1\u0660", "-", "+"])
+def test_numbers_follow_the_nmea_grammar_not_python_s(value: str) -> None:
+    from drivers.nmea import _float
+    if value == "":
+        assert _float(value, "hdop", 0, 100) is None
+        return
+    with pytest.raises(NmeaError) as e:
+        _float(value, "hdop", 0, 100)
+    assert str(e.value) == f"hdop: {value!r} is not a number"
+
+
+@pytest.mark.parametrize(("value", "want"), [("10", 10.0), ("1.5", 1.5), ("1.", 1.0),
+                                             (".5", 0.5), ("007", 7.0)])
+def test_plain_decimals_are_read(value: str, want: float) -> None:
+    from drivers.nmea import _float
+    assert _float(value, "hdop", 0, 100) == want
+
+
+def test_a_sign_only_where_the_field_can_be_negative() -> None:
+    assert reason("GPHDT,+1,T") == "field"  # a heading has no sign
+    d = dec("GPGGA,123519,4807.038,N,01131.000,E,1,08,0.9,-5.5,M,46.9,M,1.0,0000")
+    assert d is not None and d.alt_m == -5.5
+    d = dec("GPGGA,123519,4807.038,N,01131.000,E,1,08,0.9,+5.5,M,46.9,M,1.0,0000")
+    assert d is not None and d.alt_m == 5.5
+    assert dec(avr(yaw="+41.0008")) is not None
+    assert reason(avr(yaw="+-41.0")) == "field"
+
+
+@pytest.mark.parametrize("body", [
+    "GPGGA,123519,4807.038,N,01131.000,E,\u0664,08,0.9,545.4,M,46.9,M,1.0,0000",  # quality
+    "GPGGA,123519,4807.038,N,01131.000,E,1,\u0660\u0668,0.9,545.4,M,46.9,M,1.0,0000",  # sats
+    "GPGGA,12351\u0669,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,1.0,0000",  # time
+    "GPGGA,123519,480\u0667.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,1.0,0000",  # latitude
+    "GPGGA,123519,4807.038,N,01131.000,E,1,08,1_0,545.4,M,46.9,M,1.0,0000",  # hdop
+    "GPRMC,123519,A,4807.038,N,01131.000,E,022.4,084.4,15062\u0666,003.1,W",  # date
+    "GPHDT,1e2,T",
+])
+def test_unicode_digits_and_python_spellings_are_refused_in_every_field(body: str) -> None:
+    # split() refuses non-ASCII in a line; the field parsers must refuse it on their own
+    from drivers.nmea import Sentence
+    parts = body.split(",")
+    s = Sentence(parts[0][:2], parts[0][2:], tuple(parts[1:]))
+    with pytest.raises(NmeaError) as e:
+        decode(s)
+    assert e.value.reason == "field"
+
+
+def test_a_date_that_does_not_exist_is_refused() -> None:
+    assert reason("GPRMC,123519,A,4807.038,N,01131.000,E,022.4,084.4,310426,003.1,W") \
+        == "field"
+
+
+@pytest.mark.parametrize(("q", "n", "why"), [
+    ("0", "08", "gga_quality_0"), ("6", "08", "gga_quality_6"), ("7", "08", "gga_quality_7"),
+    ("8", "08", "gga_quality_8"), ("1", "00", "gga_no_satellites"),
+    ("4", "0", "gga_no_satellites"),
+])
+def test_a_gga_that_is_not_a_fix_gives_none(q: str, n: str, why: str) -> None:
+    r = NmeaReader()
+    assert feed(r, GGA_T.format(t="120000", q=q, n=n), GGA_T.format(t="120001", q=q, n=n)) == []
+    assert r.latest is None and r.finish() == [] and r.counters["fixes"] == 0
+    assert r.counters[f"nofix:{why}"] == 2
+
+
+@pytest.mark.parametrize(("q", "n"), [("1", "04"), ("2", ""), ("4", "12"), ("5", "08"),
+                                      ("3", "05")])
+def test_a_gga_fix_with_satellites_or_without_the_field_is_a_fix(q: str, n: str) -> None:
+    r = NmeaReader()
+    feed(r, GGA_T.format(t="120000", q=q, n=n))
+    assert r.latest is not None and r.latest.quality == int(q)
+
+
+def test_losing_the_fix_clears_the_latest_at_once() -> None:
+    r = NmeaReader()
+    feed(r, GGA_T.format(t="120000", q="4", n="12"))
+    assert r.latest is not None
+    done = feed(r, GGA_T.format(t="120001", q="0", n="00"))
+    assert [f.time_utc for f in done] == ["12:00:00.000"] and r.latest is None  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize("rmc", [
+    "GNRMC,120000,V,4807.0390,N,01131.5010,E,010.0,084.4,150626,003.1,W,R",
+    "GNRMC,120000,A,4807.0390,N,01131.5010,E,010.0,084.4,150626,003.1,W,N",
+    "GNRMC,120000,A,4807.0390,N,01131.5010,E,010.0,084.4,150626,003.1,W,E",
+    "GNRMC,120000,A,4807.0390,N,01131.5010,E,010.0,084.4,150626,003.1,W,M",
+    "GNRMC,120000,A,4807.0390,N,01131.5010,E,010.0,084.4,150626,003.1,W,S",
+    "GNRMC,120000,A,4807.0390,N,01131.5010,E,010.0,084.4,150626,003.1,W,R,U",
+])
+@pytest.mark.parametrize("rmc_first", [True, False])
+def test_gga_says_fix_rmc_says_none_in_one_epoch_no_fix_wins(rmc: str, rmc_first: bool
+                                                              ) -> None:
+    gga = GGA_T.format(t="120000", q="4", n="12")
+    r = NmeaReader()
+    feed(r, *((rmc, gga) if rmc_first else (gga, rmc)))
+    assert r.latest is None and r.finish() == []
+    assert r.counters["disagree:fix"] == 1 and r.counters["fixes"] == 0
+
+
+@pytest.mark.parametrize("nav", ["S", "C", "V", ""])
+def test_rmc_navigational_status_other_than_unsafe_keeps_the_fix(nav: str) -> None:
+    r = NmeaReader()
+    feed(r, f"GNRMC,120000,A,4807.0390,N,01131.5010,E,010.0,084.4,150626,003.1,W,R,{nav}")
+    assert r.latest is not None and r.latest.quality == 4
+    assert reason("GNRMC,120000,A,4807.0390,N,01131.5010,E,010.0,084.4,150626,003.1,W,R,X") \
+        == "field"
+
+
+def test_a_gsa_without_a_fix_withdraws_the_epoch_s_fix() -> None:
+    r = NmeaReader()
+    feed(r, GGA_T.format(t="120000", q="1", n="05"), "GNGSA,A,3,01,02,03,04,05,,,,,,,,2.0,1.0,1.7")
+    assert r.latest is not None
+    feed(r, "GNGSA,A,1,,,,,,,,,,,,,99.99,99.99,99.99")
+    assert r.latest is None and r.counters["disagree:fix"] == 1
+    assert reason("GNGSA,A,4,,,,,,,,,,,,,1,1,1") == "field"
+
+
+@pytest.mark.parametrize(("mode", "q", "fix"), [
+    ("RR", 4, True), ("AN", 1, True), ("NA", 1, True), ("NN", 0, False), ("FR", 4, True),
+    ("DF", 5, True), ("EN", 6, False), ("NNNN", 0, False), ("A", 1, True), ("MS", 7, False),
+])
+def test_gns_is_decoded_with_its_best_constellation_s_mode(mode: str, q: int, fix: bool) -> None:
+    body = f"GNGNS,120000.00,4807.0380,N,01131.5000,E,{mode},12,0.9,545.4,46.9,1.5,0000,V"
+    d = dec(body)
+    assert d is not None and d.kind == "GNS" and d.quality == q and (d.no_fix is None) is fix
+    assert d.lat_deg == pytest.approx(48 + 7.038 / 60) and d.satellites == 12
+    assert d.alt_m == 545.4 and d.age_s == 1.5 and d.hdop == 0.9
+    r = NmeaReader()
+    feed(r, body)
+    assert (r.latest is not None) is fix
+
+
+def test_gns_status_sats_and_mode_characters_are_checked() -> None:
+    gns = "GNGNS,120000.00,4807.0380,N,01131.5000,E,{m},{n},0.9,545.4,46.9,,,{s}"
+    assert dec(gns.format(m="AA", n="00", s="S")).no_fix == "gns_no_satellites"  # type: ignore[union-attr]
+    assert dec(gns.format(m="AA", n="08", s="U")).no_fix == "gns_unsafe"  # type: ignore[union-attr]
+    assert reason(gns.format(m="AX", n="08", s="S")) == "field"
+    assert reason(gns.format(m="AA", n="08", s="Q")) == "field"
+    assert reason("GNGNS,120000.00,4807.0380,N,01131.5000,E,AA,08,0.9,545.4,46.9") == \
+        "truncated"
+
+
+def test_a_stale_epoch_is_rejected_and_does_not_become_the_newest_fix() -> None:
+    r = NmeaReader()
+    feed(r, GGA_T.format(t="120001", q="4", n="12"))
+    newest = r.latest
+    for old in ("120000", "115959.9", "060000"):
+        fix, _ = r.feed_line(format_sentence(GGA_T.format(t=old, q="4", n="12")).encode(), 0)
+        assert fix is None and r.latest is newest
+    assert r.counters["rejected:stale_epoch"] == 3 and r.counters["sentences"] == 1
+    fix, _ = r.feed_line(format_sentence(GGA_T.format(t="120001", q="4", n="12")).encode(), 0)
+    assert fix is not None and fix.seq == newest.seq  # type: ignore[union-attr]  # the same epoch refines
+    assert r.finish()[0].seq == 1
+
+
+def test_a_stale_rmc_with_its_date_is_rejected() -> None:
+    r = NmeaReader()
+    feed(r, "GNRMC,120000,A,4807.0390,N,01131.5010,E,010.0,084.4,150626,003.1,W,R")
+    feed(r, "GNRMC,130000,A,4807.0390,N,01131.5010,E,010.0,084.4,140626,003.1,W,R")
+    assert r.counters["rejected:stale_epoch"] == 1 and r.latest is not None
+    assert r.latest.time_utc == "12:00:00.000"
+    feed(r, "GNRMC,110000,A,4807.0390,N,01131.5010,E,010.0,084.4,160626,003.1,W,R")
+    assert r.latest.time_utc == "11:00:00.000"  # the next day: newer
+
+
+@pytest.mark.parametrize(("date1", "date2"), [("", ""), ("150626", "160626")])
+def test_the_midnight_rollover_is_a_new_epoch(date1: str, date2: str) -> None:
+    r = NmeaReader()
+    rmc = "GNRMC,{t},A,4807.0390,N,01131.5010,E,010.0,084.4,{d},003.1,W,R"
+    feed(r, rmc.format(t="235959.90", d=date1), GGA_T.format(t="235959.90", q="4", n="12"))
+    done = feed(r, GGA_T.format(t="000000.00", q="4", n="12"), rmc.format(t="000000.00", d=date2))
+    assert [f.time_utc for f in done] == ["23:59:59.900"]  # type: ignore[attr-defined]
+    assert r.latest is not None and r.latest.time_utc == "00:00:00.000"
+    assert not any(k.startswith("rejected") for k in r.counters)
+    # and then yesterday's evening is stale, not "later in the day"
+    feed(r, GGA_T.format(t="235959.80", q="4", n="12"))
+    assert r.counters["rejected:stale_epoch"] == 1 and r.latest.time_utc == "00:00:00.000"
+
+
+def test_far_from_midnight_an_earlier_time_is_no_rollover() -> None:
+    r = NmeaReader()
+    feed(r, GGA_T.format(t="203000", q="4", n="12"), GGA_T.format(t="003000", q="4", n="12"))
+    assert r.counters["rejected:stale_epoch"] == 1
+
+
+def test_a_reset_receiver_clock_is_followed_after_resync_epochs() -> None:
+    from drivers.nmea import RESYNC_EPOCHS
+    r = NmeaReader()
+    feed(r, GGA_T.format(t="200000", q="1", n="05"))
+    for i in range(RESYNC_EPOCHS - 1):
+        feed(r, GGA_T.format(t=f"1000{i:02d}", q="1", n="05"))
+        assert r.latest is not None and r.latest.time_utc == "20:00:00.000"
+    feed(r, GGA_T.format(t=f"1000{RESYNC_EPOCHS - 1:02d}", q="1", n="05"))
+    assert r.counters["epoch_resync"] == 1 and r.latest is not None
+    assert r.latest.time_utc == f"10:00:{RESYNC_EPOCHS - 1:02d}.000"
+    assert r.counters["rejected:stale_epoch"] == RESYNC_EPOCHS - 1
+
+
+def test_a_no_fix_epoch_s_time_does_not_move_the_clock() -> None:
+    # a receiver at cold boot reports its clock's guess with status V (rgm3800.log)
+    r = NmeaReader()
+    feed(r, GGA_T.format(t="102500", q="1", n="05"),
+         "GPRMC,235952.953,V,0000.0000,N,00000.0000,E,,,,,,N",
+         GGA_T.format(t="102501", q="1", n="05"))
+    assert r.latest is not None and r.latest.time_utc == "10:25:01.000"
+
+
+def test_a_fix_without_a_time_is_rejected() -> None:
+    r = NmeaReader()
+    feed(r, GGA_T.format(t="", q="4", n="12"))
+    assert r.latest is None and r.counters["rejected:no_time"] == 1
+    assert r.counters["sentences"] == 0
+
+
+def test_feed_never_raises_on_each_line_of_a_rule_mix() -> None:
+    r = NmeaReader()
+    lines = [GGA_T.format(t=t, q=q, n=n) for t in ("235959", "000000", "120000", "")
+             for q in ("0", "1", "4", "6") for n in ("", "00", "12")]
+    feed(r, *lines)
+    r.finish()
+    c = r.counters
+    assert c["sentences"] + sum(v for k, v in c.items() if k.startswith("rejected:")) \
+        == len(lines)
