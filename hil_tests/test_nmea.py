@@ -13,9 +13,19 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers.nmea import NmeaError, NmeaReader, checksum, decode, format_sentence, split
+from drivers.nmea import (
+    FIX_QUALITIES,
+    LineSplitter,
+    NmeaError,
+    NmeaReader,
+    checksum,
+    decode,
+    format_sentence,
+    split,
+)
 
 from .conftest import ROOT, SHARED_DATA, shared
+from .gpsd_compare import compare, log_of, replay
 
 NMEA_DIR = SHARED_DATA / "nmea"
 ALL_LOGS = sorted(NMEA_DIR.glob("*/*.log")) if NMEA_DIR.is_dir() else []
@@ -45,38 +55,62 @@ def test_there_are_captures() -> None:
     assert len(ALL_LOGS) > 150
 
 
-def _gpsd_epochs(chk: Path) -> dict[str, dict[str, object]]:
-    """gpsd's last TPV report of each epoch (later sentences refine earlier ones)."""
-    last: dict[str, dict[str, object]] = {}
-    for line in chk.read_text(errors="replace").splitlines():
-        if line.startswith('{"class":"TPV"'):
-            t = json.loads(line)
-            if "time" in t and "lat" in t:
-                last[str(t["time"])[11:23]] = t
-    return last
+#: epochs where rowpilot deliberately differs from gpsd, and why
+GPSD_DIFFERENCES = {
+    # the capture's first epoch: GGA quality 5 with 12 satellites and RMC status A
+    # mode F both say fix; gpsd prints no TPV for it (it reports from its second
+    # cycle on, once it knows which sentence ends a cycle)
+    ("ublox-zed-f9r.log", "23:14:08.000"): "gpsd reports no first cycle",
+}
 
 
 @pytest.mark.parametrize("chk", CHK, ids=[p.name for p in CHK])
 def test_agrees_with_gpsd(chk: Path) -> None:
-    log = chk.with_suffix("").parent.parent / chk.name[:-4]
+    """Fix or no fix and the position, epoch by epoch, against gpsd's decoding."""
+    log = log_of(chk)
     if log.name in BINARY_ONLY:
         pytest.skip(f"{log.name} is a binary-protocol capture; gpsd decodes it, NMEA cannot")
+    c = compare(log, chk)
+    assert c.epochs > 0
+    known = {t for (name, t) in GPSD_DIFFERENCES if name == log.name}
+    assert set(c.only_gpsd) - known == set(), "gpsd has a fix, rowpilot none"
+    assert set(c.only_rowpilot) - known == set(), "rowpilot has a fix, gpsd none"
+    assert c.position_differs == [] and c.position_share == 1.0
+    assert c.agree_fix == c.epochs - len(known & (set(c.only_gpsd) | set(c.only_rowpilot)))
+
+
+def test_hemisphere_zero_satellite_fixes_are_no_fixes() -> None:
+    """Issue 17: hemi.log's GGAs with quality 1 and 0 satellites; gpsd: no fix."""
+    fixes, counters = replay(shared("nmea", "gpsd", "hemi.log").read_bytes())
+    assert counters["nofix:gga_no_satellites"] == 15
+    assert all(f.satellites != 0 for f in fixes) and len(fixes) == 6
+
+
+@pytest.mark.parametrize("path", ALL_LOGS, ids=[p.name for p in ALL_LOGS])
+def test_every_capture_gives_only_real_fixes_and_consistent_counters(path: Path) -> None:
     r = NmeaReader()
-    ours = {f.time_utc: f for f in r.feed(log.read_bytes(), 0) + r.finish()}
-    ref = _gpsd_epochs(chk)
-    assert ref
-    matched = 0
-    for time_key, t in ref.items():
-        f = ours.get(time_key)
-        assert f is not None, f"no fix for gpsd's epoch {time_key}"
-        matched += 1
-        assert f.lat_deg == pytest.approx(t["lat"], abs=1e-7)
-        assert f.lon_deg == pytest.approx(t["lon"], abs=1e-7)
-        if "speed" in t and f.speed_mps is not None:
-            assert f.speed_mps == pytest.approx(t["speed"], abs=0.0005 + 1e-9)  # 3 decimals
-        if "track" in t and f.course_deg is not None:
-            assert f.course_deg == pytest.approx(t["track"], abs=0.00005 + 1e-9)  # 4 decimals
-    assert matched == len(ref)
+    lines = 0
+    fixes = []
+    data = path.read_bytes()
+    for i in range(0, len(data), 200):
+        for line in r.splitter.feed(data[i:i + 200]):
+            lines += 1
+            _fix, done = r.feed_line(line, 0)
+            if done is not None:
+                fixes.append(done)
+    fixes += r.finish()
+    c = r.counters
+    sp = LineSplitter()  # what the splitter alone rejects (partial and overlong lines)
+    list(sp.feed(data))
+    sp.flush()
+    assert sum(v for k, v in c.items() if k.startswith("rejected:")) - sum(
+        v for k, v in sp.counters.items() if k.startswith("rejected:")) \
+        + c["sentences"] + c["ignored"] - lines == 0
+    assert c["fixes"] == len(fixes)
+    for f in fixes:
+        assert f.quality in FIX_QUALITIES and f.satellites != 0 and f.has_position, f
+    seqs = [f.seq for f in fixes]
+    assert seqs == sorted(set(seqs))
 
 
 def test_rtk_capture_has_fixed_and_differential_fixes() -> None:
