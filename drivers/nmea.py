@@ -19,7 +19,8 @@ tests all go through it. Policy:
   status not U; GNS with at least one constellation in a fix mode; a GSA of
   the epoch not fix type 1. One sentence of an epoch saying no fix withdraws
   the epoch's fix (counted: ``nofix:<reason>``, ``disagree:fix``), and the
-  reader's ``latest`` is None from then on;
+  reader's ``latest`` is a quality-0 sample without a position from then on
+  (the receiver talks but has no fix: not the same as a silent one);
 * the epoch must advance: a GGA/RMC/GNS older than the last epoch with a fix
   (by RMC date where known, else by time of day with the midnight rollover) is
   rejected (``rejected:stale_epoch``); the same time refines the epoch;
@@ -545,10 +546,30 @@ class FixAssembler:
     _heading_epoch: str | None = None
     _roll_epoch: str | None = None
 
+    _no_fix_marker: GnssFix | None = None
+
     @property
     def fix(self) -> GnssFix | None:
         """The current epoch's fix, None while the receiver says it has none."""
         return self._fix
+
+    def no_fix_report(self, t_rx_ns: int) -> GnssFix | None:
+        """While the current epoch has no fix because the receiver says so: a sample
+        with quality 0 and no position (one per epoch, each with its own ``seq``),
+        so that a receiver that talks but has no fix is told from a silent one.
+        None when the epoch has a fix or nothing said it has none."""
+        if self._fix is not None or self._no_fix is None:
+            return None
+        m = self._no_fix_marker
+        if m is not None and m.time_utc == self._epoch:
+            return m
+        self.seq += 1
+        m = GnssFix(t_rx_ns=t_rx_ns, seq=self.seq, time_utc=self._epoch, lat_deg=None,
+                    lon_deg=None, alt_m=None, quality=0, satellites=None, hdop=None,
+                    age_s=None, speed_mps=None, course_deg=None, heading_deg=None,
+                    sigma_lat_m=None, sigma_lon_m=None, sigma_alt_m=None)
+        self._no_fix_marker = m
+        return m
 
     def _new_fix(self, d: Decoded, t_rx_ns: int) -> GnssFix:
         self.seq += 1
@@ -741,7 +762,8 @@ class NmeaReader:
     a fix), ``nofix:<reason>``, ``disagree:fix``, ``disagree:quality``,
     ``epoch_resync``. Every line the splitter yields is counted exactly once as
     ``sentences``, ``ignored`` or one ``rejected:<reason>``. ``latest`` is the
-    newest fix, None from the moment the receiver says it has none.
+    newest fix; from the moment the receiver says it has none, a quality-0
+    sample without a position (:meth:`FixAssembler.no_fix_report`), never a fix.
     """
 
     splitter: LineSplitter = field(default_factory=LineSplitter)
@@ -785,7 +807,9 @@ class NmeaReader:
             c[f"rejected:{exc.reason}"] += 1
             return None, None
         if d.kind in POSITION_KINDS or d.kind == "GSA":
-            self.latest = self.assembler.fix if fix is None else fix
+            a = self.assembler
+            self.latest = fix if fix is not None else a.fix if a.fix is not None \
+                else a.no_fix_report(t_rx_ns)
         elif fix is not None:
             self.latest = fix
         if completed is not None:

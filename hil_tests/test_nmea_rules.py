@@ -15,6 +15,12 @@ from drivers.nmea import (
     format_sentence,
     split,
 )
+from drivers.samples import GnssFix
+
+
+def has_fix(f: GnssFix | None) -> bool:
+    """The reader's latest is a fix (not None, not the receiver's no-fix report)."""
+    return f is not None and f.has_position and f.quality > 0
 
 
 def dec(body: str) -> Decoded | None:
@@ -132,7 +138,7 @@ def test_a_void_rmc_starts_no_fix() -> None:
     r = NmeaReader()
     fix, _ = r.feed_line(format_sentence(
         "GPRMC,123519,V,4807.038,N,01131.000,E,022.4,084.4,150626,003.1,W").encode(), 1)
-    assert fix is None and r.latest is None
+    assert fix is None and not has_fix(r.latest)
 
 
 def test_a_void_rmc_in_a_fix_s_epoch_withdraws_the_fix() -> None:
@@ -142,7 +148,7 @@ def test_a_void_rmc_in_a_fix_s_epoch_withdraws_the_fix() -> None:
     assert r.latest is not None
     fix, _ = r.feed_line(format_sentence(
         "GPRMC,123519,V,4807.038,N,01131.000,E,050.0,184.4,150626,003.1,W").encode(), 2)
-    assert fix is None and r.latest is None and r.finish() == []
+    assert fix is None and not has_fix(r.latest) and r.finish() == []
     assert r.counters["disagree:fix"] == 1 and r.counters["nofix:rmc_status_V"] == 1
 
 
@@ -807,7 +813,7 @@ def test_a_date_that_does_not_exist_is_refused() -> None:
 def test_a_gga_that_is_not_a_fix_gives_none(q: str, n: str, why: str) -> None:
     r = NmeaReader()
     assert feed(r, GGA_T.format(t="120000", q=q, n=n), GGA_T.format(t="120001", q=q, n=n)) == []
-    assert r.latest is None and r.finish() == [] and r.counters["fixes"] == 0
+    assert not has_fix(r.latest) and r.finish() == [] and r.counters["fixes"] == 0
     assert r.counters[f"nofix:{why}"] == 2
 
 
@@ -824,7 +830,7 @@ def test_losing_the_fix_clears_the_latest_at_once() -> None:
     feed(r, GGA_T.format(t="120000", q="4", n="12"))
     assert r.latest is not None
     done = feed(r, GGA_T.format(t="120001", q="0", n="00"))
-    assert [f.time_utc for f in done] == ["12:00:00.000"] and r.latest is None  # type: ignore[attr-defined]
+    assert [f.time_utc for f in done] == ["12:00:00.000"] and not has_fix(r.latest)  # type: ignore[attr-defined]
 
 
 @pytest.mark.parametrize("rmc", [
@@ -841,7 +847,7 @@ def test_gga_says_fix_rmc_says_none_in_one_epoch_no_fix_wins(rmc: str, rmc_first
     gga = GGA_T.format(t="120000", q="4", n="12")
     r = NmeaReader()
     feed(r, *((rmc, gga) if rmc_first else (gga, rmc)))
-    assert r.latest is None and r.finish() == []
+    assert not has_fix(r.latest) and r.finish() == []
     assert r.counters["disagree:fix"] == 1 and r.counters["fixes"] == 0
 
 
@@ -859,7 +865,7 @@ def test_a_gsa_without_a_fix_withdraws_the_epoch_s_fix() -> None:
     feed(r, GGA_T.format(t="120000", q="1", n="05"), "GNGSA,A,3,01,02,03,04,05,,,,,,,,2.0,1.0,1.7")
     assert r.latest is not None
     feed(r, "GNGSA,A,1,,,,,,,,,,,,,99.99,99.99,99.99")
-    assert r.latest is None and r.counters["disagree:fix"] == 1
+    assert not has_fix(r.latest) and r.counters["disagree:fix"] == 1
     assert reason("GNGSA,A,4,,,,,,,,,,,,,1,1,1") == "field"
 
 
@@ -875,7 +881,7 @@ def test_gns_is_decoded_with_its_best_constellation_s_mode(mode: str, q: int, fi
     assert d.alt_m == 545.4 and d.age_s == 1.5 and d.hdop == 0.9
     r = NmeaReader()
     feed(r, body)
-    assert (r.latest is not None) is fix
+    assert has_fix(r.latest) is fix
 
 
 def test_gns_status_sats_and_mode_characters_are_checked() -> None:
@@ -956,7 +962,7 @@ def test_a_no_fix_epoch_s_time_does_not_move_the_clock() -> None:
 def test_a_fix_without_a_time_is_rejected() -> None:
     r = NmeaReader()
     feed(r, GGA_T.format(t="", q="4", n="12"))
-    assert r.latest is None and r.counters["rejected:no_time"] == 1
+    assert not has_fix(r.latest) and r.counters["rejected:no_time"] == 1
     assert r.counters["sentences"] == 0
 
 
@@ -969,3 +975,19 @@ def test_feed_never_raises_on_each_line_of_a_rule_mix() -> None:
     c = r.counters
     assert c["sentences"] + sum(v for k, v in c.items() if k.startswith("rejected:")) \
         == len(lines)
+
+
+def test_a_receiver_without_a_fix_reports_so_once_per_epoch() -> None:
+    """A receiver that talks but has no fix is not a silent one: each no-fix epoch
+    gives one quality-0 sample without a position (a new seq, so the input stays
+    alive), never a fix and never a completed epoch."""
+    r = NmeaReader()
+    seqs = []
+    for t in ("120000", "120001"):
+        for _ in range(2):  # the same epoch twice: one report
+            r.feed(format_sentence(f"GNGGA,{t}.00,,,,,0,00,99.99,,,,,,").encode(), 0)
+            assert r.latest is not None and r.latest.quality == 0
+            assert not r.latest.has_position and r.latest.time_utc == f"12:00:0{t[-1]}.000"
+            seqs.append(r.latest.seq)
+    assert seqs[0] == seqs[1] and seqs[2] == seqs[3] and seqs[2] > seqs[0]
+    assert r.finish() == [] and r.counters["fixes"] == 0
