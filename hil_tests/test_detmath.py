@@ -44,7 +44,7 @@ def test_inverse_and_eigenvector() -> None:
         s = rng.normal(size=(2, 2))
         c = s @ s.T
         a, b = detmath.smallest_eigvec_sym2(c[0, 0], c[0, 1], c[1, 1])
-        w, vecs = np.linalg.eigh(c)
+        _w, vecs = np.linalg.eigh(c)
         assert abs(abs(a * vecs[0, 0] + b * vecs[1, 0]) - 1.0) < 1e-9
 
 

@@ -8,6 +8,7 @@ The pure rules go through :func:`pipeline.guidance.rtk.read_fix` at the loop's
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 from collections.abc import Iterable
 from pathlib import Path
@@ -99,7 +100,7 @@ def test_a_flapping_fix_neither_flaps_the_mode_nor_floods_the_alarm() -> None:
     mem, _ = drive([4] * 5)
     mem, rs = drive([5, 4] * ticks(flap_s / 2) + [4] * ticks(after_s), mem, t0=6)
     usable = [r.usable for _, r in rs]
-    flips = sum(1 for a, b in zip(usable, usable[1:], strict=False) if a != b)
+    flips = sum(1 for a, b in itertools.pairwise(usable) if a != b)
     assert flips == 1, "usable once, after the flapping stopped and the hold passed"
     alarms = [(t, r.alarm) for t, r in rs if r.alarm is not None]
     assert [a[0] for _, a in alarms] == ["rtk_degraded", "rtk_restored"]
@@ -116,10 +117,10 @@ def test_the_alarm_comes_at_most_once_per_interval_and_sums_the_changes() -> Non
     _, rs = drive(period * 12, mem, t0=6)
     alarms = [(t, r.alarm) for t, r in rs if r.alarm is not None]
     assert len(alarms) >= 2
-    gaps = [b[0] - a[0] for a, b in zip(alarms, alarms[1:], strict=False)]
+    gaps = [b[0] - a[0] for a, b in itertools.pairwise(alarms)]
     assert min(gaps) >= ALARM_S - 1e-9
     usable = [r.usable for _, r in rs]
-    changes = sum(1 for a, b in zip(usable, usable[1:], strict=False) if a != b)
+    changes = sum(1 for a, b in itertools.pairwise(usable) if a != b)
     assert changes > len(alarms)  # some were summed
     assert any("changes in" in a[1] for _, a in alarms)
 
