@@ -166,12 +166,51 @@ class MockGnssSettings(GnssCommon):
 
 
 @dataclass(frozen=True, kw_only=True)
+class NtripSettings:
+    """RTK corrections from an NTRIP caster, written to the receiver's serial port.
+
+    The password is read at start from ``password_file`` (mode 0600 or stricter,
+    owned by the service's user), never from this file; see :mod:`drivers.ntrip`.
+    """
+
+    host: str = param(doc="caster host name or address")
+    port: int = param(2101, ge=1, le=65535, doc="caster TCP port (2101; 443 for TLS)")
+    mountpoint: str = param(doc="the stream, as listed in the caster's source table")
+    user: str = param(doc="NTRIP user name (no ':')")
+    password_file: Path = param(doc="a file holding the password alone, mode 0600 or stricter")
+    version: Literal[1, 2] = param(2, doc="NTRIP 1 (ICY) or 2 (HTTP/1.1, chunked)")
+    tls: Literal["auto", "on", "off"] = param(
+        "auto", doc="auto: TLS on port 443; on: TLS always, never a plain fallback")
+    gga_interval_s: float = param(
+        0.0, ge=0, le=600, doc="upload the receiver's GGA this often (VRS); 0: never")
+    connect_timeout_s: float = param(10.0, gt=0, le=120, doc="TCP, TLS and response header")
+    stall_timeout_s: float = param(
+        5.0, gt=0, le=300, doc="no RTCM3 frame this long: stalled; twice as long: reconnect")
+    backoff_min_s: float = param(1.0, gt=0, le=600, doc="first wait before a reconnect")
+    backoff_max_s: float = param(60.0, gt=0, le=3600, doc="longest wait before a reconnect")
+
+    def check(self) -> list[tuple[str, str]]:
+        out: list[tuple[str, str]] = []
+        if self.backoff_max_s < self.backoff_min_s:
+            out.append(("backoff_max_s", "must not be below backoff_min_s"))
+        if not self.host.strip() or any(c.isspace() or c in "/@" for c in self.host):
+            out.append(("host", "a host name or address, without scheme, path or user"))
+        if not self.mountpoint or any(not (33 <= ord(c) <= 126) or c in "/?#"
+                                      for c in self.mountpoint):
+            out.append(("mountpoint", "printable characters, no '/', '?', '#' or space"))
+        if ":" in self.user or any(not (32 <= ord(c) <= 126) for c in self.user):
+            out.append(("user", "printable characters without ':' (HTTP Basic)"))
+        return out
+
+
+@dataclass(frozen=True, kw_only=True)
 class NmeaSerialGnssSettings(GnssCommon):
     driver: Literal["nmea_serial"]
     port: str = param(doc="serial device, e.g. /dev/ttyACM0")
     baud: int = param(115200, ge=1200, le=4000000)
     reopen_min_s: float = param(0.2, gt=0, le=60, doc="first back-off after a lost port")
     reopen_max_s: float = param(5.0, gt=0, le=600, doc="longest back-off")
+    ntrip: NtripSettings | None = param(None, doc="RTK corrections from a caster; none: off")
 
 
 GnssSettings = MockGnssSettings | NmeaSerialGnssSettings
