@@ -7,6 +7,11 @@ checksums and merges each epoch's sentences into one fix. A port that
 vanishes (USB receiver unplugged) is reopened with exponential back-off; the
 loop sees the fix go stale meanwhile and reacts, the driver never raises at
 it for that.
+
+With ``settings.ntrip`` the driver also runs an :class:`drivers.ntrip.NtripClient`
+(started on open, stopped on close): it writes the caster's RTCM3 frames to
+the same port, through :meth:`NmeaSerialGnss.write_rtcm` (serialised by a lock,
+to whichever port is open now), and uploads the receiver's latest GGA sentence.
 """
 
 from __future__ import annotations
@@ -23,7 +28,8 @@ from drivers.base import GnssReceiver
 from drivers.clock import Clock
 from drivers.errors import DriverConnectError
 from drivers.nmea import NmeaReader
-from drivers.samples import GnssFix
+from drivers.ntrip import NtripClient
+from drivers.samples import CorrectionStatus, GnssFix
 from drivers.settings import NmeaSerialGnssSettings
 
 log = logging.getLogger("rowpilot.gnss")
@@ -31,6 +37,8 @@ log = logging.getLogger("rowpilot.gnss")
 READ_CHUNK_BYTES = 4096
 READ_TIMEOUT_S = 0.02  # how long one read waits for the first byte
 COMPLETED_KEEP = 64  # completed epochs kept for replay tools and tests
+WRITE_TIMEOUT_S = 0.5  # a write to the receiver blocked this long fails (counted)
+NTRIP_STOP_S = 0.5  # close() waits this long for the NTRIP thread
 
 
 class NmeaSerialGnss(GnssReceiver):
@@ -55,11 +63,19 @@ class NmeaSerialGnss(GnssReceiver):
         self.bytes_consumed = 0
         self.reopens = 0
         self.completed: list[GnssFix] = []
+        self._write_lock = threading.Lock()
+        self.last_gga: bytes | None = None  # the receiver's latest GGA sentence, raw
+        self.ntrip: NtripClient | None = None
+        if settings.ntrip is not None:
+            self.reader.accepted = []  # the accepted lines, scanned for GGA in feed()
+            self.ntrip = NtripClient(settings.ntrip, self.clock, self.write_rtcm,
+                                     lambda: self.last_gga)
 
     def _open_port(self) -> serial.Serial:
         s = self.settings
         try:
-            return serial.Serial(s.port, s.baud, timeout=READ_TIMEOUT_S)
+            return serial.Serial(s.port, s.baud, timeout=READ_TIMEOUT_S,
+                                 write_timeout=WRITE_TIMEOUT_S)
         except (serial.SerialException, OSError, ValueError) as exc:
             raise DriverConnectError(f"gnss: cannot open {s.port} at {s.baud} baud: {exc}"
                                      ) from exc
@@ -69,9 +85,13 @@ class NmeaSerialGnss(GnssReceiver):
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="gnss-reader", daemon=True)
         self._thread.start()
+        if self.ntrip is not None:
+            self.ntrip.start()
 
     def _close(self) -> None:
         self._stop.set()
+        if self.ntrip is not None and not self.ntrip.stop(NTRIP_STOP_S):
+            log.warning("gnss: the NTRIP thread did not stop within %.1f s", NTRIP_STOP_S)
         if self._thread is not None:
             self._thread.join(timeout=1.0)
         if self._port is not None:
@@ -116,6 +136,13 @@ class NmeaSerialGnss(GnssReceiver):
         """Parse bytes received at ``t_rx_ns`` (the reader thread, or a test)."""
         with self._cond:
             done = self.reader.feed(data, t_rx_ns)
+            lines = self.reader.accepted
+            if lines:
+                for line in reversed(lines):
+                    if line[3:7] == b"GGA,":
+                        self.last_gga = line
+                        break
+                lines.clear()
             if done:
                 self.completed.extend(done)
                 del self.completed[:-COMPLETED_KEEP]
@@ -132,6 +159,31 @@ class NmeaSerialGnss(GnssReceiver):
                     return False
                 self._cond.wait(left)
         return True
+
+    def write_rtcm(self, frame: bytes) -> None:
+        """Write one RTCM3 frame to the receiver (the NTRIP thread).
+
+        :raises OSError: no port open now, or the write failed (the client counts it).
+        """
+        with self._write_lock:
+            port = self._port
+            if port is None:
+                raise OSError(f"gnss: {self.settings.port} is not open")
+            try:
+                port.write(frame)
+            except (serial.SerialException, TypeError, ValueError) as exc:
+                raise OSError(f"gnss: writing to {self.settings.port}: {exc}") from exc
+
+    def _corrections(self) -> CorrectionStatus | None:
+        if self.ntrip is None:
+            return None
+        return self.ntrip.status(self.clock.monotonic_ns())
+
+    def stats(self) -> dict[str, int]:
+        out = super().stats()
+        if self.ntrip is not None:
+            out.update({f"ntrip:{k}": v for k, v in self.ntrip.counters().items()})
+        return out
 
     def _latest(self) -> GnssFix | None:
         with self._lock:

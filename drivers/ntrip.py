@@ -1,0 +1,1036 @@
+"""RTK corrections over NTRIP: a caster's RTCM3 stream written to the receiver.
+
+Pieces, from the pure to the thin shell:
+
+* :func:`read_password_file`: the password, from a file of mode 0600 or stricter
+  owned by this process's user, held in a :class:`Secret` (its ``repr`` and
+  ``str`` never show it);
+* :class:`Rtcm3Framer` (CRC-24Q, checked against pyrtcm in the tests): only
+  whole, CRC-valid RTCM3 frames come out; everything else is dropped and counted;
+* :class:`ChunkDecoder` (NTRIP 2's chunked transfer encoding),
+  :func:`parse_response` and :func:`classify` (what a caster's answer means:
+  a stream, a refusal, or a failure worth a retry), :func:`parse_sourcetable`;
+* :class:`NtripMachine`: the connection's state, fed with events and times
+  (no I/O, no clock of its own): back-off, stall, refusal, counters, the
+  :class:`~drivers.samples.CorrectionStatus`;
+* :class:`NtripClient`: the thread (socket, TLS, request, GGA upload) around
+  the machine, writing frames through a ``sink`` callable (the serial driver's
+  locked port write) and asking ``gga`` for the receiver's latest GGA sentence.
+
+Why not pygnssutils' ``GNSSNTRIPClient`` (1.3.1, read for this module)? Its
+retry is ``retryinterval * 2**n`` with no jitter and no upper bound, and it
+gives up for good after ``retries`` (5) transient failures, so a tractor out
+of mobile coverage for a few minutes would never get corrections again; a
+caster that answers a mountpoint request with its source table (the usual
+"mountpoint not found") is reported as "Sourcetable retrieved", not as an
+error, and the table is handed to the output (the receiver's port); a v1
+``ERROR - Bad Password`` line ends in a ``ValueError`` from parsing it as an
+HTTP status; one timeout serves as connect and inactivity timeout; it logs the
+request headers (the Basic credentials) at debug level and keeps the password
+in its public ``settings``; its GGA is rebuilt from the app's coordinates, not
+the receiver's own sentence; and its timing reads ``datetime.now()``, so its
+state cannot be driven by a test clock. The protocol needs little code on the
+standard library, so this client is our own; pyrtcm serves the tests as the
+reference for the framing.
+"""
+
+from __future__ import annotations
+
+import base64
+import collections
+import contextlib
+import dataclasses
+import enum
+import errno
+import logging
+import math
+import os
+import random
+import select
+import socket
+import ssl
+import stat
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from drivers.clock import Clock
+from drivers.samples import CorrectionState, CorrectionStatus
+from drivers.settings import NtripSettings
+
+log = logging.getLogger("rowpilot.ntrip")
+
+# --------------------------------------------------------------------------- constants
+
+RATE_WINDOW_S = 5.0  # bytes_per_s is the RTCM3 forwarded over this sliding window
+STALL_DROP_FACTOR = 2.0  # silent for this many stall_timeout_s: drop and reconnect
+TLS_PORTS = frozenset({443})  # tls: auto uses TLS on these caster ports
+MAX_HEADER_BYTES = 16384  # a response header longer than this is not a caster's
+MAX_SOURCETABLE_BYTES = 4 << 20  # a national network's table is a few hundred kB
+MAX_PASSWORD_FILE_BYTES = 1024
+RECV_BYTES = 4096
+IO_TICK_S = 0.05  # socket waits are cut into ticks this long, so stop() is prompt
+JOIN_TIMEOUT_S = 0.5  # stop() waits this long for the thread at most
+TRANSITIONS_KEPT = 64  # the last state changes, for tests and the CLI
+USER_AGENT = "NTRIP rowpilot/0.1"
+RTCM3_PREAMBLE = 0xD3
+RTCM3_MAX_PAYLOAD = 1023
+SOURCETABLE_PREFIXES = (b"SOURCETABLE", b"STR;", b"CAS;", b"NET;", b"ENDSOURCETABLE")
+
+# --------------------------------------------------------------------------- the password
+
+
+class PasswordFileError(ValueError):
+    """The password file cannot be used (the message names the file, never its content)."""
+
+
+class Secret:
+    """A password that does not show itself in ``repr``, ``str`` or a traceback's locals."""
+
+    __slots__ = ("_value",)
+
+    def __init__(self, value: str) -> None:
+        self._value = value
+
+    def reveal(self) -> str:
+        return self._value
+
+    def __repr__(self) -> str:
+        return "Secret('***')"
+
+    __str__ = __repr__
+
+    def __reduce__(self) -> tuple[object, ...]:
+        raise TypeError("a Secret is not pickled")
+
+
+def _systemd_credential(path: Path) -> bool:
+    """``path`` is in the service's ``$CREDENTIALS_DIRECTORY`` (``LoadCredential=``):
+    systemd makes such a file readable by the service's user alone, but owned by
+    root with an ACL (so its mode shows group bits), which the checks would refuse."""
+    creds = os.environ.get("CREDENTIALS_DIRECTORY")
+    if not creds:
+        return False
+    try:
+        return path.resolve().parent == Path(creds).resolve()
+    except OSError:
+        return False
+
+
+def read_password_file(path: Path) -> Secret:
+    """The password in ``path``: a regular file of mode 0600 or stricter (no group
+    or other bits), owned by this process's user; one line, the trailing newline
+    dropped. A systemd credential (a file in ``$CREDENTIALS_DIRECTORY``) is taken
+    as systemd made it.
+
+    :raises PasswordFileError: with the reason and the fix, never the content.
+    """
+    credential = _systemd_credential(path)
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOFOLLOW", 0)
+                     | getattr(os, "O_CLOEXEC", 0))
+    except OSError as exc:
+        raise PasswordFileError(f"ntrip password file {path}: cannot open: "
+                                f"{exc.strerror or exc}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise PasswordFileError(f"ntrip password file {path}: not a regular file")
+        mode = stat.S_IMODE(st.st_mode)
+        if mode & 0o077 and not credential:
+            raise PasswordFileError(
+                f"ntrip password file {path} has mode {mode:04o}: group and others must "
+                f"have no access (0600 or stricter: chmod 600 {path})")
+        if st.st_uid != os.geteuid() and not credential:
+            raise PasswordFileError(
+                f"ntrip password file {path} is owned by uid {st.st_uid}, not by this "
+                f"user (uid {os.geteuid()})")
+        data = os.read(fd, MAX_PASSWORD_FILE_BYTES + 1)
+    finally:
+        os.close(fd)
+    if len(data) > MAX_PASSWORD_FILE_BYTES:
+        raise PasswordFileError(f"ntrip password file {path}: larger than "
+                                f"{MAX_PASSWORD_FILE_BYTES} bytes")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise PasswordFileError(f"ntrip password file {path}: not UTF-8 text") from None
+    text = text.removesuffix("\n").removesuffix("\r")
+    if not text:
+        raise PasswordFileError(f"ntrip password file {path} is empty")
+    if any(ord(c) < 32 or ord(c) == 127 for c in text):
+        raise PasswordFileError(f"ntrip password file {path}: the password must be one line "
+                                "of printable characters")
+    return Secret(text)
+
+
+# --------------------------------------------------------------------------- RTCM3 framing
+
+
+def _crc24q_table() -> tuple[int, ...]:
+    out = []
+    for i in range(256):
+        c = i << 16
+        for _ in range(8):
+            c <<= 1
+            if c & 0x1000000:
+                c ^= 0x1864CFB
+        out.append(c & 0xFFFFFF)
+    return tuple(out)
+
+
+_CRC24Q = _crc24q_table()
+
+
+def crc24q(data: bytes | bytearray | memoryview) -> int:
+    """CRC-24Q (Qualcomm) as RTCM 10403 uses it: polynomial 0x1864CFB, initial 0."""
+    c = 0
+    for b in data:
+        c = ((c << 8) & 0xFFFFFF) ^ _CRC24Q[(c >> 16) ^ b]
+    return c
+
+
+def rtcm3_type(frame: bytes) -> int:
+    """The message number of a whole frame (the payload's first 12 bits)."""
+    return (frame[3] << 4) | (frame[4] >> 4) if len(frame) >= 5 else 0
+
+
+class Rtcm3Framer:
+    """Bytes in, whole CRC-valid RTCM3 frames out (header, payload, CRC).
+
+    A byte that cannot start a valid frame (no preamble, non-zero reserved bits,
+    a CRC that does not match) is dropped and counted in ``dropped_bytes``; the
+    search resumes at the next byte, so a frame right after garbage is found.
+    """
+
+    def __init__(self) -> None:
+        self._buf = bytearray()
+        self.dropped_bytes = 0
+        self.frames = 0
+
+    def feed(self, data: bytes) -> list[bytes]:
+        buf = self._buf
+        buf += data
+        out: list[bytes] = []
+        i = 0
+        n = len(buf)
+        while i < n:
+            if buf[i] != RTCM3_PREAMBLE:
+                j = buf.find(RTCM3_PREAMBLE, i)
+                j = n if j < 0 else j
+                self.dropped_bytes += j - i
+                i = j
+                continue
+            if n - i < 3:
+                break
+            if buf[i + 1] & 0xFC:  # 6 reserved bits must be zero
+                self.dropped_bytes += 1
+                i += 1
+                continue
+            length = ((buf[i + 1] & 0x03) << 8) | buf[i + 2]
+            end = i + 3 + length + 3
+            if n < end:
+                break
+            body = buf[i:end - 3]
+            if crc24q(body) != int.from_bytes(buf[end - 3:end], "big"):
+                self.dropped_bytes += 1
+                i += 1
+                continue
+            out.append(bytes(buf[i:end]))
+            i = end
+        del buf[:i]
+        self.frames += len(out)
+        return out
+
+    @property
+    def pending(self) -> int:
+        """Bytes held while a frame may still complete."""
+        return len(self._buf)
+
+
+# --------------------------------------------------------------------------- HTTP / NTRIP
+
+
+class ProtocolError(ValueError):
+    """A caster's answer that is not NTRIP (a retry may fare better)."""
+
+
+class ChunkDecoder:
+    """HTTP/1.1 chunked transfer encoding (NTRIP 2's data stream), incremental."""
+
+    def __init__(self) -> None:
+        self._buf = bytearray()
+        self._left = 0  # payload bytes still to come in this chunk
+        self._need_crlf = False
+        self.done = False
+
+    def feed(self, data: bytes) -> bytes:
+        """The payload in ``data`` (and what was held back before).
+
+        :raises ProtocolError: on a malformed chunk size or separator.
+        """
+        self._buf += data
+        out = bytearray()
+        buf = self._buf
+        while buf and not self.done:
+            if self._left:
+                take = min(self._left, len(buf))
+                out += buf[:take]
+                del buf[:take]
+                self._left -= take
+                if not self._left:
+                    self._need_crlf = True
+                continue
+            if self._need_crlf:
+                if len(buf) < 2:
+                    break
+                if buf[:2] != b"\r\n":
+                    raise ProtocolError("chunked encoding: no CRLF after a chunk")
+                del buf[:2]
+                self._need_crlf = False
+                continue
+            eol = buf.find(b"\r\n")
+            if eol < 0:
+                if len(buf) > 64:
+                    raise ProtocolError("chunked encoding: chunk size line too long")
+                break
+            size_text = bytes(buf[:eol]).split(b";", 1)[0].strip()
+            try:
+                size = int(size_text, 16)
+            except ValueError:
+                raise ProtocolError(f"chunked encoding: bad chunk size {size_text[:16]!r}"
+                                    ) from None
+            del buf[:eol + 2]
+            if size == 0:
+                self.done = True
+                break
+            self._left = size
+        return bytes(out)
+
+
+@dataclass(frozen=True)
+class Response:
+    """A caster's status line and headers (names lower-cased)."""
+
+    protocol: str  # "ICY", "SOURCETABLE", "HTTP/1.1", "ERROR" ...
+    code: int  # 0 when the line has none (a v1 "ERROR - Bad Password")
+    reason: str
+    headers: dict[str, str]
+
+    @property
+    def status_line(self) -> str:
+        return f"{self.protocol} {self.code or ''} {self.reason}".replace("  ", " ").strip()
+
+
+def _printable(text: str, limit: int = 100) -> str:
+    return "".join(c if 32 <= ord(c) < 127 else "?" for c in text)[:limit]
+
+
+def split_header(data: bytes) -> tuple[bytes, bytes] | None:
+    """``(header, rest)`` once the header's end is in ``data``, else None.
+
+    NTRIP 1 casters end the header with an empty line, and some send only
+    ``ICY 200 OK\\r\\n`` before the data; a v1 ``ERROR - ...`` may be one line.
+    """
+    end = data.find(b"\r\n\r\n")
+    if end >= 0:
+        return data[:end], data[end + 4:]
+    first_end = data.find(b"\r\n")
+    if first_end >= 0:
+        first = data[:first_end]
+        rest = data[first_end + 2:]
+        if first.startswith(b"ICY 200") and rest[:1] == b"\xd3":
+            return first, rest
+        if first.startswith(b"ERROR"):
+            return first, rest
+    if len(data) > MAX_HEADER_BYTES:
+        raise ProtocolError(f"no end of the response header in {MAX_HEADER_BYTES} bytes")
+    return None
+
+
+def parse_response(header: bytes) -> Response:
+    """The status line and headers of a caster's answer.
+
+    :raises ProtocolError: when the first line is not a status line.
+    """
+    lines = header.decode("latin-1").split("\r\n")
+    first = lines[0].strip()
+    if first.upper().startswith("ERROR"):
+        return Response("ERROR", 0, _printable(first.split("-", 1)[-1].strip()), {})
+    parts = first.split(None, 2)
+    if len(parts) < 2 or not parts[1][:3].isdigit():
+        raise ProtocolError(f"not an NTRIP answer: {_printable(first, 60)!r}")
+    headers: dict[str, str] = {}
+    for line in lines[1:]:
+        name, sep, value = line.partition(":")
+        if sep:
+            headers[name.strip().lower()] = value.strip()
+    # pygnssutils 1.3.1's v2 data answer lacks a CRLF: "HTTP/1.1 200 OKNtrip-Version: ..."
+    reason = parts[2] if len(parts) > 2 else ""
+    return Response(parts[0].upper(), int(parts[1][:3]), _printable(reason, 60), headers)
+
+
+class Verdict(enum.Enum):
+    STREAM = "stream"  # the mountpoint's data follows
+    SOURCETABLE = "sourcetable"  # the caster's table follows
+    REFUSED = "refused"  # login refused: do not retry
+    NO_MOUNTPOINT = "no_mountpoint"  # the caster has no such stream: do not retry
+    FAILED = "failed"  # something a retry may fix (busy, server error)
+
+
+def classify(resp: Response, body_start: bytes, mountpoint: str) -> tuple[Verdict, str]:
+    """What the answer to a request for ``mountpoint`` ("" for the table) means,
+    with a message for the operator."""
+    where = f"mountpoint {mountpoint!r}" if mountpoint else "the source table"
+    if resp.protocol == "ERROR":
+        return Verdict.REFUSED, f"caster refused {where}: {resp.reason or 'ERROR'}"
+    if resp.code in (401, 403):
+        return Verdict.REFUSED, (f"caster refused the login for {where} "
+                                 f"(HTTP {resp.code} {resp.reason.split('Ntrip')[0].strip()}): "
+                                 "check ntrip.user and the password file")
+    if resp.code == 404:
+        return Verdict.NO_MOUNTPOINT, f"caster has no {where} (HTTP 404)"
+    is_table = (resp.protocol == "SOURCETABLE"
+                or resp.headers.get("content-type", "").lower().startswith("gnss/sourcetable")
+                or body_start.lstrip().startswith(SOURCETABLE_PREFIXES))
+    if resp.code == 200 and is_table:
+        if mountpoint:
+            return Verdict.NO_MOUNTPOINT, (f"caster has no mountpoint {mountpoint!r} (it sent its "
+                                     "source table instead; rowpilot gnss --ntrip "
+                                     "--sourcetable lists them)")
+        return Verdict.SOURCETABLE, "source table"
+    if resp.code == 200:
+        if not mountpoint:
+            return Verdict.FAILED, "caster sent a stream where its source table was asked"
+        return Verdict.STREAM, f"streaming {mountpoint}"
+    return Verdict.FAILED, f"caster answered {resp.status_line!r} for {where}"
+
+
+def build_request(host: str, port: int, version: int, mountpoint: str, user: str,
+                  secret: Secret | None, gga: bytes | None) -> bytes:
+    """The GET for ``mountpoint`` ("" for the source table), with Basic auth and,
+    when given, the GGA (v2: the ``Ntrip-GGA`` header; v1: the line after the
+    request, as BKG's ntripclient sends it)."""
+    lines = [f"GET /{mountpoint} HTTP/1.{1 if version == 2 else 0}",
+             f"Host: {host}:{port}" if version == 2 else f"Host: {host}",
+             f"User-Agent: {USER_AGENT}"]
+    if version == 2:
+        lines.append("Ntrip-Version: Ntrip/2.0")
+    if secret is not None:
+        token = base64.b64encode(f"{user}:{secret.reveal()}".encode()).decode("ascii")
+        lines.append(f"Authorization: Basic {token}")
+    gga_line = gga.strip() if gga else b""
+    if version == 2 and gga_line:
+        lines.append(f"Ntrip-GGA: {gga_line.decode('ascii')}")
+    lines.append("Connection: close")
+    req = ("\r\n".join(lines) + "\r\n\r\n").encode("ascii")
+    if version == 1 and gga_line:
+        req += gga_line + b"\r\n"
+    return req
+
+
+@dataclass(frozen=True)
+class SourceEntry:
+    """One ``STR`` line of a source table."""
+
+    mountpoint: str
+    identifier: str
+    format: str
+    format_details: str
+    nav_system: str
+    network: str
+    country: str
+    lat_deg: float | None
+    lon_deg: float | None
+    nmea: bool  # the stream wants the client's GGA (VRS, nearest base)
+    network_solution: bool
+    authentication: str  # N none, B Basic, D Digest
+    fee: bool
+    bitrate: int | None
+
+    def record(self) -> dict[str, object]:
+        return dataclasses.asdict(self)
+
+
+def _opt_float(s: str) -> float | None:
+    try:
+        return float(s)
+    except ValueError:
+        return None
+
+
+def parse_sourcetable(text: str) -> list[SourceEntry]:
+    """The ``STR`` entries of a source table (other lines skipped; short lines padded)."""
+    out: list[SourceEntry] = []
+    for line in text.splitlines():
+        if not line.startswith("STR;"):
+            continue
+        f = line.split(";")
+        f += [""] * (19 - len(f))
+        out.append(SourceEntry(
+            mountpoint=f[1], identifier=f[2], format=f[3], format_details=f[4],
+            nav_system=f[6], network=f[7], country=f[8],
+            lat_deg=_opt_float(f[9]), lon_deg=_opt_float(f[10]), nmea=f[11].strip() == "1",
+            network_solution=f[12].strip() == "1", authentication=f[15].strip() or "?",
+            fee=f[16].strip() == "Y",
+            bitrate=int(f[17]) if f[17].strip().isdigit() else None))
+    return out
+
+
+# --------------------------------------------------------------------------- the state
+
+
+class Action(enum.Enum):
+    CONNECT = "connect"  # open a connection now
+    WAIT = "wait"  # nothing to do yet
+    DROP = "drop"  # close the connection (stalled or too slow to answer); then lost()
+    IDLE = "idle"  # refused: nothing more until the configuration changes
+
+
+@dataclass(frozen=True)
+class Timing:
+    """The machine's times, s (an :class:`NtripSettings` has them all)."""
+
+    connect_timeout_s: float
+    stall_timeout_s: float
+    backoff_min_s: float
+    backoff_max_s: float
+
+    @classmethod
+    def of(cls, s: NtripSettings) -> Timing:
+        return cls(s.connect_timeout_s, s.stall_timeout_s, s.backoff_min_s, s.backoff_max_s)
+
+
+def backoff_delay_s(failures: int, t: Timing, rng: random.Random) -> float:
+    """The wait after the ``failures``-th failed or lost connection in a row (>= 1).
+
+    Exponential and jittered: uniform in ``[hi/2, hi]`` with
+    ``hi = backoff_min_s * 2**failures`` capped at ``backoff_max_s``, and never
+    below ``backoff_min_s``; so the first wait is 1-2 x the minimum, each next
+    one about doubles, and at the cap tractors that lost the same caster spread
+    over half the maximum instead of reconnecting together.
+    """
+    hi = min(t.backoff_max_s, t.backoff_min_s * 2.0 ** min(max(failures, 1), 60))
+    lo = max(t.backoff_min_s, hi / 2)
+    return rng.uniform(lo, max(lo, hi))
+
+
+class NtripMachine:
+    """The client's state, fed with events at times in ns; no I/O, no clock.
+
+    The shell asks :meth:`tick` what to do, and reports what happened with
+    :meth:`connecting`, :meth:`accepted`, :meth:`frame`, :meth:`refused` and
+    :meth:`lost`. A connection silent (no complete frame) for ``stall_timeout_s``
+    is STALLED; for ``STALL_DROP_FACTOR`` times that, :meth:`tick` says DROP.
+    The back-off exponent resets only after a connection that streamed frames
+    for at least ``backoff_max_s``, so a caster that accepts and drops at once
+    still sees growing waits.
+    """
+
+    def __init__(self, timing: Timing, now_ns: int, rng: random.Random | None = None) -> None:
+        self.t = timing
+        self.rng = rng if rng is not None else random.Random()
+        self.state = CorrectionState.BACKOFF
+        self.message = "starting"
+        self.next_connect_ns = now_ns
+        self.failures = 0  # failed or lost connections in a row (the back-off exponent)
+        self.attempts = 0  # connections tried
+        self.accepted_count = 0  # connections the caster accepted
+        self.frames = 0
+        self.rtcm_bytes = 0
+        self.dropped_bytes = 0
+        self.write_errors = 0
+        self.frame_types: collections.Counter[int] = collections.Counter()
+        self.last_frame_ns: int | None = None
+        self.delays_s: collections.deque[float] = collections.deque(maxlen=TRANSITIONS_KEPT)
+        self._awaiting_gga = False
+        self._accepted_ns = now_ns
+        self._conn_frames = 0
+        self._window: collections.deque[tuple[int, int]] = collections.deque()
+        self.transitions: collections.deque[tuple[int, CorrectionState, str]] = (
+            collections.deque(maxlen=TRANSITIONS_KEPT))
+        self._set(now_ns, CorrectionState.BACKOFF, "starting")
+
+    def _set(self, now_ns: int, state: CorrectionState, message: str) -> None:
+        if state is not self.state or message != self.message or not self.transitions:
+            self.transitions.append((now_ns, state, message))
+        self.state = state
+        self.message = message
+
+    # events -----------------------------------------------------------------
+
+    def connecting(self, now_ns: int, message: str = "") -> None:
+        self.attempts += 1
+        self._awaiting_gga = False
+        self._set(now_ns, CorrectionState.CONNECTING, message or "connecting")
+
+    def waiting(self, now_ns: int, message: str) -> None:
+        """Due to connect but held back (no GGA yet): the next tick says CONNECT."""
+        self._awaiting_gga = True
+        self._set(now_ns, CorrectionState.CONNECTING, message)
+
+    def accepted(self, now_ns: int, message: str) -> None:
+        self.accepted_count += 1
+        self._accepted_ns = now_ns
+        self._conn_frames = 0
+        self._set(now_ns, CorrectionState.STREAMING, message)
+
+    def frame(self, now_ns: int, frame: bytes) -> None:
+        """A whole frame was written to the receiver."""
+        self.frames += 1
+        self._conn_frames += 1
+        self.rtcm_bytes += len(frame)
+        self.frame_types[rtcm3_type(frame)] += 1
+        self.last_frame_ns = now_ns
+        self._window.append((now_ns, len(frame)))
+        self._prune(now_ns)
+        if self.state is CorrectionState.STALLED:
+            self._set(now_ns, CorrectionState.STREAMING, "streaming again")
+
+    def write_failed(self) -> None:
+        self.write_errors += 1
+
+    def dropped(self, n_bytes: int) -> None:
+        self.dropped_bytes += n_bytes
+
+    def refused(self, now_ns: int, message: str) -> None:
+        self._set(now_ns, CorrectionState.REFUSED, message)
+
+    def lost(self, now_ns: int, message: str) -> float:
+        """The connection failed or ended; returns the back-off wait, s."""
+        if self.state is CorrectionState.REFUSED:
+            return 0.0
+        was_up = self.state in (CorrectionState.STREAMING, CorrectionState.STALLED)
+        if (was_up and self._conn_frames
+                and now_ns - self._accepted_ns >= self.t.backoff_max_s * 1e9):
+            self.failures = 0
+        self.failures += 1
+        delay = backoff_delay_s(self.failures, self.t, self.rng)
+        self.delays_s.append(delay)
+        self.next_connect_ns = now_ns + int(delay * 1e9)
+        self._set(now_ns, CorrectionState.BACKOFF, f"{message}; reconnecting in {delay:.1f} s")
+        return delay
+
+    # the clock --------------------------------------------------------------
+
+    def tick(self, now_ns: int) -> Action:
+        st = self.state
+        if st is CorrectionState.REFUSED:
+            return Action.IDLE
+        if st is CorrectionState.BACKOFF:
+            return Action.CONNECT if now_ns >= self.next_connect_ns else Action.WAIT
+        if st is CorrectionState.CONNECTING:  # the shell times its own connect out
+            return Action.CONNECT if self._awaiting_gga else Action.WAIT
+        if self._silent_s(now_ns) > STALL_DROP_FACTOR * self.t.stall_timeout_s:
+            return Action.DROP
+        return Action.WAIT
+
+    def _silent_s(self, now_ns: int) -> float:
+        """Connected: since the connection's last frame (or its start); marks a stall."""
+        if self.state not in (CorrectionState.STREAMING, CorrectionState.STALLED):
+            return 0.0
+        since = self._accepted_ns
+        if self._conn_frames and self.last_frame_ns is not None:
+            since = max(since, self.last_frame_ns)
+        silent_s = (now_ns - since) / 1e9
+        if silent_s > self.t.stall_timeout_s and self.state is CorrectionState.STREAMING:
+            self._set(now_ns, CorrectionState.STALLED,
+                      f"no RTCM3 frame for {self.t.stall_timeout_s:g} s")
+        return silent_s
+
+    def wait_s(self, now_ns: int) -> float:
+        """How long the shell may sleep before the next :meth:`tick` matters."""
+        if self.state is CorrectionState.BACKOFF:
+            return max(0.0, (self.next_connect_ns - now_ns) / 1e9)
+        return IO_TICK_S
+
+    def _prune(self, now_ns: int) -> None:
+        horizon = now_ns - int(RATE_WINDOW_S * 1e9)
+        w = self._window
+        while w and w[0][0] <= horizon:
+            w.popleft()
+
+    def status(self, now_ns: int) -> CorrectionStatus:
+        self._prune(now_ns)
+        self._silent_s(now_ns)
+        age = (math.inf if self.last_frame_ns is None
+               else max(0.0, (now_ns - self.last_frame_ns) / 1e9))
+        rate = sum(n for _, n in self._window) / RATE_WINDOW_S
+        return CorrectionStatus(t_ns=now_ns, state=self.state, age_s=age, bytes_per_s=rate,
+                                frames=self.frames,
+                                reconnects=max(0, self.accepted_count - 1),
+                                message=self.message)
+
+    def counters(self) -> dict[str, int]:
+        return {"attempts": self.attempts, "accepted": self.accepted_count,
+                "frames": self.frames, "rtcm_bytes": self.rtcm_bytes,
+                "dropped_bytes": self.dropped_bytes, "write_errors": self.write_errors}
+
+
+# --------------------------------------------------------------------------- sockets
+
+
+class Unreachable(OSError):
+    """The caster cannot be reached (DNS, TCP, TLS, or no answer in time)."""
+
+
+class Refused(Exception):
+    """The caster refused the login or the mountpoint (see :func:`classify`)."""
+
+    def __init__(self, message: str, verdict: Verdict = Verdict.REFUSED) -> None:
+        super().__init__(message)
+        self.verdict = verdict
+
+
+def use_tls(s: NtripSettings) -> bool:
+    return s.tls == "on" or (s.tls == "auto" and s.port in TLS_PORTS)
+
+
+def _wait_io(sock: socket.socket, write: bool, deadline: float, stop: threading.Event,
+             clock: Callable[[], float]) -> None:
+    while True:
+        if stop.is_set():
+            raise Unreachable("stopped")
+        left = deadline - clock()
+        if left <= 0:
+            raise Unreachable("timed out")
+        r, w, _ = select.select([] if write else [sock], [sock] if write else [], [],
+                                min(left, IO_TICK_S))
+        if r or w:
+            return
+
+
+def open_socket(host: str, port: int, tls: bool, timeout_s: float,
+                stop: threading.Event | None = None,
+                ssl_context: ssl.SSLContext | None = None) -> socket.socket:
+    """A connected socket (TLS-wrapped and verified when ``tls``), within ``timeout_s``,
+    given up at once when ``stop`` is set. Never falls back from TLS to plain.
+
+    :raises Unreachable: naming the host, port and the reason.
+    """
+    stop = stop or threading.Event()
+    deadline = time.monotonic() + timeout_s
+    where = f"{host}:{port}"
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except OSError as exc:
+        raise Unreachable(f"caster {where}: cannot resolve: {exc.strerror or exc}") from None
+    last: str = "no address"
+    for family, kind, proto, _name, addr in infos:
+        sock = socket.socket(family, kind, proto)
+        try:
+            sock.setblocking(False)
+            err = sock.connect_ex(addr)
+            if err not in (0, errno.EINPROGRESS, errno.EWOULDBLOCK):
+                raise OSError(err, os.strerror(err))
+            _wait_io(sock, True, deadline, stop, time.monotonic)
+            err = sock.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR)
+            if err:
+                raise OSError(err, os.strerror(err))
+            if tls:
+                ctx = ssl_context or ssl.create_default_context()
+                ssock = ctx.wrap_socket(sock, server_hostname=host,
+                                        do_handshake_on_connect=False)
+                sock = ssock
+                while True:
+                    try:
+                        ssock.do_handshake()
+                        break
+                    except ssl.SSLWantReadError:
+                        _wait_io(ssock, False, deadline, stop, time.monotonic)
+                    except ssl.SSLWantWriteError:
+                        _wait_io(ssock, True, deadline, stop, time.monotonic)
+            sock.settimeout(IO_TICK_S)
+            return sock
+        except ssl.SSLError as exc:
+            sock.close()
+            raise Unreachable(f"caster {where}: TLS failed: {exc.reason or exc} "
+                              "(no plain fallback with TLS on)") from None
+        except Unreachable as exc:
+            sock.close()
+            last = str(exc)
+            if stop.is_set():
+                raise Unreachable(f"caster {where}: stopped") from None
+        except OSError as exc:
+            sock.close()
+            last = exc.strerror or str(exc)
+    raise Unreachable(f"caster {where}: {last}")
+
+
+def read_response(sock: socket.socket, deadline: float, stop: threading.Event,
+                  clock: Callable[[], float]) -> tuple[Response, bytes]:
+    """The response header and the bytes after it.
+
+    :raises Unreachable: no complete header before ``deadline`` or the connection closed.
+    :raises ProtocolError: not an NTRIP answer.
+    """
+    data = b""
+    while True:
+        got = split_header(data)
+        if got is not None:
+            return parse_response(got[0]), got[1]
+        if stop.is_set():
+            raise Unreachable("stopped")
+        if clock() > deadline:
+            raise Unreachable("no answer from the caster in time")
+        try:
+            chunk = sock.recv(RECV_BYTES)
+        except (TimeoutError, ssl.SSLWantReadError):
+            continue
+        if not chunk:
+            if data.strip():
+                got = split_header(data + b"\r\n\r\n")
+                if got is not None:
+                    return parse_response(got[0]), got[1]
+            raise Unreachable("the caster closed the connection without an answer")
+        data += chunk
+
+
+def _body_reader(resp: Response) -> Callable[[bytes], bytes]:
+    if "chunked" in resp.headers.get("transfer-encoding", "").lower():
+        return ChunkDecoder().feed
+    return lambda b: b
+
+
+def fetch_sourcetable(s: NtripSettings, secret: Secret | None,
+                      stop: threading.Event | None = None) -> list[SourceEntry]:
+    """The caster's source table (GET /).
+
+    :raises Unreachable: the caster cannot be reached or did not answer.
+    :raises Refused: the login was refused.
+    :raises ProtocolError: the answer was not a source table.
+    """
+    stop = stop or threading.Event()
+    sock = open_socket(s.host, s.port, use_tls(s), s.connect_timeout_s, stop)
+    deadline = time.monotonic() + s.connect_timeout_s
+    try:
+        sock.sendall(build_request(s.host, s.port, s.version, "", s.user, secret, None))
+        resp, rest = read_response(sock, deadline, stop, time.monotonic)
+        verdict, message = classify(resp, rest, "")
+        if verdict in (Verdict.REFUSED, Verdict.NO_MOUNTPOINT):
+            raise Refused(message, verdict)
+        if verdict is not Verdict.SOURCETABLE:
+            raise ProtocolError(message)
+        decode = _body_reader(resp)
+        body = bytearray(decode(rest))
+        while b"ENDSOURCETABLE" not in body and len(body) < MAX_SOURCETABLE_BYTES:
+            if time.monotonic() > deadline + s.stall_timeout_s:
+                raise Unreachable(f"caster {s.host}:{s.port}: the source table did not end")
+            try:
+                chunk = sock.recv(RECV_BYTES)
+            except TimeoutError:
+                continue
+            if not chunk:
+                break
+            body += decode(chunk)
+    finally:
+        with contextlib.suppress(OSError):
+            sock.close()
+    return parse_sourcetable(body.decode("latin-1"))
+
+
+# --------------------------------------------------------------------------- the client
+
+#: writes one whole frame to the receiver; raises OSError (or a subclass) on failure
+Sink = Callable[[bytes], None]
+#: the receiver's latest GGA sentence (raw, checksummed), or None before one
+GgaSource = Callable[[], bytes | None]
+
+
+class NtripClient:
+    """The NTRIP connection on its own thread, around an :class:`NtripMachine`.
+
+    :param sink: writes a whole RTCM3 frame to the receiver (called on the
+        client's thread; an ``OSError`` is counted in ``write_errors``).
+    :param gga: the receiver's latest GGA sentence; with ``gga_interval_s > 0``
+        the client connects only once there is one (a VRS caster needs the
+        position to start) and uploads the latest every ``gga_interval_s``.
+    :param password: the password, for callers that read the file themselves
+        (the CLI); by default it is read from ``settings.password_file`` at
+        :meth:`start`, and a bad file is REFUSED with the reason.
+    """
+
+    def __init__(self, settings: NtripSettings, clock: Clock, sink: Sink,
+                 gga: GgaSource | None = None, *, password: Secret | None = None,
+                 rng: random.Random | None = None,
+                 ssl_context: ssl.SSLContext | None = None) -> None:
+        self.settings = settings
+        self.clock = clock
+        self._sink = sink
+        self._gga = gga or (lambda: None)
+        self._secret = password
+        self._ssl_context = ssl_context
+        self._lock = threading.Lock()
+        self.machine = NtripMachine(Timing.of(settings), clock.monotonic_ns(), rng)
+        self.framer = Rtcm3Framer()
+        self.gga_sent = 0
+        self.refusal: Verdict | None = None  # why the caster refused, once it did
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def __repr__(self) -> str:
+        s = self.settings
+        return (f"NtripClient({s.host}:{s.port}/{s.mountpoint}, user={s.user!r}, "
+                f"state={self.machine.state.value})")
+
+    def _now(self) -> int:
+        return self.clock.monotonic_ns()
+
+    def _scrub(self, text: str) -> str:
+        """Never a password in a message, even one a caster echoed."""
+        if self._secret is not None and self._secret.reveal() and self._secret.reveal() in text:
+            return text.replace(self._secret.reveal(), "***")
+        return text
+
+    # the loop's side ----------------------------------------------------------
+
+    def status(self, now_ns: int | None = None) -> CorrectionStatus:
+        with self._lock:
+            return self.machine.status(self._now() if now_ns is None else now_ns)
+
+    def counters(self) -> dict[str, int]:
+        with self._lock:
+            c = self.machine.counters()
+        c["gga_sent"] = self.gga_sent
+        return c
+
+    def frame_types(self) -> dict[int, int]:
+        with self._lock:
+            return dict(self.machine.frame_types)
+
+    def transitions(self) -> list[tuple[int, CorrectionState, str]]:
+        with self._lock:
+            return list(self.machine.transitions)
+
+    def start(self) -> None:
+        if self._thread is not None and self._thread.is_alive():
+            return
+        if self._secret is None:
+            try:
+                self._secret = read_password_file(self.settings.password_file)
+            except PasswordFileError as exc:
+                log.error("%s", exc)
+                with self._lock:
+                    self.machine.refused(self._now(), str(exc))
+                return
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="ntrip-client", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout_s: float = JOIN_TIMEOUT_S) -> bool:
+        """Stop the thread; True when it ended within ``timeout_s``."""
+        self._stop.set()
+        t = self._thread
+        if t is None:
+            return True
+        t.join(timeout=timeout_s)
+        return not t.is_alive()
+
+    # the thread ---------------------------------------------------------------
+
+    def _event(self, fn: Callable[..., object], *args: object) -> None:
+        with self._lock:
+            fn(self._now(), *args)
+
+    def _run(self) -> None:
+        s = self.settings
+        while not self._stop.is_set():
+            with self._lock:
+                now = self._now()
+                action = self.machine.tick(now)
+                wait = self.machine.wait_s(now)
+            if action is Action.IDLE:
+                return
+            if action is not Action.CONNECT:
+                self._stop.wait(min(max(wait, 0.001), IO_TICK_S * 4))
+                continue
+            gga = self._gga() if s.gga_interval_s > 0 else None  # 0: never uploaded
+            if s.gga_interval_s > 0 and gga is None:
+                self._event(self.machine.waiting, "waiting for the receiver's first GGA "
+                            "(gga_interval_s > 0: the caster needs the position)")
+                self._stop.wait(IO_TICK_S)
+                continue
+            self._event(self.machine.connecting, f"connecting to {s.host}:{s.port}")
+            try:
+                self._session(gga)
+            except Refused as exc:
+                self.refusal = exc.verdict
+                msg = self._scrub(str(exc))
+                log.error("ntrip: %s", msg)
+                self._event(self.machine.refused, msg)
+                return
+            except (OSError, ProtocolError, ValueError) as exc:
+                if self._stop.is_set():
+                    break
+                msg = self._scrub(str(exc) or type(exc).__name__)
+                with self._lock:
+                    delay = self.machine.lost(self._now(), msg)
+                log.warning("ntrip: %s; reconnecting in %.1f s", msg, delay)
+
+    def _session(self, gga: bytes | None) -> None:
+        s = self.settings
+        sock = open_socket(s.host, s.port, use_tls(s), s.connect_timeout_s, self._stop,
+                           self._ssl_context)
+        try:
+            deadline = time.monotonic() + s.connect_timeout_s
+            sock.sendall(build_request(s.host, s.port, s.version, s.mountpoint, s.user,
+                                       self._secret, gga))
+            last_gga_sent = gga
+            if gga is not None:
+                self.gga_sent += 1
+            gga_at = time.monotonic()
+            resp, rest = read_response(sock, deadline, self._stop, time.monotonic)
+            verdict, message = classify(resp, rest, s.mountpoint)
+            if verdict in (Verdict.REFUSED, Verdict.NO_MOUNTPOINT):
+                raise Refused(message, verdict)
+            if verdict is not Verdict.STREAM:
+                raise ProtocolError(message)
+            self._event(self.machine.accepted, f"{message} from {s.host}:{s.port}")
+            log.info("ntrip: %s from %s:%d", message, s.host, s.port)
+            decode = _body_reader(resp)
+            self._forward(decode(rest))
+            while not self._stop.is_set():
+                with self._lock:
+                    action = self.machine.tick(self._now())
+                if action is Action.DROP:
+                    raise OSError(f"no RTCM3 frame for {STALL_DROP_FACTOR * s.stall_timeout_s:g}"
+                                  " s: dropping the connection")
+                if s.gga_interval_s > 0:
+                    latest = self._gga()
+                    due = time.monotonic() - gga_at >= s.gga_interval_s
+                    if latest is not None and (due or last_gga_sent is None):
+                        sock.sendall(latest.strip() + b"\r\n")
+                        self.gga_sent += 1
+                        last_gga_sent = latest
+                        gga_at = time.monotonic()
+                try:
+                    chunk = sock.recv(RECV_BYTES)
+                except (TimeoutError, ssl.SSLWantReadError):
+                    continue
+                if not chunk:
+                    raise OSError("the caster closed the connection")
+                self._forward(decode(chunk))
+        finally:
+            with contextlib.suppress(OSError):
+                sock.close()
+
+    def _forward(self, data: bytes) -> None:
+        if not data:
+            return
+        before = self.framer.dropped_bytes
+        frames = self.framer.feed(data)
+        dropped = self.framer.dropped_bytes - before
+        if dropped:
+            with self._lock:
+                self.machine.dropped(dropped)
+        for f in frames:
+            try:
+                self._sink(f)
+            except OSError as exc:
+                with self._lock:
+                    self.machine.write_failed()
+                log.debug("ntrip: writing a frame to the receiver failed: %s", exc)
+                continue
+            self._event(self.machine.frame, f)
