@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import threading
 import time
 from typing import Any
@@ -29,7 +30,7 @@ from drivers.clock import Clock
 from drivers.errors import DriverConnectError
 from drivers.nmea import NmeaReader
 from drivers.ntrip import NtripClient
-from drivers.samples import CorrectionStatus, GnssFix
+from drivers.samples import CorrectionState, CorrectionStatus, GnssFix
 from drivers.settings import NmeaSerialGnssSettings
 
 log = logging.getLogger("rowpilot.gnss")
@@ -175,9 +176,12 @@ class NmeaSerialGnss(GnssReceiver):
                 raise OSError(f"gnss: writing to {self.settings.port}: {exc}") from exc
 
     def _corrections(self) -> CorrectionStatus | None:
+        """The NTRIP client's status now, or OFF without ``gnss.ntrip``."""
+        now = self.clock.monotonic_ns()
         if self.ntrip is None:
-            return None
-        return self.ntrip.status(self.clock.monotonic_ns())
+            return CorrectionStatus(t_ns=now, state=CorrectionState.OFF, age_s=math.inf,
+                                    bytes_per_s=0.0, message="gnss.ntrip is not set")
+        return self.ntrip.status(now)
 
     def stats(self) -> dict[str, int]:
         out = super().stats()

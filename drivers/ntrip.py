@@ -244,6 +244,13 @@ class Rtcm3Framer:
         self.frames += len(out)
         return out
 
+    def reset(self) -> int:
+        """Forget a partial frame (a new connection); returns the bytes dropped."""
+        n = len(self._buf)
+        self.dropped_bytes += n
+        self._buf.clear()
+        return n
+
     @property
     def pending(self) -> int:
         """Bytes held while a frame may still complete."""
@@ -532,8 +539,9 @@ class NtripMachine:
     def __init__(self, timing: Timing, now_ns: int, rng: random.Random | None = None) -> None:
         self.t = timing
         self.rng = rng if rng is not None else random.Random()
-        self.state = CorrectionState.BACKOFF
+        self.state = CorrectionState.CONNECTING
         self.message = "starting"
+        self._connect_due = True  # at the start, and while held back for a GGA
         self.next_connect_ns = now_ns
         self.failures = 0  # failed or lost connections in a row (the back-off exponent)
         self.attempts = 0  # connections tried
@@ -545,13 +553,12 @@ class NtripMachine:
         self.frame_types: collections.Counter[int] = collections.Counter()
         self.last_frame_ns: int | None = None
         self.delays_s: collections.deque[float] = collections.deque(maxlen=TRANSITIONS_KEPT)
-        self._awaiting_gga = False
         self._accepted_ns = now_ns
         self._conn_frames = 0
         self._window: collections.deque[tuple[int, int]] = collections.deque()
         self.transitions: collections.deque[tuple[int, CorrectionState, str]] = (
             collections.deque(maxlen=TRANSITIONS_KEPT))
-        self._set(now_ns, CorrectionState.BACKOFF, "starting")
+        self._set(now_ns, CorrectionState.CONNECTING, "starting")
 
     def _set(self, now_ns: int, state: CorrectionState, message: str) -> None:
         if state is not self.state or message != self.message or not self.transitions:
@@ -563,12 +570,12 @@ class NtripMachine:
 
     def connecting(self, now_ns: int, message: str = "") -> None:
         self.attempts += 1
-        self._awaiting_gga = False
+        self._connect_due = False
         self._set(now_ns, CorrectionState.CONNECTING, message or "connecting")
 
     def waiting(self, now_ns: int, message: str) -> None:
         """Due to connect but held back (no GGA yet): the next tick says CONNECT."""
-        self._awaiting_gga = True
+        self._connect_due = True
         self._set(now_ns, CorrectionState.CONNECTING, message)
 
     def accepted(self, now_ns: int, message: str) -> None:
@@ -622,7 +629,7 @@ class NtripMachine:
         if st is CorrectionState.BACKOFF:
             return Action.CONNECT if now_ns >= self.next_connect_ns else Action.WAIT
         if st is CorrectionState.CONNECTING:  # the shell times its own connect out
-            return Action.CONNECT if self._awaiting_gga else Action.WAIT
+            return Action.CONNECT if self._connect_due else Action.WAIT
         if self._silent_s(now_ns) > STALL_DROP_FACTOR * self.t.stall_timeout_s:
             return Action.DROP
         return Action.WAIT
@@ -987,6 +994,9 @@ class NtripClient:
                 raise Refused(message, verdict)
             if verdict is not Verdict.STREAM:
                 raise ProtocolError(message)
+            partial = self.framer.reset()  # the last connection's unfinished frame
+            with self._lock:
+                self.machine.dropped(partial)
             self._event(self.machine.accepted, f"{message} from {s.host}:{s.port}")
             log.info("ntrip: %s from %s:%d", message, s.host, s.port)
             decode = _body_reader(resp)

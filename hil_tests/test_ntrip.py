@@ -308,6 +308,8 @@ def test_framer_drops_a_corrupted_frame_and_keeps_the_next() -> None:
     fr = ntrip.Rtcm3Framer()
     assert fr.feed(bytes(bad) + frames[1]) == [frames[1]]
     assert fr.dropped_bytes == len(bad)
+    assert fr.feed(frames[2][:9]) == [] and fr.reset() == 9  # a connection lost mid-frame
+    assert fr.feed(frames[2][9:] + frames[3]) == [frames[3]]  # never spliced together
 
 
 def test_chunked_decoding_in_any_split() -> None:
@@ -402,6 +404,7 @@ def test_machine_on_an_injected_clock() -> None:
     s = 1_000_000_000
     t = ntrip.Timing(connect_timeout_s=1, stall_timeout_s=2, backoff_min_s=1, backoff_max_s=8)
     m = ntrip.NtripMachine(t, 0, random.Random(1))
+    assert m.status(0).state is CorrectionState.CONNECTING  # from the start: no BACKOFF blip
     assert m.tick(0) is ntrip.Action.CONNECT
     m.connecting(0)
     assert m.status(0).state is CorrectionState.CONNECTING
@@ -639,6 +642,17 @@ def test_tls_on_never_falls_back_to_plain(pty: Pty, pwfile: Path, caster: Caster
                     and "TLS" in client(drv).status().message, 2.0)
     time.sleep(0.3)
     assert not any(b"GET " in r for r in caster.requests)  # only TLS hellos came
+
+
+def test_without_gnss_ntrip_the_corrections_are_off(pty: Pty) -> None:
+    s = NmeaSerialGnssSettings(driver="nmea_serial", port=pty.path, baud=115200, rate_hz=10,
+                               max_age_s=0.35, antenna=Antenna(x_m=0, y_m=0, z_m=2.2))
+    drv = NmeaSerialGnss(s, MonotonicClock())
+    with contextlib.closing(drv):
+        drv.open()
+        st = drv.corrections()
+        assert st is not None and st.state is CorrectionState.OFF and drv.ntrip is None
+        assert drv.reader.accepted is None  # no GGA kept without a client
 
 
 def test_close_stops_the_client_quickly_and_write_errors_are_counted(pwfile: Path,
