@@ -437,7 +437,8 @@ def test_rtcm3_reaches_the_receiver_byte_for_byte(version: int, pty: Pty, pwfile
     c = stack.enter_context(Caster(version=f"{version}.0"))
     data = capture("ublox-zed-f9t-rtcm3.log")  # RTCM3 between NMEA and UBX
     want = b"".join(pyrtcm_frames(data))
-    drv = stack.enter_context(running(pty, ntrip_settings(c.port, pwfile, version=version)))
+    ns = ntrip_settings(c.port, pwfile, version=version, stall_timeout_s=5.0)  # none here
+    drv = stack.enter_context(running(pty, ns))
     assert wait_for(lambda: state(drv) is CorrectionState.STREAMING, 2.0)
     for i in range(0, len(data), 1500):
         c.send(data[i:i + 1500])
@@ -548,7 +549,10 @@ def test_a_silent_caster_is_stalled_then_reconnected(pty: Pty, pwfile: Path,
     assert wait_for(lambda: state(drv) is CorrectionState.STREAMING, 2.0)
     t0 = time.monotonic()
     assert wait_for(lambda: state(drv) is CorrectionState.STALLED, 1.0, 0.005)
-    assert time.monotonic() - t0 <= ns.stall_timeout_s + 0.1
+    seen_after = time.monotonic() - t0
+    print(f"stalled seen {seen_after:.3f} s after the header (stall_timeout_s "
+          f"{ns.stall_timeout_s})")
+    assert seen_after <= ns.stall_timeout_s + 0.1
     assert wait_for(lambda: c.streams() >= 2, 2.0)  # dropped after 2 x 0.3 s, back-off
     assert wait_for(lambda: (drv.corrections() or pytest.fail()).reconnects >= 1, 1.0)
     assert CorrectionState.BACKOFF in states_seen(drv)
@@ -807,7 +811,7 @@ def test_after_the_port_is_reopened_frames_go_to_the_new_one(tmp_path: Path, pwf
     s = NmeaSerialGnssSettings(driver="nmea_serial", port=str(tmp_path / "gps"), baud=115200,
                                rate_hz=10, max_age_s=0.35, antenna=Antenna(x_m=0, y_m=0, z_m=2),
                                reopen_min_s=0.05, reopen_max_s=0.2,
-                               ntrip=ntrip_settings(caster.port, pwfile))
+                               ntrip=ntrip_settings(caster.port, pwfile, stall_timeout_s=5.0))
     drv = stack.enter_context(contextlib.closing(NmeaSerialGnss(s, MonotonicClock())))
     drv.open()
     assert wait_for(lambda: state(drv) is CorrectionState.STREAMING, 2.0)
