@@ -39,7 +39,7 @@ READ_CHUNK_BYTES = 4096
 READ_TIMEOUT_S = 0.02  # how long one read waits for the first byte
 COMPLETED_KEEP = 64  # completed epochs kept for replay tools and tests
 WRITE_TIMEOUT_S = 0.5  # a write to the receiver blocked this long fails (counted)
-NTRIP_STOP_S = 0.5  # close() waits this long for the NTRIP thread
+NTRIP_STOP_S = 0.2  # close() waits this long for the NTRIP thread (its ticks are 50 ms)
 
 
 class NmeaSerialGnss(GnssReceiver):
