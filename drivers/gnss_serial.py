@@ -176,8 +176,11 @@ class NmeaSerialGnss(GnssReceiver):
                 raise OSError(f"gnss: writing to {self.settings.port}: {exc}") from exc
 
     def _corrections(self) -> CorrectionStatus | None:
-        """The NTRIP client's status now, or OFF without ``gnss.ntrip``."""
+        """The NTRIP client's status now; without ``gnss.ntrip`` the attached source's
+        (the simulator's link), else OFF."""
         now = self.clock.monotonic_ns()
+        if self.ntrip is None and self.correction_source is not None:
+            return self.correction_source.status(now)
         if self.ntrip is None:
             return CorrectionStatus(t_ns=now, state=CorrectionState.OFF, age_s=math.inf,
                                     bytes_per_s=0.0, message="gnss.ntrip is not set")

@@ -33,7 +33,7 @@ from typing import Any, Protocol
 from drivers.base import GnssReceiver, SteeringVCU, StereoCamera, WheelAngleSensor
 from drivers.clock import Clock
 from drivers.errors import DriverError
-from drivers.samples import CorrectionStatus, SteeringCommand
+from drivers.samples import CorrectionState, CorrectionStatus, SteeringCommand
 from pipeline.guidance.guides import RowFollower
 from pipeline.notify import Notifier
 from pipeline.ratekeeper import RateKeeper
@@ -253,7 +253,7 @@ class Service:
     def _correction_status(self) -> str:
         """The RTK correction stream: state, age of the last frame, bytes/s (or "")."""
         c = self.last_corrections
-        if c is None:
+        if c is None or c.state is CorrectionState.OFF:
             return ""
         age = f"{c.age_s:.1f}s" if math.isfinite(c.age_s) else "-"
         return f" rtcm={c.state.value}/age={age}/{c.bytes_per_s:.0f}Bps"
