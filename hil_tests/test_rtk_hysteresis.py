@@ -163,7 +163,9 @@ def test_an_ntrip_outage_hands_over_to_vision_and_back_after_the_hysteresis(
     res = SimRun(load_scenario(SCENARIO), record=rec).run()
     (r,) = res["reaction_times_s"]
     timeout = 5.0  # sim.gnss_correction_timeout_s
-    assert r["float_at_s"] == pytest.approx(r["at_s"] // 1 + timeout)
+    # float one receiver timeout after the last correction before the outage (they
+    # come once a second)
+    assert timeout - 1.0 <= r["float_at_s"] - r["at_s"] <= timeout
     assert r["reaction"] == "mode_vision" and r["reaction_s"] <= 1.0
     assert HOLD_S <= r["fused_again_s"] <= HOLD_S + 1.2
     assert res["disengagements"] == 0 and res["plants_run_over"] == 0

@@ -73,10 +73,12 @@ def _f(kind: str, at_s: float = FAULT_AT_S, **kw: Any) -> dict[str, Any]:
 #: 0.45 m tyres (12 cm of room) in 2.4 s and, lagging, touch no plant before 3 s
 CAMERA_CREEP_DEADLINE_S = 3.0
 EARLY_S = FAULT_AT_S - 2.0  # the scene-setting fault of a pair
-#: an NTRIP outage longer than the simulated receiver's 5 s hold of RTK fixed, and the
-#: run after it long enough to see RTK fixed held for rtk.fixed_hold_s and fused again
-NTRIP_OUTAGE_S = 8.0
-NTRIP_AFTER_S = 6.0
+#: an NTRIP outage longer than the simulated receiver's hold of RTK fixed without
+#: corrections (2 s in these rows, 5 s by default: shorter runs), and the run after it
+#: long enough to see RTK fixed held for rtk.fixed_hold_s and fused again
+NTRIP_RECEIVER_HOLD = ("sim.gnss_correction_timeout_s=2.0",)
+NTRIP_OUTAGE_S = 3.5
+NTRIP_AFTER_S = 4.5
 #: fused again at most this long after the hold: the next correction (1 s), the next
 #: tick (0.2 s)
 NTRIP_REFIX_SLACK_S = 1.2
@@ -124,10 +126,10 @@ CASES: tuple[Case, ...] = (
          (_f("nmea_garbage", duration_s=2),), ("disengaged",), 0.4),
     Case("RTCM corrections stop (NTRIP outage)", "ntrip_outage, fused", "fused",
          (_f("ntrip_outage", duration_s=NTRIP_OUTAGE_S),), ("mode_vision",), 1.0,
-         until_s=FAULT_AT_S + NTRIP_OUTAGE_S + NTRIP_AFTER_S),
+         until_s=FAULT_AT_S + NTRIP_OUTAGE_S + NTRIP_AFTER_S, extra=NTRIP_RECEIVER_HOLD),
     Case("RTCM corrections stop (NTRIP outage)", "ntrip_outage, RTK only", "rtk",
          (_f("ntrip_outage", duration_s=NTRIP_OUTAGE_S),), ("disengaged",), 1.0,
-         until_s=FAULT_AT_S + NTRIP_OUTAGE_S + 1.0),
+         until_s=FAULT_AT_S + NTRIP_OUTAGE_S, extra=NTRIP_RECEIVER_HOLD),
     Case("NMEA stale or bad checksums", "gnss_silence", "rtk",
          (_f("gnss_silence", duration_s=2),), ("disengaged",), 0.4),
     # one jumped epoch: dropped by the tick that reads it (or never read: the tick takes

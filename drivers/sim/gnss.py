@@ -130,7 +130,11 @@ class SimGnss:
         self.epochs = 0
         self.t0_ns = clock.now_ns
         self.correction_timeout_s = correction_timeout_s
-        self.link = SimCorrectionLink(clock.now_ns)
+        # the caster's epochs at a phase of their own against the receiver's (a stream
+        # of its own: the position noise stays as it was)
+        phase_s = float(np.random.default_rng(seed + 104729).uniform(0.0, CORRECTION_PERIOD_S))
+        self.link = SimCorrectionLink(clock.now_ns + int(phase_s * 1e9) - int(
+            CORRECTION_PERIOD_S * 1e9))
         self.task = clock.every(1.0 / RATE_HZ, self._emit, "gnss", phase_s=0.004)
         self.last_truth: tuple[float, float] | None = None
 
