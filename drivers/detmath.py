@@ -24,9 +24,20 @@ class SingularMatrix(ValueError):
     """The matrix has no inverse (its determinant is 0 or not finite)."""
 
 
+def _sum(values: F64) -> float:
+    """Correctly rounded; with an infinity or NaN among the values (or an overflow)
+    what numpy's sum gives: inf or nan, never an exception."""
+    try:
+        return math.fsum(values.tolist())
+    except (ValueError, OverflowError):
+        with np.errstate(over="ignore", invalid="ignore"):
+            return float(np.sum(values))
+
+
 def dot(a: F64, b: F64) -> float:
     """The dot product of two vectors, correctly rounded."""
-    return math.fsum((np.asarray(a, np.float64) * np.asarray(b, np.float64)).tolist())
+    with np.errstate(over="ignore", invalid="ignore"):
+        return _sum(np.asarray(a, np.float64) * np.asarray(b, np.float64))
 
 
 def matmul(a: F64, b: F64) -> F64:
@@ -38,8 +49,9 @@ def matmul(a: F64, b: F64) -> F64:
     b2 = B.reshape(-1, 1) if B.ndim == 1 else B
     if a2.shape[1] != b2.shape[0]:
         raise ValueError(f"matmul: shapes {A.shape} and {B.shape} do not fit")
-    prod = a2[:, :, None] * b2[None, :, :]  # (n, k, m): every product, one rounding each
-    out = np.array([[math.fsum(prod[i, :, j].tolist()) for j in range(prod.shape[2])]
+    with np.errstate(over="ignore", invalid="ignore"):
+        prod = a2[:, :, None] * b2[None, :, :]  # (n, k, m): every product, one rounding
+    out = np.array([[_sum(prod[i, :, j]) for j in range(prod.shape[2])]
                     for i in range(prod.shape[0])], dtype=np.float64).reshape(
                         a2.shape[0], b2.shape[1])
     if A.ndim == 1 and B.ndim == 1:
@@ -78,28 +90,34 @@ def inv(m: F64) -> F64:
         raise ValueError(f"inv: {a.shape} is not 1x1, 2x2 or 3x3")
     if n == 1:
         d = float(a[0, 0])
-        if d == 0 or not math.isfinite(d):
-            raise SingularMatrix("1x1 matrix is 0 or not finite")
+        if d == 0 or not math.isfinite(d) or not math.isfinite(1.0 / d):
+            raise SingularMatrix("1x1 matrix is 0, too small or not finite")
         return np.array([[1.0 / d]])
     if n == 2:
         (p, q), (r, s) = a.tolist()
-        d = math.fsum((p * s, -q * r))
+        d = _sum(np.array([p * s, -q * r]))
         if d == 0 or not math.isfinite(d):
             raise SingularMatrix("determinant is 0 or not finite")
-        return np.array([[s / d, -q / d], [-r / d, p / d]])
+        out2 = np.array([[s / d, -q / d], [-r / d, p / d]])
+        if not np.isfinite(out2).all():
+            raise SingularMatrix("the inverse is not finite")
+        return out2
     x = a.tolist()
 
     def cof(i: int, j: int) -> float:
         rows = [k for k in range(3) if k != i]
         cols = [k for k in range(3) if k != j]
         (p, q), (r, s) = ([x[rr][cc] for cc in cols] for rr in rows)
-        return (-1.0) ** (i + j) * math.fsum((p * s, -q * r))
+        return (-1.0) ** (i + j) * _sum(np.array([p * s, -q * r]))
 
     c = [[cof(i, j) for j in range(3)] for i in range(3)]
-    d = math.fsum(x[0][j] * c[0][j] for j in range(3))
+    d = _sum(np.array([x[0][j] * c[0][j] for j in range(3)]))
     if d == 0 or not math.isfinite(d):
         raise SingularMatrix("determinant is 0 or not finite")
-    return np.array([[c[j][i] / d for j in range(3)] for i in range(3)])
+    out3 = np.array([[c[j][i] / d for j in range(3)] for i in range(3)])
+    if not np.isfinite(out3).all():
+        raise SingularMatrix("the inverse is not finite")
+    return out3
 
 
 def smallest_eigvec_sym2(sxx: float, sxy: float, syy: float) -> tuple[float, float]:

@@ -43,6 +43,7 @@ import math
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 from drivers.samples import GnssFix
 
@@ -481,6 +482,11 @@ ROLLOVER_WINDOW_MS = 3_600_000
 #: current one, and the receiver's clock has evidently been reset: follow it (a
 #: single bad time tag must not lock the reader out until the clock catches up)
 RESYNC_EPOCHS = 10
+RTK_FIXED_QUALITY = 4  # GGA quality: RTK fixed
+#: two position sentences of one epoch farther apart than this disagree: no fix for
+#: the epoch (an RMC's 1e-4 minute is 0.19 m: a GGA refining it stays within)
+EPOCH_POSITION_TOLERANCE_M = 0.5
+M_PER_DEG = 111_320.0  # a degree of latitude, near enough for a tolerance
 
 
 def _ms_of_day(t: str) -> int:
@@ -491,6 +497,19 @@ def _ms_of_day(t: str) -> int:
 def _day(date: str) -> int:
     """``yyyy-mm-dd`` (as :func:`_date` writes it, a real date) to a day number."""
     return datetime.date.fromisoformat(date).toordinal()
+
+
+def _apart_m(f: GnssFix, d: Decoded) -> float:
+    """How far a sentence's position is from the epoch's fix, m (0 when either has
+    none)."""
+    if None in (f.lat_deg, f.lon_deg, d.lat_deg, d.lon_deg):
+        return 0.0
+    assert f.lat_deg is not None and f.lon_deg is not None
+    assert d.lat_deg is not None and d.lon_deg is not None
+    dn = (d.lat_deg - f.lat_deg) * M_PER_DEG
+    de = ((d.lon_deg - f.lon_deg + 180.0) % 360.0 - 180.0) * M_PER_DEG * math.cos(
+        math.radians(f.lat_deg))
+    return math.hypot(dn, de)
 
 
 @dataclass
@@ -547,6 +566,27 @@ class FixAssembler:
     _roll_epoch: str | None = None
 
     _no_fix_marker: GnssFix | None = None
+    #: epochs so far whose final word was not RTK fixed (no fix, or another quality):
+    #: every fix carries it, so a consumer reading only the newest fix still sees
+    #: the epochs between its reads
+    not_fixed_epochs: int = 0
+
+    def _revise(self, f: GnssFix, **changes: Any) -> GnssFix:
+        """The current epoch's fix with ``changes``: a new ``seq`` when anything
+        changed, so that every distinct fix has its own (a consumer that checks
+        "new" by seq, or records a sample once per seq, sees each version)."""
+        g = replace(f, **changes)
+        if g == f:
+            return f
+        self.seq += 1
+        return replace(g, seq=self.seq)
+
+    def _close_epoch(self) -> None:
+        """The current epoch ends (a new one opens, or a no-fix without a time)."""
+        if self._epoch is None and self._fix is None and self._no_fix is None:
+            return  # nothing yet
+        if self._fix is None or self._fix.quality != RTK_FIXED_QUALITY:
+            self.not_fixed_epochs += 1
 
     @property
     def fix(self) -> GnssFix | None:
@@ -567,7 +607,8 @@ class FixAssembler:
         m = GnssFix(t_rx_ns=t_rx_ns, seq=self.seq, time_utc=self._epoch, lat_deg=None,
                     lon_deg=None, alt_m=None, quality=0, satellites=None, hdop=None,
                     age_s=None, speed_mps=None, course_deg=None, heading_deg=None,
-                    sigma_lat_m=None, sigma_lon_m=None, sigma_alt_m=None)
+                    sigma_lat_m=None, sigma_lon_m=None, sigma_alt_m=None,
+                    not_fixed_epochs=self.not_fixed_epochs)
         self._no_fix_marker = m
         return m
 
@@ -586,7 +627,7 @@ class FixAssembler:
             sigma_lat_m=gst.sigma_lat_m if gst else None,
             sigma_lon_m=gst.sigma_lon_m if gst else None,
             sigma_alt_m=gst.sigma_alt_m if gst else None, talker=d.talker,
-            roll_deg=self._roll,
+            roll_deg=self._roll, not_fixed_epochs=self.not_fixed_epochs,
         )
 
     def _order(self, d: Decoded) -> str:
@@ -626,6 +667,7 @@ class FixAssembler:
 
     def _open_epoch(self, d: Decoded, t_rx_ns: int, order: str
                     ) -> tuple[GnssFix | None, GnssFix | None]:
+        self._close_epoch()
         completed = self._fix
         # a heading or roll joins the epoch it came in and the next one (it usually
         # follows the GGA); one the last epoch did not renew is gone
@@ -679,11 +721,18 @@ class FixAssembler:
             else:
                 q = d.quality
             self._quality_from = "mode"
+        if _apart_m(f, d) > EPOCH_POSITION_TOLERANCE_M:
+            # two positions for one epoch (GP and GN talkers, a spliced sentence): which
+            # is right is unknown, so the epoch has none
+            self.counters["disagree:position"] += 1
+            self._fix, self._no_fix = None, "position_disagrees"
+            return None
         if d.kind == "RMC":
-            f = replace(f, quality=q, speed_mps=d.speed_mps, course_deg=d.course_deg)
+            f = self._revise(f, quality=q, speed_mps=d.speed_mps, course_deg=d.course_deg)
         else:  # GGA, GNS: the position, its height and quality, the satellites
-            f = replace(f, lat_deg=d.lat_deg, lon_deg=d.lon_deg, alt_m=d.alt_m, quality=q,
-                        satellites=d.satellites, hdop=d.hdop, age_s=d.age_s, talker=d.talker)
+            f = self._revise(f, lat_deg=d.lat_deg, lon_deg=d.lon_deg, alt_m=d.alt_m,
+                             quality=q, satellites=d.satellites, hdop=d.hdop, age_s=d.age_s,
+                             talker=d.talker)
         self._fix = f
         return f
 
@@ -703,6 +752,7 @@ class FixAssembler:
             self.date = d.date
         if d.kind in POSITION_KINDS:
             if d.time_utc is None:  # "no fix", without saying when: no fix from now on
+                self._close_epoch()
                 completed, self._fix = self._fix, None
                 self._no_fix = d.no_fix
                 return None, completed
@@ -722,28 +772,29 @@ class FixAssembler:
             if not d.valid:
                 return None, None
             if self._fix is not None:
-                self._fix = replace(self._fix, speed_mps=d.speed_mps, course_deg=d.course_deg)
+                self._fix = self._revise(self._fix, speed_mps=d.speed_mps,
+                                         course_deg=d.course_deg)
                 return self._fix, None
             return None, None
         if d.kind == "GST":
             self._gst = d
             if self._fix is not None and d.time_utc == self._epoch:
-                self._fix = replace(self._fix, sigma_lat_m=d.sigma_lat_m,
-                                    sigma_lon_m=d.sigma_lon_m, sigma_alt_m=d.sigma_alt_m)
+                self._fix = self._revise(self._fix, sigma_lat_m=d.sigma_lat_m,
+                                         sigma_lon_m=d.sigma_lon_m, sigma_alt_m=d.sigma_alt_m)
                 return self._fix, None
             return None, None
         if d.kind == "AVR":
             self._roll_epoch = self._epoch
             self._roll = d.roll_deg if d.valid else None
             if self._fix is not None:
-                self._fix = replace(self._fix, roll_deg=self._roll)
+                self._fix = self._revise(self._fix, roll_deg=self._roll)
                 return self._fix, None
             return None, None
         # HDT / THS
         self._heading_epoch = self._epoch
         self._heading = d.heading_deg if d.valid else None
         if self._fix is not None:
-            self._fix = replace(self._fix, heading_deg=self._heading)
+            self._fix = self._revise(self._fix, heading_deg=self._heading)
             return self._fix, None
         return None, None
 

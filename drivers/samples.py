@@ -140,6 +140,9 @@ class GnssFix:
     sigma_alt_m: float | None
     talker: str = ""
     roll_deg: float | None = None  # dual antenna (PTNL,AVR), right side down positive
+    #: epochs before this one whose final word was not RTK fixed (the reader's count):
+    #: a consumer reading only the newest fix sees, by its growth, the ones between
+    not_fixed_epochs: int = 0
 
     @property
     def has_position(self) -> bool:
@@ -155,6 +158,7 @@ class CorrectionState(enum.Enum):
     STALLED = "stalled"  # connected, but nothing came for longer than the timeout
     BACKOFF = "backoff"  # waiting to reconnect after a lost or failed connection
     REFUSED = "refused"  # login or mountpoint refused: no retries until the config changes
+    UNKNOWN = "unknown"  # the driver could not say (its status read failed): not trusted
 
 
 @dataclass(frozen=True)

@@ -48,6 +48,18 @@ def test_inverse_and_eigenvector() -> None:
         assert abs(abs(a * vecs[0, 0] + b * vecs[1, 0]) - 1.0) < 1e-9
 
 
+def test_non_finite_and_huge_values_give_inf_or_nan_never_an_exception() -> None:
+    inf = math.inf
+    assert math.isnan(detmath.dot(np.array([inf, -inf]), np.array([1.0, 1.0])))
+    assert detmath.dot(np.array([1e308, 1e308]), np.array([1.0, 1.0])) == inf
+    assert detmath.dot(np.array([1e200]), np.array([1e200])) == inf
+    assert np.isnan(detmath.matmul(np.array([[inf, -inf]]), np.ones(2))).all()
+    for bad in (np.full((2, 2), 1e200) + np.eye(2), np.array([[1e-320]]),
+                np.array([[inf, 0.0], [0.0, 1.0]])):
+        with pytest.raises(detmath.SingularMatrix):
+            detmath.inv(bad)
+
+
 def test_the_step_path_calls_no_blas() -> None:
     """The perception, guidance, control and geometry modules use no ``@``, no
     ``np.dot``/``np.matmul``/``np.einsum``/``np.inner`` and no ``np.linalg``

@@ -482,7 +482,7 @@ def sentence(body: str) -> Decoded:
 
 
 GGA = "GNGGA,{t},4807.0380,N,01131.5000,E,4,12,0.9,545.4,M,46.9,M,1.5,0000"
-RMC = "GNRMC,{t},A,4807.0390,N,01131.5010,E,010.0,084.4,150626,003.1,W,R"
+RMC = "GNRMC,{t},A,4807.0381,N,01131.5001,E,010.0,084.4,150626,003.1,W,R"
 GST = "GNGST,{t},0.006,0.023,0.020,273.6,0.011,0.012,0.031"
 
 
@@ -494,7 +494,8 @@ def test_gga_starts_the_epoch_and_rmc_of_the_same_epoch_adds_the_motion() -> Non
                                                                              545.4)
     assert fix.speed_mps is None and fix.talker == "GN"
     fix, done = a.add(sentence(RMC.format(t="120000")), 8)
-    assert done is None and fix is not None and fix.seq == 1 and fix.t_rx_ns == 7
+    # a changed fix is a new sample (its own seq), received when the epoch began
+    assert done is None and fix is not None and fix.seq == 2 and fix.t_rx_ns == 7
     assert fix.speed_mps == pytest.approx(10.0 * 1852 / 3600) and fix.course_deg == 84.4
     assert fix.lat_deg == pytest.approx(48 + 7.038 / 60)  # GGA's position stays
     assert fix.quality == 4
@@ -504,7 +505,7 @@ def test_rmc_starts_the_epoch_and_gga_of_the_same_epoch_takes_over_the_position(
     a = FixAssembler()
     fix, _ = a.add(sentence(RMC.format(t="120000")), 1)
     assert fix is not None and fix.quality == 4 and fix.course_deg == 84.4
-    assert fix.lat_deg == pytest.approx(48 + 7.039 / 60) and fix.satellites is None
+    assert fix.lat_deg == pytest.approx(48 + 7.0381 / 60) and fix.satellites is None
     fix, _ = a.add(sentence(GGA.format(t="120000").replace("GNGGA", "GPGGA")), 2)
     assert fix is not None and fix.lat_deg == pytest.approx(48 + 7.038 / 60)
     assert (fix.satellites, fix.hdop, fix.age_s, fix.alt_m, fix.talker) == (12, 0.9, 1.5,
@@ -526,7 +527,8 @@ def test_the_next_epoch_completes_the_last_one_with_a_new_sequence_number() -> N
     a.add(sentence(RMC.format(t="120000")), 2)
     fix, done = a.add(sentence(GGA.format(t="120001")), 3)
     assert done is not None and done.time_utc == "12:00:00.000" and done.course_deg == 84.4
-    assert fix is not None and fix.seq == 2 and fix.time_utc == "12:00:01.000"
+    assert fix is not None and fix.seq == 3 and fix.time_utc == "12:00:01.000"
+    assert done.seq == 2  # the RMC revised the first epoch's fix
     assert fix.speed_mps is None  # the last epoch's motion does not carry over
     assert a.finish() is fix and a.finish() is None
 
@@ -660,9 +662,10 @@ def test_an_epoch_opened_by_rmc_keeps_its_speed_and_a_missing_mode_is_quality_on
 def test_gga_in_an_rmc_epoch_brings_its_quality_and_whole_position() -> None:
     a = FixAssembler()
     a.add(sentence(RMC.format(t="120000").replace(",R", ",A")), 1)
-    fix, _ = a.add(sentence(GGA.format(t="120000").replace("01131.5000", "01132.0000")), 2)
+    # (the GGA's extra digits: 0.2 m from the RMC's position, within the tolerance)
+    fix, _ = a.add(sentence(GGA.format(t="120000").replace("01131.5000", "01131.5003")), 2)
     assert fix is not None and fix.quality == 4
-    assert fix.lon_deg == pytest.approx(11 + 32.0 / 60)
+    assert fix.lon_deg == pytest.approx(11 + 31.5003 / 60)
     assert a.counters["disagree:quality"] == 1  # RMC said A; GGA's quality is the grade
     fix, _ = a.add(sentence(GGA.format(t="120000").replace(",4,12,", ",0,12,")), 3)
     assert fix is None and a.fix is None
@@ -834,12 +837,12 @@ def test_losing_the_fix_clears_the_latest_at_once() -> None:
 
 
 @pytest.mark.parametrize("rmc", [
-    "GNRMC,120000,V,4807.0390,N,01131.5010,E,010.0,084.4,150626,003.1,W,R",
-    "GNRMC,120000,A,4807.0390,N,01131.5010,E,010.0,084.4,150626,003.1,W,N",
-    "GNRMC,120000,A,4807.0390,N,01131.5010,E,010.0,084.4,150626,003.1,W,E",
-    "GNRMC,120000,A,4807.0390,N,01131.5010,E,010.0,084.4,150626,003.1,W,M",
-    "GNRMC,120000,A,4807.0390,N,01131.5010,E,010.0,084.4,150626,003.1,W,S",
-    "GNRMC,120000,A,4807.0390,N,01131.5010,E,010.0,084.4,150626,003.1,W,R,U",
+    "GNRMC,120000,V,4807.0381,N,01131.5001,E,010.0,084.4,150626,003.1,W,R",
+    "GNRMC,120000,A,4807.0381,N,01131.5001,E,010.0,084.4,150626,003.1,W,N",
+    "GNRMC,120000,A,4807.0381,N,01131.5001,E,010.0,084.4,150626,003.1,W,E",
+    "GNRMC,120000,A,4807.0381,N,01131.5001,E,010.0,084.4,150626,003.1,W,M",
+    "GNRMC,120000,A,4807.0381,N,01131.5001,E,010.0,084.4,150626,003.1,W,S",
+    "GNRMC,120000,A,4807.0381,N,01131.5001,E,010.0,084.4,150626,003.1,W,R,U",
 ])
 @pytest.mark.parametrize("rmc_first", [True, False])
 def test_gga_says_fix_rmc_says_none_in_one_epoch_no_fix_wins(rmc: str, rmc_first: bool
@@ -854,9 +857,9 @@ def test_gga_says_fix_rmc_says_none_in_one_epoch_no_fix_wins(rmc: str, rmc_first
 @pytest.mark.parametrize("nav", ["S", "C", "V", ""])
 def test_rmc_navigational_status_other_than_unsafe_keeps_the_fix(nav: str) -> None:
     r = NmeaReader()
-    feed(r, f"GNRMC,120000,A,4807.0390,N,01131.5010,E,010.0,084.4,150626,003.1,W,R,{nav}")
+    feed(r, f"GNRMC,120000,A,4807.0381,N,01131.5001,E,010.0,084.4,150626,003.1,W,R,{nav}")
     assert r.latest is not None and r.latest.quality == 4
-    assert reason("GNRMC,120000,A,4807.0390,N,01131.5010,E,010.0,084.4,150626,003.1,W,R,X") \
+    assert reason("GNRMC,120000,A,4807.0381,N,01131.5001,E,010.0,084.4,150626,003.1,W,R,X") \
         == "field"
 
 
@@ -909,18 +912,18 @@ def test_a_stale_epoch_is_rejected_and_does_not_become_the_newest_fix() -> None:
 
 def test_a_stale_rmc_with_its_date_is_rejected() -> None:
     r = NmeaReader()
-    feed(r, "GNRMC,120000,A,4807.0390,N,01131.5010,E,010.0,084.4,150626,003.1,W,R")
-    feed(r, "GNRMC,130000,A,4807.0390,N,01131.5010,E,010.0,084.4,140626,003.1,W,R")
+    feed(r, "GNRMC,120000,A,4807.0381,N,01131.5001,E,010.0,084.4,150626,003.1,W,R")
+    feed(r, "GNRMC,130000,A,4807.0381,N,01131.5001,E,010.0,084.4,140626,003.1,W,R")
     assert r.counters["rejected:stale_epoch"] == 1 and r.latest is not None
     assert r.latest.time_utc == "12:00:00.000"
-    feed(r, "GNRMC,110000,A,4807.0390,N,01131.5010,E,010.0,084.4,160626,003.1,W,R")
+    feed(r, "GNRMC,110000,A,4807.0381,N,01131.5001,E,010.0,084.4,160626,003.1,W,R")
     assert r.latest.time_utc == "11:00:00.000"  # the next day: newer
 
 
 @pytest.mark.parametrize(("date1", "date2"), [("", ""), ("150626", "160626")])
 def test_the_midnight_rollover_is_a_new_epoch(date1: str, date2: str) -> None:
     r = NmeaReader()
-    rmc = "GNRMC,{t},A,4807.0390,N,01131.5010,E,010.0,084.4,{d},003.1,W,R"
+    rmc = "GNRMC,{t},A,4807.0381,N,01131.5001,E,010.0,084.4,{d},003.1,W,R"
     feed(r, rmc.format(t="235959.90", d=date1), GGA_T.format(t="235959.90", q="4", n="12"))
     done = feed(r, GGA_T.format(t="000000.00", q="4", n="12"), rmc.format(t="000000.00", d=date2))
     assert [f.time_utc for f in done] == ["23:59:59.900"]  # type: ignore[attr-defined]
@@ -991,3 +994,44 @@ def test_a_receiver_without_a_fix_reports_so_once_per_epoch() -> None:
             seqs.append(r.latest.seq)
     assert seqs[0] == seqs[1] and seqs[2] == seqs[3] and seqs[2] > seqs[0]
     assert r.finish() == [] and r.counters["fixes"] == 0
+
+
+def test_every_revision_of_an_epoch_is_a_new_sample() -> None:
+    """A sentence that changes the epoch's fix gives it a new seq (a consumer that
+    checks "new" by seq, or records a sample once per seq, sees every version); one
+    that changes nothing keeps it."""
+    a = FixAssembler()
+    f1, _ = a.add(sentence(GGA.format(t="120000")), 1)
+    f2, _ = a.add(sentence(GGA.format(t="120000")), 2)  # the same again: no change
+    f3, _ = a.add(sentence(GST.format(t="120000")), 3)
+    assert f1 is not None and f2 is not None and f3 is not None
+    assert f2.seq == f1.seq and f3.seq == f1.seq + 1 and f3.sigma_lat_m == 0.011
+
+
+def test_two_positions_for_one_epoch_are_no_fix() -> None:
+    """GP and GN talkers (or a spliced sentence) with the same time and positions
+    more than EPOCH_POSITION_TOLERANCE_M apart: which is right is unknown."""
+    from drivers.nmea import EPOCH_POSITION_TOLERANCE_M
+
+    a = FixAssembler()
+    a.add(sentence(GGA.format(t="120000")), 1)
+    far = GGA.format(t="120000").replace("4807.0380", "4807.0500")  # 22 m north
+    fix, _ = a.add(sentence(far.replace("GNGGA", "GPGGA")), 2)
+    assert fix is None and a.fix is None and a.counters["disagree:position"] == 1
+    assert EPOCH_POSITION_TOLERANCE_M < 22
+    # within the tolerance (an RMC's coarser minutes): refined
+    b = FixAssembler()
+    b.add(sentence(RMC.format(t="120000")), 1)
+    fix, _ = b.add(sentence(GGA.format(t="120000")), 2)
+    assert fix is not None and b.counters["disagree:position"] == 0
+
+
+def test_every_fix_carries_the_count_of_epochs_not_rtk_fixed() -> None:
+    """Float epochs between two reads of the newest fix are not lost: the count grows."""
+    r = NmeaReader()
+    counts = []
+    for k, q in enumerate("4545444"):
+        feed(r, GGA_T.format(t=f"12000{k}", q=q, n="12"))
+        assert r.latest is not None
+        counts.append(r.latest.not_fixed_epochs)
+    assert counts == [0, 0, 1, 1, 2, 2, 2]

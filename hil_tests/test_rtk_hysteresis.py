@@ -17,6 +17,7 @@ from typing import Any
 import pytest
 
 from drivers.samples import CorrectionState, CorrectionStatus, GnssFix
+from pipeline.guidance import guides
 from pipeline.guidance.lines import build_line
 from pipeline.guidance.rtk import RtkMemory, RtkReading, read_fix
 from pipeline.recording import corrections_from_plain, plain
@@ -181,3 +182,127 @@ def _ticks(rec: Path) -> list[dict[str, Any]]:
 
     r = rc.read([rec])
     return [m for t, _, m in r.messages if t == rc.TICK_TOPIC]
+
+
+# ------------------------------------------------------- from the adversarial review
+
+FRAME_LINE = build_line(CFG.line, "tangent")  # type: ignore[arg-type]
+
+
+def step(mem: RtkMemory, f: GnssFix, now: int | None = None,
+         corr: CorrectionStatus | None = None) -> tuple[RtkMemory, RtkReading]:
+    return read_fix(CFG, *FRAME_LINE, M.gnss.antenna, mem, f, True,
+                    f.t_rx_ns if now is None else now, corr)
+
+
+def fixed(n: int = 5) -> RtkMemory:
+    mem = RtkMemory()
+    for k in range(1, n + 1):
+        mem, r = step(mem, fix(k, 0.4 * k, 0.0))
+        assert r.usable
+    return mem
+
+
+def test_a_float_fix_that_also_jumps_starts_the_hold() -> None:
+    mem = fixed()
+    mem, r = step(mem, fix(6, 2.4, 1.0, quality=5))  # float, and 1 m sideways
+    assert not r.usable
+    _, r = step(mem, fix(7, 2.8, 0.0))
+    assert r.reason == "rtk_settling"
+
+
+def test_a_dropped_jump_in_the_hold_does_not_bridge_to_the_last_good_fix() -> None:
+    from .test_nonfinite_guidance import health, inputs
+
+    for source in ("rtk", "fused"):
+        g = guides.RtkGuide(M) if source == "rtk" else guides.FusedGuide(
+            machine("fused"), detector=None)
+        mem = g.initial()
+        for k in range(1, 20):
+            mem, e = g.update(mem, inputs(k, fix(k, 0.4 * k, 0.0)), health(), 2.0, k * NS // 5)
+        assert e.ok
+        mem, e = g.update(mem, inputs(20, fix(20, 8.0, 0.0, quality=5)), health(), 2.0,
+                          20 * NS // 5)
+        mem, e = g.update(mem, inputs(21, fix(21, 8.4, 0.0)), health(), 2.0, 21 * NS // 5)
+        mem, e = g.update(mem, inputs(22, fix(22, 8.8, 2.0)), health(), 2.0, 22 * NS // 5)
+        assert not e.ok and e.mode == "none", (source, e.mode, e.reason)
+
+
+def test_a_fix_revised_under_the_same_seq_is_checked_for_a_jump() -> None:
+    mem = fixed()
+    f6 = fix(6, 2.4, 0.0)
+    mem, r = step(mem, f6)
+    assert r.usable
+    moved = fix(6, 2.4, 3.0)
+    f6b = dataclasses.replace(f6, lat_deg=moved.lat_deg, lon_deg=moved.lon_deg)
+    _, r = step(mem, f6b, now=f6.t_rx_ns + NS // 5)
+    assert not r.usable and r.jump
+
+
+def test_epochs_not_fixed_between_two_ticks_start_the_hold() -> None:
+    """The tick reads only the newest fix: a float epoch between two fixed ones is
+    seen through the reader's count."""
+    mem = fixed()
+    mem, r = step(mem, fix(6, 2.4, 0.0, not_fixed_epochs=1))
+    assert r.reason == "rtk_settling"
+    # a receiver flapping at 10 Hz, read at 5 Hz always just after a fixed epoch
+    usable = []
+    for k in range(7, 7 + 300):
+        mem, r = step(mem, fix(k, 0.4 * k, 0.0, not_fixed_epochs=k - 5))
+        usable.append(r.usable)
+    assert not any(usable)
+
+
+def test_a_flood_of_jumps_starts_the_hold_and_its_events_are_rate_limited() -> None:
+    from .test_nonfinite_guidance import health, inputs
+
+    g = guides.RtkGuide(M)
+    mem = g.initial()
+    codes: list[tuple[float, str]] = []
+    ok = 0
+    for k in range(1, 301):  # a minute of a fix alternating 1 m every tick
+        y = 1.0 if k % 2 == 0 and k > 5 else 0.0
+        mem, e = g.update(mem, inputs(k, fix(k, 0.4 * k, y)), health(), 2.0, k * NS // 5)
+        codes += [(k / 5, ev.code) for ev in e.events]
+        ok += e.ok
+    from pipeline.guidance.rtk import JUMPS_DEGRADED
+
+    # steered only until the flood is one: 5 good ticks, then a good tick and a
+    # bridged dropped jump each, until the JUMPS_DEGRADED-th jump starts the hold
+    assert ok <= 5 + 2 * (JUMPS_DEGRADED - 1)
+    jumps = [t for t, c in codes if c == "rtk_jump_dropped"]
+    assert len(jumps) <= 60 / ALARM_S + 1
+    assert min(b - a for a, b in itertools.pairwise(jumps)) >= ALARM_S - 1e-9
+
+
+@pytest.mark.parametrize("status", [
+    CorrectionStatus(0, CorrectionState.STREAMING, -1e9, 600.0),
+    CorrectionStatus(0, CorrectionState.UNKNOWN, math.inf, 0.0),
+])
+def test_an_unknown_or_impossible_correction_status_is_not_trusted(
+        status: CorrectionStatus) -> None:
+    _, r = step(RtkMemory(), fix(1, 0.4, 0.0), corr=status)
+    assert not r.usable and r.reason == "rtk_no_corrections"
+
+
+def test_a_status_read_that_fails_is_unknown_not_absent() -> None:
+    """A failing ``corrections()`` is not "no stream configured" (which would skip
+    the stream's age check): the step gets UNKNOWN, never trusted."""
+    from drivers.errors import DriverProtocolError
+
+    from .helpers import mock_service
+
+    svc, _clk = mock_service()
+    svc.open_devices()
+    try:
+        assert svc.collect(5).corrections is None  # the mock: no source at all
+
+        def boom() -> CorrectionStatus:
+            raise DriverProtocolError("status read failed")
+
+        svc.devices.gnss.corrections = boom  # type: ignore[method-assign]
+        got = svc.collect(6).corrections
+        assert got is not None and got.state is CorrectionState.UNKNOWN
+        assert svc.counters["input_error:gnss_corrections"] == 1
+    finally:
+        svc._shutdown()

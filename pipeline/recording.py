@@ -142,7 +142,9 @@ def _num(v: Any) -> float:
 
 
 def fix_from_plain(d: dict[str, Any]) -> GnssFix:
-    kw: dict[str, Any] = {f.name: d.get(f.name) for f in dataclasses.fields(GnssFix)}
+    # a field an older recording lacks takes its default (a required one is a KeyError)
+    kw: dict[str, Any] = {f.name: d[f.name] for f in dataclasses.fields(GnssFix)
+                          if f.name in d or f.default is dataclasses.MISSING}
     for k, v in kw.items():
         if isinstance(v, str) and k not in ("time_utc", "talker"):
             kw[k] = _num(v)

@@ -152,7 +152,11 @@ class Service:
         vcu = read("vcu", d.vcu.status)
         was = read("was", d.was.latest)
         fix = read("gnss", d.gnss.latest)
+        n_err = len(errors)
         corrections = read("gnss_corrections", d.gnss.corrections)
+        if len(errors) > n_err:  # not "no stream": a stream whose state is unknown
+            corrections = CorrectionStatus(now_ns, CorrectionState.UNKNOWN, math.inf, 0.0,
+                                           message="the correction status could not be read")
         frame = read("camera", d.camera.latest)
         engage, self._engage_request = self._engage_request, False
         disengage, self._disengage_request = self._disengage_request, False

@@ -59,9 +59,16 @@ def fix_record(f: Any) -> dict[str, Any]:
 def summary(counters: Any) -> dict[str, Any]:
     rejected = {k.split(":", 1)[1]: v for k, v in sorted(counters.items())
                 if k.startswith("rejected:")}
+    def group(prefix: str) -> dict[str, int]:
+        return {k.split(":", 1)[1]: v for k, v in sorted(counters.items())
+                if k.startswith(prefix + ":")}
+
     return {"sentences": counters.get("sentences", 0), "fixes": counters.get("fixes", 0),
             "ignored": counters.get("ignored", 0),
-            "skipped_bytes": counters.get("skipped_bytes", 0), "rejected": rejected}
+            "skipped_bytes": counters.get("skipped_bytes", 0), "rejected": rejected,
+            # why epochs had no fix: the receiver said so, or its sentences disagreed
+            "no_fix": group("nofix"), "disagree": group("disagree"),
+            "epoch_resync": counters.get("epoch_resync", 0)}
 
 
 def _emit(fixes: list[Any], as_json: bool) -> None:

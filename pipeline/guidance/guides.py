@@ -717,9 +717,12 @@ def _fix_events(r: RtkReading, now_ns: int) -> tuple[Event, ...]:
     if r.reason == "rtk_bad_fix" and r.new:
         return (Event(now_ns, "rtk_bad_fix", Severity.WARNING,
                       "GNSS fix with a non-finite or impossible value: rejected"),)
-    if r.reason == "rtk_jump_dropped":
+    if r.jump and r.reason != "rtk_position_jump":
+        if not r.jump_note:  # held back by the rate limit (or no note: none)
+            return ()
         return (Event(now_ns, "rtk_jump_dropped", Severity.WARNING,
-                      "GNSS position jumped against the motion: sample dropped"),)
+                      "GNSS position jumped against the motion: sample dropped"
+                      + r.jump_note.rstrip()),)
     if r.reason == "rtk_position_jump":
         return (Event(now_ns, "rtk_position_jump", Severity.WARNING,
                       "GNSS position jumped twice in a row: RTK lost"),)

@@ -63,6 +63,11 @@ class RtkMemory:
     alarm_ns: int | None = None  # and when
     alarm_cur: str = ""  # what the alarm would say now
     alarm_changes: int = 0  # changes of alarm_cur since the last alarm
+    last_pos: tuple[float | None, float | None] | None = None  # the last fix's (lat, lon)
+    not_fixed_seen: int | None = None  # the reader's count of epochs not RTK fixed, last seen
+    jump_ns: tuple[int, ...] = ()  # when the recent dropped jumps came
+    jump_events_ns: int | None = None  # the last rtk_jump_dropped event
+    jump_events_held: int = 0  # dropped jumps since, not yet told
 
 
 @dataclass(frozen=True)
@@ -83,6 +88,8 @@ class RtkReading:
     reverse: bool = False
     jump: bool = False
     alarm: tuple[str, str] | None = None  # (event code, message) for the operator
+    #: a jump's event: "" held back (rate limit), else the count to add to it; None: none
+    jump_note: str | None = None
 
 
 def control_point(x: float, y: float, yaw: float | None, ant: Antenna, roll_rad: float
@@ -132,8 +139,25 @@ def fix_problem(fix: GnssFix) -> str | None:
 
 
 #: reasons that say nothing about the fix's quality: they neither start the hold
-#: nor reach the operator's alarm
+#: nor reach the operator's alarm (the fix's own quality is still checked)
 NEUTRAL_REASONS = frozenset({"ok", "rtk_jump_dropped", "rtk_no_line"})
+#: this many dropped jumps within JUMP_WINDOW_S: the receiver is not trusted either
+#: (the hold starts); one outlier now and then does not
+JUMPS_DEGRADED = 3
+JUMP_WINDOW_S = 5.0
+
+
+def quality_problem(cfg: RtkConfig, fix: GnssFix, corrections: CorrectionStatus | None
+                    ) -> str | None:
+    """Why this fix is not RTK fixed on young corrections (None: it is)."""
+    if fix.quality != QUALITY_RTK_FIXED:
+        return "rtk_float" if fix.quality == 5 else "rtk_not_fixed"
+    if fix.age_s is not None and not fix.age_s <= cfg.max_correction_age_s:
+        return "rtk_correction_age"
+    if corrections is not None and corrections.state is not CorrectionState.OFF \
+            and not 0.0 <= corrections.age_s <= cfg.max_correction_age_s:
+        return "rtk_no_corrections"  # (a status that could not be read: UNKNOWN, age inf)
+    return None
 
 
 def read_fix(cfg: RtkConfig, frame: LocalFrame | None, line: Polyline | None, ant: Antenna,
@@ -141,19 +165,61 @@ def read_fix(cfg: RtkConfig, frame: LocalFrame | None, line: Polyline | None, an
              corrections: CorrectionStatus | None = None) -> tuple[RtkMemory, RtkReading]:
     """One tick of RTK (pure): the fix against the line, then the hysteresis on RTK
     fixed and the operator's alarm."""
-    m, r = _read_fix(cfg, frame, line, ant, mem, fix, alive, now_ns, corrections)
-    if r.reason == "rtk_stale" and mem.last_seq is None:
-        pass  # no fix yet at the start: not a loss
-    elif r.reason not in NEUTRAL_REASONS:
+    mem_in = mem
+    if fix is not None and fix.seq == mem.last_seq and mem.last_pos is not None \
+            and (fix.lat_deg, fix.lon_deg) != mem.last_pos:
+        # the same seq with another position (a source that revises a fix in place):
+        # a new sample, checked for a jump like any other
+        mem_in = replace(mem, last_seq=None)
+    m, r = _read_fix(cfg, frame, line, ant, mem_in, fix, alive, now_ns, corrections)
+    if fix is not None:
+        m = replace(m, last_pos=(fix.lat_deg, fix.lon_deg))
+    degraded = r.reason not in NEUTRAL_REASONS and not (
+        r.reason == "rtk_stale" and mem.last_seq is None)  # no fix yet at the start
+    if fix is not None and alive and fix.has_position and fix_problem(fix) is None:
+        # the fix's own word, whatever else was wrong with it (a float fix that also
+        # jumped is a loss of RTK fixed, not only a dropped sample)
+        degraded = degraded or quality_problem(cfg, fix, corrections) is not None
+        # epochs between two ticks that were not RTK fixed (the tick reads the newest)
+        seen = mem.not_fixed_seen if mem.not_fixed_seen is not None else 0
+        degraded = degraded or fix.not_fixed_epochs > seen
+        m = replace(m, not_fixed_seen=max(seen, fix.not_fixed_epochs))
+    if r.jump:
+        window = int(JUMP_WINDOW_S * 1e9)
+        m = replace(m, jump_ns=(*(t for t in m.jump_ns if now_ns - t < window), now_ns))
+        degraded = degraded or len(m.jump_ns) >= JUMPS_DEGRADED
+    if degraded:
         m = replace(m, degraded_seen=True, fixed_since_ns=None)
+    hold_ns = int(cfg.fixed_hold_s * 1e9)
     if r.usable:
         since = m.fixed_since_ns if m.fixed_since_ns is not None else now_ns
         m = replace(m, fixed_since_ns=since)
-        if m.degraded_seen and now_ns - since < int(cfg.fixed_hold_s * 1e9):
+        if m.degraded_seen and now_ns - since < hold_ns:
             r = replace(r, usable=False, reason="rtk_settling")
         else:
             m = replace(m, last_good_ns=now_ns)
+    elif r.reason == "rtk_jump_dropped" and m.degraded_seen and (
+            m.fixed_since_ns is None or now_ns - m.fixed_since_ns < hold_ns):
+        # a dropped sample in the hold: nothing to bridge (the guides steer on the last
+        # good fix through a dropped one only once RTK is trusted)
+        r = replace(r, reason="rtk_settling")
+    m, r = _jump_events(cfg, m, r, now_ns)
     return _alarm(cfg, m, r, now_ns)
+
+
+def _jump_events(cfg: RtkConfig, m: RtkMemory, r: RtkReading, now_ns: int
+                 ) -> tuple[RtkMemory, RtkReading]:
+    """Dropped jumps reach the operator at most once per ``alarm_min_interval_s``,
+    the ones between counted into the next (``jump_note``)."""
+    if not r.jump:
+        return m, r
+    if m.jump_events_ns is not None and now_ns - m.jump_events_ns < int(
+            cfg.alarm_min_interval_s * 1e9):
+        return replace(m, jump_events_held=m.jump_events_held + 1), replace(r, jump_note="")
+    more = f" ({m.jump_events_held + 1} in {(now_ns - m.jump_events_ns) / 1e9:.0f} s)" \
+        if m.jump_events_ns is not None and m.jump_events_held else ""
+    return (replace(m, jump_events_ns=now_ns, jump_events_held=0),
+            replace(r, jump_note=more or " "))
 
 
 def _alarm(cfg: RtkConfig, m: RtkMemory, r: RtkReading, now_ns: int
@@ -249,12 +315,7 @@ def _read_fix(cfg: RtkConfig, frame: LocalFrame | None, line: Polyline | None, a
         sig = max(math.hypot(fix.sigma_lat_m, fix.sigma_lon_m) / math.sqrt(2), 1e-3)
     base = RtkReading(False, "", proj.offset_m, herr, sig, yaw, proj.curvature_per_m, x, y,
                       new, fix.t_rx_ns, reverse)
-    if fix.quality != QUALITY_RTK_FIXED:
-        reason = "rtk_float" if fix.quality == 5 else "rtk_not_fixed"
-        return m, replace(base, reason=reason)
-    if fix.age_s is not None and fix.age_s > cfg.max_correction_age_s:
-        return m, replace(base, reason="rtk_correction_age")
-    if (corrections is not None and corrections.state is not CorrectionState.OFF
-            and not corrections.age_s <= cfg.max_correction_age_s):
-        return m, replace(base, reason="rtk_no_corrections")
+    why = quality_problem(cfg, fix, corrections)
+    if why is not None:
+        return m, replace(base, reason=why)
     return m, replace(base, usable=True, reason="ok")
