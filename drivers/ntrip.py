@@ -78,6 +78,15 @@ USER_AGENT = "NTRIP rowpilot/0.1"
 RTCM3_PREAMBLE = 0xD3
 RTCM3_MAX_PAYLOAD = 1023
 SOURCETABLE_PREFIXES = (b"SOURCETABLE", b"STR;", b"CAS;", b"NET;", b"ENDSOURCETABLE")
+#: The RTCM3 messages a receiver computes RTK from: the observations of the
+#: reference station(s), legacy GPS (1001-1004) and GLONASS (1009-1012), and the
+#: MSM1-7 of GPS, GLONASS, Galileo, SBAS, QZSS, BeiDou and NavIC (1071-1077 ...
+#: 1131-1137). Only these make ``age_s`` young: a stream of station positions
+#: (1005/1006), antenna (1033), GLONASS biases (1230), text (1029) or ephemerides
+#: alone gives no fix, so those are forwarded (the receiver needs them too) but
+#: are not "corrections" for the step's freshness.
+OBSERVATION_TYPES = frozenset([*range(1001, 1005), *range(1009, 1013),
+                               *(base + k for base in range(1071, 1132, 10) for k in range(7))])
 
 # --------------------------------------------------------------------------- the password
 
@@ -230,6 +239,10 @@ class Rtcm3Framer:
                 i += 1
                 continue
             length = ((buf[i + 1] & 0x03) << 8) | buf[i + 2]
+            if length < 2:  # no message number: never a message (an empty one is dropped)
+                self.dropped_bytes += 1
+                i += 1
+                continue
             end = i + 3 + length + 3
             if n < end:
                 break
@@ -529,11 +542,15 @@ class NtripMachine:
 
     The shell asks :meth:`tick` what to do, and reports what happened with
     :meth:`connecting`, :meth:`accepted`, :meth:`frame`, :meth:`refused` and
-    :meth:`lost`. A connection silent (no complete frame) for ``stall_timeout_s``
-    is STALLED; for ``STALL_DROP_FACTOR`` times that, :meth:`tick` says DROP.
-    The back-off exponent resets only after a connection that streamed frames
-    for at least ``backoff_max_s``, so a caster that accepts and drops at once
-    still sees growing waits.
+    :meth:`lost`. Two things are told apart: frames *received* from the caster
+    (:meth:`received`: the caster is alive) and frames *written* to the receiver
+    (:meth:`frame`: the port is alive). A connection that received no complete
+    frame for ``stall_timeout_s`` is STALLED; for ``STALL_DROP_FACTOR`` times
+    that, :meth:`tick` says DROP; a receiver that takes no writes (unplugged)
+    never drops a healthy caster. ``age_s`` is since the last observation frame
+    written. The back-off exponent resets only after a connection that received
+    frames for at least ``backoff_max_s``, so a caster that accepts and drops at
+    once still sees growing waits.
     """
 
     def __init__(self, timing: Timing, now_ns: int, rng: random.Random | None = None) -> None:
@@ -551,10 +568,11 @@ class NtripMachine:
         self.dropped_bytes = 0
         self.write_errors = 0
         self.frame_types: collections.Counter[int] = collections.Counter()
-        self.last_frame_ns: int | None = None
+        self.last_frame_ns: int | None = None  # the last observation frame written
         self.delays_s: collections.deque[float] = collections.deque(maxlen=TRANSITIONS_KEPT)
         self._accepted_ns = now_ns
-        self._conn_frames = 0
+        self._conn_frames = 0  # frames received on this connection
+        self._last_rx_ns = now_ns  # the last frame received from the caster
         self._window: collections.deque[tuple[int, int]] = collections.deque()
         self.transitions: collections.deque[tuple[int, CorrectionState, str]] = (
             collections.deque(maxlen=TRANSITIONS_KEPT))
@@ -584,17 +602,26 @@ class NtripMachine:
         self._conn_frames = 0
         self._set(now_ns, CorrectionState.STREAMING, message)
 
-    def frame(self, now_ns: int, frame: bytes) -> None:
-        """A whole frame was written to the receiver."""
-        self.frames += 1
+    def received(self, now_ns: int) -> None:
+        """A whole CRC-valid frame came from the caster (the caster is alive, whether
+        or not the receiver's port takes it): what the stall logic and the back-off
+        reset count."""
         self._conn_frames += 1
-        self.rtcm_bytes += len(frame)
-        self.frame_types[rtcm3_type(frame)] += 1
-        self.last_frame_ns = now_ns
-        self._window.append((now_ns, len(frame)))
-        self._prune(now_ns)
+        self._last_rx_ns = now_ns
         if self.state is CorrectionState.STALLED:
             self._set(now_ns, CorrectionState.STREAMING, "streaming again")
+
+    def frame(self, now_ns: int, frame: bytes) -> None:
+        """A whole frame was written to the receiver; only an observation frame
+        (:data:`OBSERVATION_TYPES`) makes ``age_s`` young."""
+        self.frames += 1
+        self.rtcm_bytes += len(frame)
+        kind = rtcm3_type(frame)
+        self.frame_types[kind] += 1
+        if kind in OBSERVATION_TYPES:
+            self.last_frame_ns = now_ns
+        self._window.append((now_ns, len(frame)))
+        self._prune(now_ns)
 
     def write_failed(self) -> None:
         self.write_errors += 1
@@ -639,8 +666,8 @@ class NtripMachine:
         if self.state not in (CorrectionState.STREAMING, CorrectionState.STALLED):
             return 0.0
         since = self._accepted_ns
-        if self._conn_frames and self.last_frame_ns is not None:
-            since = max(since, self.last_frame_ns)
+        if self._conn_frames:
+            since = max(since, self._last_rx_ns)
         silent_s = (now_ns - since) / 1e9
         if silent_s > self.t.stall_timeout_s and self.state is CorrectionState.STREAMING:
             self._set(now_ns, CorrectionState.STALLED,
@@ -1036,6 +1063,7 @@ class NtripClient:
             with self._lock:
                 self.machine.dropped(dropped)
         for f in frames:
+            self._event(self.machine.received)
             try:
                 self._sink(f)
             except OSError as exc:

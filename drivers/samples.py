@@ -166,8 +166,10 @@ class CorrectionStatus:
     """The correction stream at ``t_ns`` (host monotonic clock), for the status line,
     the recording and the step.
 
-    :ivar age_s: since the last complete RTCM3 frame was written to the receiver, s
-        (``inf`` before the first).
+    :ivar age_s: since the last RTCM3 *observation* frame (legacy 1001-1004/1009-1012
+        or MSM 1071-1137, :data:`drivers.ntrip.OBSERVATION_TYPES`) was written to the
+        receiver, s (``inf`` before the first): station, antenna, bias and text
+        messages are forwarded but do not make it young.
     :ivar bytes_per_s: RTCM3 bytes forwarded per second over the last few seconds.
     :ivar frames: RTCM3 frames forwarded since the start.
     :ivar reconnects: connections made after the first one.

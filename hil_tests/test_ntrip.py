@@ -175,6 +175,66 @@ class RecordingCaster:
         self.close()
 
 
+class ScriptedCaster:
+    """A hostile or odd caster on 127.0.0.1: ``handler(conn, request)`` answers each
+    connection (on its own thread) as the test scripts it."""
+
+    def __init__(self, handler: Callable[[socket.socket, bytes], object]) -> None:
+        self.sock = socket.create_server(("127.0.0.1", 0))
+        self.port = int(self.sock.getsockname()[1])
+        self.handler = handler
+        self.requests: list[bytes] = []
+        self.accepts = 0
+        self.stopped = threading.Event()
+        threading.Thread(target=self._run, daemon=True).start()
+
+    def _run(self) -> None:
+        self.sock.settimeout(0.05)
+        while not self.stopped.is_set():
+            try:
+                conn, _ = self.sock.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            self.accepts += 1
+            threading.Thread(target=self._serve, args=(conn,), daemon=True).start()
+
+    def _serve(self, conn: socket.socket) -> None:
+        with conn, contextlib.suppress(OSError):
+            conn.settimeout(2.0)
+            req = b""
+            while b"\r\n\r\n" not in req:
+                got = conn.recv(4096)
+                if not got:
+                    return
+                req += got
+            self.requests.append(req)
+            self.handler(conn, req)
+
+    def until_stopped(self, conn: socket.socket, every_s: float, data: bytes) -> None:
+        """Send ``data`` every ``every_s`` until the test ends (a live stream)."""
+        while not self.stopped.wait(every_s):
+            conn.sendall(data)
+
+    def close(self) -> None:
+        self.stopped.set()
+        self.sock.close()
+
+    def __enter__(self) -> ScriptedCaster:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def rtcm_frame(msg_type: int, n_payload: int = 20) -> bytes:
+    """A CRC-valid RTCM3 frame of message ``msg_type`` (its payload zero-padded)."""
+    payload = bytes([msg_type >> 4, (msg_type & 0xF) << 4]) + bytes(max(0, n_payload - 2))
+    body = bytes([0xD3, len(payload) >> 8, len(payload) & 0xFF]) + payload
+    return body + ntrip.crc24q(body).to_bytes(3, "big")
+
+
 @pytest.fixture
 def caster() -> Iterator[Caster]:
     with Caster() as c:
@@ -409,7 +469,8 @@ def test_machine_on_an_injected_clock() -> None:
     m.connecting(0)
     assert m.status(0).state is CorrectionState.CONNECTING
     m.accepted(1 * s, "ok")
-    frame = pyrtcm_frames(capture("rtcm3.log"))[0]
+    frame = rtcm_frame(1077, 40)  # an observation frame: it makes age_s young
+    m.received(1 * s)
     m.frame(1 * s, frame)
     st = m.status(2 * s)
     assert (st.state, st.age_s, st.frames, st.bytes_per_s) == (
@@ -426,6 +487,63 @@ def test_machine_on_an_injected_clock() -> None:
     assert m.tick(int(5.1 * s) + int(delay * s)) is ntrip.Action.CONNECT
     m.refused(20 * s, "login refused")
     assert m.tick(10_000 * s) is ntrip.Action.IDLE and m.lost(21 * s, "x") == 0.0
+
+
+def test_only_observation_frames_make_the_corrections_fresh() -> None:
+    s = 1_000_000_000
+    assert {1001, 1004, 1009, 1012, 1071, 1077, 1087, 1097, 1127, 1131, 1137
+            } <= ntrip.OBSERVATION_TYPES
+    assert not {1005, 1006, 1008, 1013, 1019, 1029, 1033, 1070, 1078, 1080, 1138, 1230,
+                4072} & ntrip.OBSERVATION_TYPES
+    t = ntrip.Timing(connect_timeout_s=1, stall_timeout_s=2, backoff_min_s=1, backoff_max_s=8)
+    m = ntrip.NtripMachine(t, 0, random.Random(1))
+    m.connecting(0)
+    m.accepted(0, "ok")
+    for i, kind in enumerate((1005, 1006, 1033, 1230, 1029, 1019)):  # forwarded, not fresh
+        m.received(i * s // 10)
+        m.frame(i * s // 10, rtcm_frame(kind))
+    st = m.status(s)
+    assert st.age_s == float("inf") and st.frames == 6 and st.state is CorrectionState.STREAMING
+    m.frame(s, rtcm_frame(1077))
+    m.frame(2 * s, rtcm_frame(1005))
+    assert m.status(3 * s).age_s == 2.0  # since the 1077, not the 1005
+    # an empty frame (CRC-valid, no message number) is dropped and counted, never forwarded
+    empty = b"\xd3\x00\x00" + ntrip.crc24q(b"\xd3\x00\x00").to_bytes(3, "big")
+    fr = ntrip.Rtcm3Framer()
+    assert fr.feed(empty * 3 + rtcm_frame(1074)) == [rtcm_frame(1074)]
+    assert fr.dropped_bytes == 18
+
+
+def test_an_unplugged_receiver_is_not_blamed_on_the_caster(pwfile: Path,
+                                                          stack: contextlib.ExitStack) -> None:
+    obs = rtcm_frame(1077, 60)
+    c = stack.enter_context(ScriptedCaster(
+        lambda conn, req: (conn.sendall(b"ICY 200 OK\r\n\r\n"),
+                           c.until_stopped(conn, 0.05, obs))))
+    plugged = threading.Event()
+    plugged.set()
+    written: list[bytes] = []
+
+    def sink(frame: bytes) -> None:
+        if not plugged.is_set():
+            raise OSError("gnss: /dev/ttyACM0 is not open")
+        written.append(frame)
+
+    cl = ntrip.NtripClient(ntrip_settings(c.port, pwfile, version=1, stall_timeout_s=0.2),
+                           MonotonicClock(), sink)
+    cl.start()
+    stack.callback(cl.stop)
+    assert wait_for(lambda: len(written) >= 2, 2.0)
+    plugged.clear()
+    time.sleep(0.9)  # more than 2 x stall_timeout_s without a frame written
+    st = cl.status()
+    assert st.state is CorrectionState.STREAMING, st.message  # the caster is healthy
+    assert st.age_s > 0.6  # but the receiver has had no corrections
+    assert c.accepts == 1 and cl.machine.failures == 0
+    assert cl.counters()["write_errors"] >= 10
+    plugged.set()
+    assert wait_for(lambda: cl.status().age_s < 0.2, 1.0)
+    assert c.accepts == 1
 
 
 # --------------------------------------------------------------------------- the real caster
