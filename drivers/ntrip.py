@@ -64,7 +64,9 @@ log = logging.getLogger("rowpilot.ntrip")
 
 # --------------------------------------------------------------------------- constants
 
-RATE_WINDOW_S = 5.0  # bytes_per_s is the RTCM3 forwarded over this sliding window
+#: bytes_per_s: the RTCM3 forwarded in the last this many 1-s buckets (the current,
+#: partial second one of them), divided by as many seconds
+RATE_WINDOW_S = 5
 STALL_DROP_FACTOR = 2.0  # silent for this many stall_timeout_s: drop and reconnect
 TLS_PORTS = frozenset({443})  # tls: auto uses TLS on these caster ports
 MAX_HEADER_BYTES = 16384  # a response header longer than this is not a caster's
@@ -573,7 +575,10 @@ class NtripMachine:
         self._accepted_ns = now_ns
         self._conn_frames = 0  # frames received on this connection
         self._last_rx_ns = now_ns  # the last frame received from the caster
-        self._window: collections.deque[tuple[int, int]] = collections.deque()
+        # bytes forwarded per second, a ring of RATE_WINDOW_S buckets: O(1) a frame,
+        # O(RATE_WINDOW_S) a status, however many frames a caster sends
+        self._window = [0] * RATE_WINDOW_S
+        self._window_s = [-1] * RATE_WINDOW_S  # the second (now_ns // 1e9) of each bucket
         self.transitions: collections.deque[tuple[int, CorrectionState, str]] = (
             collections.deque(maxlen=TRANSITIONS_KEPT))
         self._set(now_ns, CorrectionState.CONNECTING, "starting")
@@ -620,8 +625,12 @@ class NtripMachine:
         self.frame_types[kind] += 1
         if kind in OBSERVATION_TYPES:
             self.last_frame_ns = now_ns
-        self._window.append((now_ns, len(frame)))
-        self._prune(now_ns)
+        sec = now_ns // 1_000_000_000
+        k = sec % RATE_WINDOW_S
+        if self._window_s[k] != sec:
+            self._window_s[k] = sec
+            self._window[k] = 0
+        self._window[k] += len(frame)
 
     def write_failed(self) -> None:
         self.write_errors += 1
@@ -680,18 +689,13 @@ class NtripMachine:
             return max(0.0, (self.next_connect_ns - now_ns) / 1e9)
         return IO_TICK_S
 
-    def _prune(self, now_ns: int) -> None:
-        horizon = now_ns - int(RATE_WINDOW_S * 1e9)
-        w = self._window
-        while w and w[0][0] <= horizon:
-            w.popleft()
-
     def status(self, now_ns: int) -> CorrectionStatus:
-        self._prune(now_ns)
         self._silent_s(now_ns)
         age = (math.inf if self.last_frame_ns is None
                else max(0.0, (now_ns - self.last_frame_ns) / 1e9))
-        rate = sum(n for _, n in self._window) / RATE_WINDOW_S
+        sec = now_ns // 1_000_000_000
+        rate = sum(n for n, at in zip(self._window, self._window_s, strict=True)
+                   if sec - RATE_WINDOW_S < at <= sec) / RATE_WINDOW_S
         return CorrectionStatus(t_ns=now_ns, state=self.state, age_s=age, bytes_per_s=rate,
                                 frames=self.frames,
                                 reconnects=max(0, self.accepted_count - 1),

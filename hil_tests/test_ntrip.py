@@ -514,6 +514,27 @@ def test_only_observation_frames_make_the_corrections_fresh() -> None:
     assert fr.dropped_bytes == 18
 
 
+def test_the_rate_window_is_bounded_however_many_frames() -> None:
+    s = 1_000_000_000
+    t = ntrip.Timing(connect_timeout_s=1, stall_timeout_s=2, backoff_min_s=1, backoff_max_s=8)
+    m = ntrip.NtripMachine(t, 0, random.Random(1))
+    m.accepted(0, "ok")
+    empty6 = rtcm_frame(1005, 2)  # 8 bytes: a flood of tiny frames
+    n = 60_000
+    for i in range(n):  # 60 000 frames over 6 s
+        m.frame(i * (6 * s // n), empty6)
+    assert len(m._window) == ntrip.RATE_WINDOW_S  # one bucket a second, not one a frame
+    t0 = time.perf_counter()
+    for _ in range(100):
+        st = m.status(6 * s)
+    per_call = (time.perf_counter() - t0) / 100
+    assert per_call < 0.0005, per_call
+    # the buckets of seconds 2..6 are the window at 6.0 s: 2..5 full (10 000 frames of
+    # 8 bytes each), the current one (6) still empty
+    assert st.bytes_per_s == pytest.approx(n // 6 * 4 * len(empty6) / ntrip.RATE_WINDOW_S)
+    assert m.status(12 * s).bytes_per_s == 0.0
+
+
 def test_an_unplugged_receiver_is_not_blamed_on_the_caster(pwfile: Path,
                                                           stack: contextlib.ExitStack) -> None:
     obs = rtcm_frame(1077, 60)
