@@ -203,26 +203,85 @@ def crc24q(data: bytes | bytearray | memoryview) -> int:
     return c
 
 
+def _shift_tables() -> tuple[tuple[tuple[int, ...], tuple[int, ...], tuple[int, ...]], ...]:
+    """``[k]``: the CRC state after ``2**k`` zero bytes, as three byte tables of the
+    state's bytes (the CRC is linear: ``crc(A + B) == shift(crc(A), len(B)) ^ crc(B)``)."""
+    def one(c: int) -> int:  # one zero byte
+        return ((c << 8) & 0xFFFFFF) ^ _CRC24Q[c >> 16]
+
+    level = [tuple(one(b << sh) for b in range(256)) for sh in (16, 8, 0)]
+    out = []
+    for _ in range(11):  # 2**10 = 1024 bytes; a body is at most 3 + 1023
+        hi, mid, lo = level
+        out.append((hi, mid, lo))
+        level = [tuple(_shift_by(_shift_by(b << sh, hi, mid, lo), hi, mid, lo)
+                       for b in range(256)) for sh in (16, 8, 0)]
+    return tuple(out)
+
+
+def _shift_by(c: int, hi: tuple[int, ...], mid: tuple[int, ...], lo: tuple[int, ...]) -> int:
+    return hi[c >> 16] ^ mid[(c >> 8) & 0xFF] ^ lo[c & 0xFF]
+
+
+_SHIFT = _shift_tables()
+
+
+def crc24q_span(before: int, after: int, n: int) -> int:
+    """The CRC-24Q of ``n`` bytes, from the running CRC ``before`` them and ``after``
+    them: ``after ^ shift(before, n)``, in at most 11 table steps whatever ``n``."""
+    k = 0
+    while n:
+        if n & 1:
+            before = _shift_by(before, *_SHIFT[k])
+        n >>= 1
+        k += 1
+    return after ^ before
+
+
 def rtcm3_type(frame: bytes) -> int:
     """The message number of a whole frame (the payload's first 12 bits)."""
     return (frame[3] << 4) | (frame[4] >> 4) if len(frame) >= 5 else 0
 
 
+RTCM3_TYPES = range(1001, 4096)  # a plausible message number (4001-4095: proprietary)
+
+
 class Rtcm3Framer:
     """Bytes in, whole CRC-valid RTCM3 frames out (header, payload, CRC).
 
-    A byte that cannot start a valid frame (no preamble, non-zero reserved bits,
-    a CRC that does not match) is dropped and counted in ``dropped_bytes``; the
-    search resumes at the next byte, so a frame right after garbage is found.
+    A byte that cannot start a valid frame is dropped and counted in
+    ``dropped_bytes``; the search resumes at the next byte, so a frame right
+    after garbage is found. The cheap tests come first: the preamble, the 6
+    reserved bits (zero), a payload of 2 bytes at least (an empty frame is
+    dropped) and a message number in 1001..4095; only then the CRC.
+
+    The work is linear in the input, whatever it is: a running CRC-24Q is kept
+    for every byte held (one table step a byte, once), and the CRC of any
+    candidate comes from the running CRCs at its two ends (:func:`crc24q_span`,
+    at most 11 table steps), so a stream of false candidates (``D3 03 FF ...``,
+    each claiming 1023 bytes) costs a few times a valid stream per byte, not
+    the ~340 CRC bytes per byte of checking each candidate in full.
+
+    A candidate that still lacks bytes holds back what follows it: a valid frame
+    right after a stray ``D3`` with a plausible length comes out only once that
+    candidate is complete (at most 1029 bytes after its start) and failed.
     """
 
     def __init__(self) -> None:
         self._buf = bytearray()
+        self._crc = [0]  # _crc[k]: the running CRC-24Q before _buf[k] (of some base)
         self.dropped_bytes = 0
         self.frames = 0
 
     def feed(self, data: bytes) -> list[bytes]:
         buf = self._buf
+        crc = self._crc
+        c = crc[-1]
+        table = _CRC24Q
+        shifts = _SHIFT
+        for b in data:
+            c = ((c << 8) & 0xFFFFFF) ^ table[(c >> 16) ^ b]
+            crc.append(c)
         buf += data
         out: list[bytes] = []
         i = 0
@@ -234,28 +293,40 @@ class Rtcm3Framer:
                 self.dropped_bytes += j - i
                 i = j
                 continue
-            if n - i < 3:
+            if n - i < 2:
                 break
             if buf[i + 1] & 0xFC:  # 6 reserved bits must be zero
                 self.dropped_bytes += 1
                 i += 1
                 continue
+            if n - i < 5:
+                break
             length = ((buf[i + 1] & 0x03) << 8) | buf[i + 2]
-            if length < 2:  # no message number: never a message (an empty one is dropped)
+            kind = (buf[i + 3] << 4) | (buf[i + 4] >> 4)
+            if length < 2 or kind not in RTCM3_TYPES:  # no message (an empty one is dropped)
                 self.dropped_bytes += 1
                 i += 1
                 continue
             end = i + 3 + length + 3
             if n < end:
                 break
-            body = buf[i:end - 3]
-            if crc24q(body) != int.from_bytes(buf[end - 3:end], "big"):
+            got = crc[i]  # crc24q_span(crc[i], crc[end - 3], length + 3), inlined
+            k = 0
+            span = length + 3
+            while span:
+                if span & 1:
+                    hi, mid, lo = shifts[k]
+                    got = hi[got >> 16] ^ mid[(got >> 8) & 0xFF] ^ lo[got & 0xFF]
+                span >>= 1
+                k += 1
+            if got ^ crc[end - 3] != (buf[end - 3] << 16) | (buf[end - 2] << 8) | buf[end - 1]:
                 self.dropped_bytes += 1
                 i += 1
                 continue
             out.append(bytes(buf[i:end]))
             i = end
         del buf[:i]
+        del crc[:i]
         self.frames += len(out)
         return out
 
@@ -264,6 +335,7 @@ class Rtcm3Framer:
         n = len(self._buf)
         self.dropped_bytes += n
         self._buf.clear()
+        del self._crc[:-1]
         return n
 
     @property

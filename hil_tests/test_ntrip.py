@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import io
 import logging
+import math
 import os
 import queue
 import random
@@ -370,6 +371,37 @@ def test_framer_drops_a_corrupted_frame_and_keeps_the_next() -> None:
     assert fr.dropped_bytes == len(bad)
     assert fr.feed(frames[2][:9]) == [] and fr.reset() == 9  # a connection lost mid-frame
     assert fr.feed(frames[2][9:] + frames[3]) == [frames[3]]  # never spliced together
+
+
+def test_the_framer_costs_linear_work_on_false_candidates() -> None:
+    rng = random.Random(3)
+    for _ in range(200):  # the CRC of any span from the running CRCs at its ends
+        data = rng.randbytes(rng.randrange(0, 1100))
+        i = rng.randrange(0, len(data) + 1)
+        j = rng.randrange(i, len(data) + 1)
+        assert ntrip.crc24q_span(ntrip.crc24q(data[:i]), ntrip.crc24q(data[:j]),
+                                 j - i) == ntrip.crc24q(data[i:j])
+    valid = b"".join(rtcm_frame(1077, 200) for _ in range(150))  # 31 kB
+    evil = b"\xd3\x03\xff" * (len(valid) // 3)  # a candidate of 1023 bytes every 3 bytes
+
+    def cost(data: bytes) -> float:
+        best = math.inf
+        for _ in range(3):
+            fr = ntrip.Rtcm3Framer()
+            t0 = time.perf_counter()
+            for i in range(0, len(data), 4096):
+                fr.feed(data[i:i + 4096])
+            best = min(best, time.perf_counter() - t0)
+        return best / len(data)
+
+    v, e = cost(valid), cost(evil)
+    print(f"framer: valid {1e-6 / v:.2f} MB/s, D3 03 FF {1e-6 / e:.2f} MB/s ({e / v:.1f} x)")
+    assert e < 20 * v  # ~6 x here; checking each candidate's 1026 bytes was ~150 x
+    # a stray candidate holds a valid frame back until it is complete (1029 bytes)
+    fr = ntrip.Rtcm3Framer()
+    good = rtcm_frame(1005, 19)
+    assert fr.feed(b"\xd3\x03\xff" + good) == [] and fr.pending == 3 + len(good)
+    assert fr.feed(bytes(1029 - 3 - len(good))) == [good]
 
 
 def test_chunked_decoding_in_any_split() -> None:
