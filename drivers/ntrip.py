@@ -46,6 +46,7 @@ import logging
 import math
 import os
 import random
+import re
 import select
 import socket
 import ssl
@@ -73,6 +74,9 @@ MAX_HEADER_BYTES = 16384  # a response header longer than this is not a caster's
 MAX_SOURCETABLE_BYTES = 4 << 20  # a national network's table is a few hundred kB
 MAX_PASSWORD_FILE_BYTES = 1024
 RECV_BYTES = 4096
+MAX_CHUNK_BYTES = 64 << 10  # a chunk of a caster's stream is a few frames
+#: a chunk-size line: 1-8 hex digits, an optional ``;extension`` (ignored), nothing else
+_CHUNK_SIZE = re.compile(rb"([0-9A-Fa-f]{1,8})(?:;[\x20-\x7e\t]*)?")
 IO_TICK_S = 0.05  # socket waits are cut into ticks this long, so stop() is prompt
 JOIN_TIMEOUT_S = 0.5  # stop() waits this long for the thread at most
 TRANSITIONS_KEPT = 64  # the last state changes, for tests and the CLI
@@ -363,7 +367,9 @@ class ChunkDecoder:
     def feed(self, data: bytes) -> bytes:
         """The payload in ``data`` (and what was held back before).
 
-        :raises ProtocolError: on a malformed chunk size or separator.
+        :raises ProtocolError: on a malformed chunk size (anything but 1-8 ASCII hex
+            digits and an optional ``;extension``; a sign, ``0x``, ``_`` or space is
+            malformed), a chunk over ``MAX_CHUNK_BYTES``, or a missing separator.
         """
         self._buf += data
         out = bytearray()
@@ -390,12 +396,13 @@ class ChunkDecoder:
                 if len(buf) > 64:
                     raise ProtocolError("chunked encoding: chunk size line too long")
                 break
-            size_text = bytes(buf[:eol]).split(b";", 1)[0].strip()
-            try:
-                size = int(size_text, 16)
-            except ValueError:
-                raise ProtocolError(f"chunked encoding: bad chunk size {size_text[:16]!r}"
-                                    ) from None
+            m = _CHUNK_SIZE.fullmatch(bytes(buf[:eol]))
+            if m is None:
+                raise ProtocolError(f"chunked encoding: bad chunk size {bytes(buf[:eol])[:16]!r}")
+            size = int(m.group(1), 16)
+            if size > MAX_CHUNK_BYTES:
+                raise ProtocolError(f"chunked encoding: a chunk of {size} bytes (more than "
+                                    f"{MAX_CHUNK_BYTES})")
             del buf[:eol + 2]
             if size == 0:
                 self.done = True
@@ -641,6 +648,7 @@ class NtripMachine:
         self.rtcm_bytes = 0
         self.dropped_bytes = 0
         self.write_errors = 0
+        self.protocol_errors = 0  # connections dropped for an answer that is not NTRIP
         self.frame_types: collections.Counter[int] = collections.Counter()
         self.last_frame_ns: int | None = None  # the last observation frame written
         self.delays_s: collections.deque[float] = collections.deque(maxlen=TRANSITIONS_KEPT)
@@ -776,7 +784,8 @@ class NtripMachine:
     def counters(self) -> dict[str, int]:
         return {"attempts": self.attempts, "accepted": self.accepted_count,
                 "frames": self.frames, "rtcm_bytes": self.rtcm_bytes,
-                "dropped_bytes": self.dropped_bytes, "write_errors": self.write_errors}
+                "dropped_bytes": self.dropped_bytes, "write_errors": self.write_errors,
+                "protocol_errors": self.protocol_errors}
 
 
 # --------------------------------------------------------------------------- sockets
@@ -1076,6 +1085,8 @@ class NtripClient:
                     break
                 msg = self._scrub(str(exc) or type(exc).__name__)
                 with self._lock:
+                    if isinstance(exc, ProtocolError):
+                        self.machine.protocol_errors += 1
                     delay = self.machine.lost(self._now(), msg)
                 log.warning("ntrip: %s; reconnecting in %.1f s", msg, delay)
 

@@ -421,6 +421,31 @@ def test_chunked_decoding_in_any_split() -> None:
         ntrip.ChunkDecoder().feed(b"zz\r\n")
 
 
+@pytest.mark.parametrize("size", [b"-1", b"-0", b"+5", b"0x5", b"1_0", b" 5", b"5 ", b"\xd9\xa5",
+                                  b"", b";x", b"123456789", b"FFFFFFFF", b"10001"])
+def test_a_chunk_size_is_strict_hex_and_bounded(size: bytes) -> None:
+    dec = ntrip.ChunkDecoder()
+    with pytest.raises(ntrip.ProtocolError, match="chunk"):
+        dec.feed(size + b"\r\nHELLO\r\n3\r\nXYZ\r\n0\r\n\r\n")
+
+
+def test_a_chunk_size_may_have_an_extension_and_leading_zeros() -> None:
+    assert ntrip.ChunkDecoder().feed(b"05;name=v\r\nHELLO\r\n0\r\n\r\n") == b"HELLO"
+    assert ntrip.ChunkDecoder().feed(b"a\r\n0123456789\r\n") == b"0123456789"
+
+
+def test_a_bad_chunk_drops_the_connection_and_is_counted(pwfile: Path,
+                                                        stack: contextlib.ExitStack) -> None:
+    c = stack.enter_context(ScriptedCaster(lambda conn, req: (conn.sendall(
+        b"HTTP/1.1 200 OK\r\nContent-Type: gnss/data\r\nTransfer-Encoding: chunked\r\n\r\n"
+        + b"-1\r\n" + rtcm_frame(1077)), c.stopped.wait(2))))
+    cl = ntrip.NtripClient(ntrip_settings(c.port, pwfile), MonotonicClock(), lambda f: None)
+    cl.start()
+    stack.callback(cl.stop)
+    assert wait_for(lambda: cl.counters()["protocol_errors"] >= 1, 2.0)
+    assert "bad chunk size" in cl.status().message and cl.counters()["frames"] == 0
+
+
 @pytest.mark.parametrize(("answer", "mount", "verdict", "words"), [
     (b"ICY 200 OK", MOUNT, ntrip.Verdict.STREAM, "streaming"),
     (b"HTTP/1.1 200 OKNtrip-Version: Ntrip/2.0\r\nContent-Type: gnss/data", MOUNT,
