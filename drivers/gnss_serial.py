@@ -96,7 +96,7 @@ class NmeaSerialGnss(GnssReceiver):
         if self._thread is not None:
             self._thread.join(timeout=1.0)
         if self._port is not None:
-            with contextlib.suppress(serial.SerialException, OSError):
+            with self._write_lock, contextlib.suppress(serial.SerialException, OSError):
                 self._port.close()
 
     def _run(self) -> None:
@@ -126,9 +126,9 @@ class NmeaSerialGnss(GnssReceiver):
             except (serial.SerialException, OSError, TypeError) as exc:
                 log.warning("gnss: %s lost: %s", self.settings.port, exc)
                 self.counters["port_lost"] += 1
-                with contextlib.suppress(serial.SerialException, OSError):
-                    port.close()
-                self._port = None
+                with self._write_lock, contextlib.suppress(serial.SerialException, OSError):
+                    port.close()  # not under an NTRIP frame being written
+                    self._port = None
                 continue
             if data:
                 self.feed(data, self.clock.monotonic_ns())

@@ -137,8 +137,9 @@ def _systemd_credential(path: Path) -> bool:
 def read_password_file(path: Path) -> Secret:
     """The password in ``path``: a regular file of mode 0600 or stricter (no group
     or other bits), owned by this process's user; one line, the trailing newline
-    dropped. A systemd credential (a file in ``$CREDENTIALS_DIRECTORY``) is taken
-    as systemd made it.
+    dropped, and a UTF-8 byte order mark at its start. Not a symbolic link (the
+    checks would be of the link's target, which may change). A systemd credential
+    (a file in ``$CREDENTIALS_DIRECTORY``) is taken as systemd made it.
 
     :raises PasswordFileError: with the reason and the fix, never the content.
     """
@@ -147,6 +148,9 @@ def read_password_file(path: Path) -> Secret:
         fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOFOLLOW", 0)
                      | getattr(os, "O_CLOEXEC", 0))
     except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise PasswordFileError(f"ntrip password file {path} is a symbolic link: point "
+                                    "password_file at the file itself") from None
         raise PasswordFileError(f"ntrip password file {path}: cannot open: "
                                 f"{exc.strerror or exc}") from None
     try:
@@ -172,6 +176,7 @@ def read_password_file(path: Path) -> Secret:
         text = data.decode("utf-8")
     except UnicodeDecodeError:
         raise PasswordFileError(f"ntrip password file {path}: not UTF-8 text") from None
+    text = text.removeprefix("\ufeff")  # a UTF-8 BOM (an editor's) is not the password's
     text = text.removesuffix("\n").removesuffix("\r")
     if not text:
         raise PasswordFileError(f"ntrip password file {path} is empty")
@@ -435,17 +440,17 @@ def split_header(data: bytes) -> tuple[bytes, bytes] | None:
     NTRIP 1 casters end the header with an empty line, and some send only
     ``ICY 200 OK\\r\\n`` before the data; a v1 ``ERROR - ...`` may be one line.
     """
-    end = data.find(b"\r\n\r\n")
-    if end >= 0:
-        return data[:end], data[end + 4:]
     first_end = data.find(b"\r\n")
-    if first_end >= 0:
+    if first_end >= 0:  # first: a frame may hold a blank line (\r\n\r\n) of its own
         first = data[:first_end]
         rest = data[first_end + 2:]
         if first.startswith(b"ICY 200") and rest[:1] == b"\xd3":
             return first, rest
         if first.startswith(b"ERROR"):
             return first, rest
+    end = data.find(b"\r\n\r\n")  # the first blank line ends the header, the rest is body
+    if end >= 0:
+        return data[:end], data[end + 4:]
     if len(data) > MAX_HEADER_BYTES:
         raise ProtocolError(f"no end of the response header in {MAX_HEADER_BYTES} bytes")
     return None
@@ -461,7 +466,7 @@ def parse_response(header: bytes) -> Response:
     if first.upper().startswith("ERROR"):
         return Response("ERROR", 0, _printable(first.split("-", 1)[-1].strip()), {})
     parts = first.split(None, 2)
-    if len(parts) < 2 or not parts[1][:3].isdigit():
+    if len(parts) < 2 or not re.fullmatch(r"[0-9]{3}", parts[1][:3], re.ASCII):
         raise ProtocolError(f"not an NTRIP answer: {_printable(first, 60)!r}")
     headers: dict[str, str] = {}
     for line in lines[1:]:
@@ -509,13 +514,19 @@ def classify(resp: Response, body_start: bytes, mountpoint: str) -> tuple[Verdic
     return Verdict.FAILED, f"caster answered {resp.status_line!r} for {where}"
 
 
+def bare_host(host: str) -> str:
+    """The host to resolve and connect to: an IPv6 literal without its brackets."""
+    return host[1:-1] if host.startswith("[") and host.endswith("]") else host
+
+
 def build_request(host: str, port: int, version: int, mountpoint: str, user: str,
                   secret: Secret | None, gga: bytes | None) -> bytes:
     """The GET for ``mountpoint`` ("" for the source table), with Basic auth and,
     when given, the GGA (v2: the ``Ntrip-GGA`` header; v1: the line after the
     request, as BKG's ntripclient sends it)."""
+    name = f"[{bare_host(host)}]" if ":" in host else host  # an IPv6 literal in brackets
     lines = [f"GET /{mountpoint} HTTP/1.{1 if version == 2 else 0}",
-             f"Host: {host}:{port}" if version == 2 else f"Host: {host}",
+             f"Host: {name}:{port}" if version == 2 else f"Host: {name}",
              f"User-Agent: {USER_AGENT}"]
     if version == 2:
         lines.append("Ntrip-Version: Ntrip/2.0")
@@ -922,7 +933,7 @@ def fetch_sourcetable(s: NtripSettings, secret: Secret | None,
     :raises ProtocolError: the answer was not a source table.
     """
     stop = stop or threading.Event()
-    sock = open_socket(s.host, s.port, use_tls(s), s.connect_timeout_s, stop)
+    sock = open_socket(bare_host(s.host), s.port, use_tls(s), s.connect_timeout_s, stop)
     deadline = time.monotonic() + s.connect_timeout_s
     try:
         sock.sendall(build_request(s.host, s.port, s.version, "", s.user, secret, None))
@@ -1092,7 +1103,7 @@ class NtripClient:
 
     def _session(self, gga: bytes | None) -> None:
         s = self.settings
-        sock = open_socket(s.host, s.port, use_tls(s), s.connect_timeout_s, self._stop,
+        sock = open_socket(bare_host(s.host), s.port, use_tls(s), s.connect_timeout_s, self._stop,
                            self._ssl_context)
         try:
             deadline = time.monotonic() + s.connect_timeout_s

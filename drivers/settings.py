@@ -195,12 +195,29 @@ class NtripSettings:
             out.append(("backoff_max_s", "must not be below backoff_min_s"))
         if not self.host.strip() or any(c.isspace() or c in "/@" for c in self.host):
             out.append(("host", "a host name or address, without scheme, path or user"))
+        elif any(c in ":[]" for c in self.host) and not _ipv6_literal(self.host):
+            out.append(("host", "a host name or address without ':port' (the port is "
+                                "ntrip.port); an IPv6 address bare or in brackets"))
+        if not 1 <= self.port <= 65535:
+            out.append(("port", f"{self.port} is not a TCP port (1-65535)"))
         if not self.mountpoint or any(not (33 <= ord(c) <= 126) or c in "/?#"
                                       for c in self.mountpoint):
             out.append(("mountpoint", "printable characters, no '/', '?', '#' or space"))
         if ":" in self.user or any(not (32 <= ord(c) <= 126) for c in self.user):
             out.append(("user", "printable characters without ':' (HTTP Basic)"))
         return out
+
+
+def _ipv6_literal(host: str) -> bool:
+    """``host`` is an IPv6 address, bare (``2001:db8::1``) or bracketed (``[2001:db8::1]``)."""
+    import ipaddress
+
+    inner = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+    try:
+        ipaddress.IPv6Address(inner)
+    except ValueError:
+        return False
+    return True
 
 
 @dataclass(frozen=True, kw_only=True)

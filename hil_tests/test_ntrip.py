@@ -475,6 +475,60 @@ def test_a_v1_icy_answer_with_one_crlf_then_data() -> None:
     assert ntrip.split_header(b"ICY 200 OK\r\n") is None  # more may follow
 
 
+@pytest.mark.parametrize("header", [b"HTTP/1.1 \xb200 OK", b"ICY \xb9\xb2\xb3", b"HTTP/1.1 2 OK",
+                                    b"HTTP/1.1", b"\xff\xfe"])
+def test_a_status_line_is_ascii_or_a_protocol_error(header: bytes) -> None:
+    with pytest.raises(ntrip.ProtocolError, match="not an NTRIP answer"):
+        ntrip.parse_response(header)
+
+
+def test_the_header_ends_at_the_first_blank_line_and_a_frame_keeps_its_own() -> None:
+    frame = rtcm_frame(1077, 4)[:5] + b"\r\n\r\n" + bytes(10)
+    body = bytes([0xD3, 0, len(frame) - 3]) + frame[3:]
+    first = body + ntrip.crc24q(body).to_bytes(3, "big")  # holds a \r\n\r\n of its own
+    second = rtcm_frame(1005)
+    assert ntrip.split_header(b"ICY 200 OK\r\n" + first + second) == (b"ICY 200 OK",
+                                                                         first + second)
+    assert ntrip.Rtcm3Framer().feed(first + second) == [first, second]
+    head = b"HTTP/1.1 200 OK\r\nContent-Type: gnss/data"
+    assert ntrip.split_header(head + b"\r\n\r\n" + first) == (head, first)
+
+
+def test_host_port_and_gga_are_checked(tmp_path: Path, capsys: pytest.CaptureFixture[str]
+                                       ) -> None:
+    from pipeline.cli import main
+
+    def problems(**kw: object) -> list[str]:
+        base: dict[str, object] = dict(host="caster.example.net", mountpoint="M", user="u",
+                                       password_file=Path("/x"))
+        return [k for k, _ in NtripSettings(**{**base, **kw}).check()]  # type: ignore[arg-type]
+
+    assert problems(host="caster.example.net:2101") == ["host"]
+    assert problems(host="[caster]") == ["host"] and problems(host="1.2.3.4:80") == ["host"]
+    assert problems(host="2001:db8::1") == [] and problems(host="[2001:db8::1]") == []
+    assert problems(port=0) == ["port"] and problems(port=65536) == ["port"]
+    assert problems(port=1) == problems(port=65535) == []
+    for v in (1, 2):
+        req = ntrip.build_request("[2001:db8::1]", 2101, v, "M", "u", None, None)
+        assert (b"Host: [2001:db8::1]:2101\r\n" if v == 2 else b"Host: [2001:db8::1]\r\n") in req
+    assert b"Host: [::1]:2101\r\n" in ntrip.build_request("::1", 2101, 2, "M", "u", None, None)
+    pw = tmp_path / "pw"
+    pw.write_text("x")
+    pw.chmod(0o600)
+    flags = ["gnss", "--ntrip", "--caster", "127.0.0.1", "--user", "u", "--password-file",
+             str(pw)]
+    for port in ("0", "65536", "x"):
+        with pytest.raises(SystemExit) as info:
+            main([*flags, "--caster-port", port, "--sourcetable"])
+        assert info.value.code == 2
+        assert "TCP port" in capsys.readouterr().err or port == "x"
+    assert main([*flags, "--caster", "h:2101", "--sourcetable"]) == 2
+    assert "without ':port'" in capsys.readouterr().err
+    rc = main([*flags, "--caster-port", "1", "--mountpoint", "M", "--out",
+               str(tmp_path / "o"), "--gga", "$GPGGA,12\u00b03*00"])
+    assert rc == 2 and "--gga must be" in capsys.readouterr().err
+
+
 def test_requests_v1_and_v2() -> None:
     secret = ntrip.Secret("pw")
     gga = format_sentence(GGA_BODY).encode()
@@ -976,6 +1030,45 @@ def test_cli_exit_codes(tmp_path: Path, pwfile: Path, caster: Caster,
     bad.chmod(0o640)
     rc, err = run("--sourcetable", pw=bad)
     assert rc == 2 and "mode 0640" in err
+
+
+def test_a_password_file_with_a_bom_or_behind_a_symlink(tmp_path: Path) -> None:
+    pw = tmp_path / "bom.pw"
+    pw.write_bytes(b"\xef\xbb\xbf" + PASSWORD.encode() + b"\r\n")  # an editor's UTF-8 BOM
+    pw.chmod(0o600)
+    assert ntrip.read_password_file(pw).reveal() == PASSWORD
+    link = tmp_path / "link.pw"
+    link.symlink_to(pw)
+    with pytest.raises(ntrip.PasswordFileError,
+                       match="is a symbolic link: point password_file at the file itself"):
+        ntrip.read_password_file(link)
+
+
+def test_the_reader_closes_a_lost_port_under_the_write_lock(tmp_path: Path) -> None:
+    import serial
+
+    s = NmeaSerialGnssSettings(driver="nmea_serial", port=str(tmp_path / "none"), baud=115200,
+                               rate_hz=10, max_age_s=0.35, antenna=Antenna(x_m=0, y_m=0, z_m=2),
+                               reopen_min_s=5.0, reopen_max_s=5.0)
+    drv = NmeaSerialGnss(s, MonotonicClock())
+    held: list[bool] = []
+
+    class Lost:
+        in_waiting = 0
+
+        def read(self, n: int) -> bytes:
+            raise serial.SerialException("device reports readiness to read but returned no data")
+
+        def close(self) -> None:
+            held.append(drv._write_lock.locked())
+
+    drv._port = Lost()  # type: ignore[assignment]
+    t = threading.Thread(target=drv._run, daemon=True)
+    t.start()
+    assert wait_for(lambda: drv._port is None, 1.0)
+    drv._stop.set()
+    t.join(1.0)
+    assert held == [True]  # never closed under a frame the NTRIP thread is writing
 
 
 def test_a_systemd_credential_is_taken_as_systemd_made_it(tmp_path: Path,

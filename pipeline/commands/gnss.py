@@ -22,6 +22,16 @@ CLI_GGA_INTERVAL_S = 10.0  # --gga is uploaded this often unless gnss.ntrip says
 EXIT_REFUSED, EXIT_NO_MOUNTPOINT, EXIT_UNREACHABLE = 3, 4, 5
 
 
+def _tcp_port(text: str) -> int:
+    try:
+        port = int(text, 10)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
+    if not 1 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"{port} is not a TCP port (1-65535)")
+    return port
+
+
 def add_parser(sub: Any) -> None:
     p = sub.add_parser(NAME, help=HELP)
     src = p.add_mutually_exclusive_group(required=True)
@@ -32,7 +42,7 @@ def add_parser(sub: Any) -> None:
     n = p.add_argument_group("--ntrip", "caster settings: flags, else --config's gnss.ntrip")
     n.add_argument("--config", metavar="MACHINE.yaml", help="take gnss.ntrip from this file")
     n.add_argument("--caster", metavar="HOST", help="caster host")
-    n.add_argument("--caster-port", type=int, metavar="N", help="caster port (2101)")
+    n.add_argument("--caster-port", type=_tcp_port, metavar="N", help="caster port (2101)")
     n.add_argument("--user", help="NTRIP user")
     n.add_argument("--password-file", metavar="FILE", help="the password (mode 0600)")
     n.add_argument("--ntrip-version", type=int, choices=(1, 2), help="NTRIP version (2)")
@@ -206,6 +216,10 @@ def run_ntrip(args: argparse.Namespace) -> int:
     if not (args.out or args.out_port):
         print("rowpilot gnss --ntrip: --mountpoint needs --out FILE or --out-port DEV",
               file=sys.stderr)
+        return 2
+    if args.gga is not None and not (args.gga.isascii() and args.gga.isprintable()):
+        print("rowpilot gnss --ntrip: --gga must be an NMEA sentence of printable ASCII "
+              "characters", file=sys.stderr)
         return 2
     return _stream(args, s, secret)
 
