@@ -121,6 +121,29 @@ class Secret:
         raise TypeError("a Secret is not pickled")
 
 
+_AUTH_HEADER = re.compile(r"(authorization\s*:\s*)[^\r\n]*", re.IGNORECASE)
+
+
+def scrub(text: str, user: str, secret: Secret | None) -> str:
+    """``text`` without the password in any form a caster may echo: plain, the
+    base64 of ``user:password`` (the Basic credentials) or of the password alone,
+    percent-encoded, and without any ``Authorization:`` header's value. Every
+    message for a log, an exception, the status or the CLI goes through it."""
+    text = _AUTH_HEADER.sub(r"\1***", text)
+    if secret is None or not secret.reveal():
+        return text
+    import urllib.parse
+
+    pw = secret.reveal()
+    forms = {pw, urllib.parse.quote(pw), urllib.parse.quote(pw, safe=""),
+             urllib.parse.quote_plus(pw),
+             base64.b64encode(f"{user}:{pw}".encode()).decode("ascii"),
+             base64.b64encode(pw.encode()).decode("ascii")}
+    for form in sorted(forms, key=len, reverse=True):  # any case: %2b is %2B too
+        text = re.sub(re.escape(form), "***", text, flags=re.IGNORECASE)
+    return text
+
+
 def _systemd_credential(path: Path) -> bool:
     """``path`` is in the service's ``$CREDENTIALS_DIRECTORY`` (``LoadCredential=``):
     systemd makes such a file readable by the service's user alone, but owned by
@@ -430,7 +453,9 @@ class Response:
         return f"{self.protocol} {self.code or ''} {self.reason}".replace("  ", " ").strip()
 
 
-def _printable(text: str, limit: int = 100) -> str:
+def _printable(text: str, limit: int = 200) -> str:
+    """Printable ASCII, cut at ``limit``: long enough that a password or the Basic
+    credentials echoed in a status line are whole, so :func:`scrub` finds them."""
     return "".join(c if 32 <= ord(c) < 127 else "?" for c in text)[:limit]
 
 
@@ -467,7 +492,7 @@ def parse_response(header: bytes) -> Response:
         return Response("ERROR", 0, _printable(first.split("-", 1)[-1].strip()), {})
     parts = first.split(None, 2)
     if len(parts) < 2 or not re.fullmatch(r"[0-9]{3}", parts[1][:3], re.ASCII):
-        raise ProtocolError(f"not an NTRIP answer: {_printable(first, 60)!r}")
+        raise ProtocolError(f"not an NTRIP answer: {_printable(first)!r}")
     headers: dict[str, str] = {}
     for line in lines[1:]:
         name, sep, value = line.partition(":")
@@ -475,7 +500,7 @@ def parse_response(header: bytes) -> Response:
             headers[name.strip().lower()] = value.strip()
     # pygnssutils 1.3.1's v2 data answer lacks a CRLF: "HTTP/1.1 200 OKNtrip-Version: ..."
     reason = parts[2] if len(parts) > 2 else ""
-    return Response(parts[0].upper(), int(parts[1][:3]), _printable(reason, 60), headers)
+    return Response(parts[0].upper(), int(parts[1][:3]), _printable(reason), headers)
 
 
 class Verdict(enum.Enum):
@@ -1009,10 +1034,8 @@ class NtripClient:
         return self.clock.monotonic_ns()
 
     def _scrub(self, text: str) -> str:
-        """Never a password in a message, even one a caster echoed."""
-        if self._secret is not None and self._secret.reveal() and self._secret.reveal() in text:
-            return text.replace(self._secret.reveal(), "***")
-        return text
+        """Never a password in a message, even one a caster echoed (:func:`scrub`)."""
+        return scrub(text, self.settings.user, self._secret)
 
     # the loop's side ----------------------------------------------------------
 
@@ -1122,6 +1145,7 @@ class NtripClient:
             partial = self.framer.reset()  # the last connection's unfinished frame
             with self._lock:
                 self.machine.dropped(partial)
+            message = self._scrub(message)
             self._event(self.machine.accepted, f"{message} from {s.host}:{s.port}")
             log.info("ntrip: %s from %s:%d", message, s.host, s.port)
             decode = _body_reader(resp)
@@ -1167,6 +1191,7 @@ class NtripClient:
             except OSError as exc:
                 with self._lock:
                     self.machine.write_failed()
-                log.debug("ntrip: writing a frame to the receiver failed: %s", exc)
+                log.debug("ntrip: writing a frame to the receiver failed: %s",
+                          self._scrub(str(exc)))
                 continue
             self._event(self.machine.frame, f)

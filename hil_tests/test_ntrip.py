@@ -889,6 +889,52 @@ def test_the_password_shows_nowhere(pty: Pty, pwfile: Path, caster: Caster,
     assert repr(drv.settings).count("password_file=") == 1
 
 
+def test_an_echoed_password_is_scrubbed_in_every_form(tmp_path: Path, pwfile: Path,
+                                                      caplog: pytest.LogCaptureFixture,
+                                                      capsys: pytest.CaptureFixture[str],
+                                                      stack: contextlib.ExitStack) -> None:
+    import base64
+    import urllib.parse
+
+    from pipeline.cli import main
+
+    odd = "p@ss w/rd%+x"  # its percent-encoding differs from it
+    secret = ntrip.Secret(odd)
+    forms = [odd, base64.b64encode(f"{USER}:{odd}".encode()).decode(), urllib.parse.quote(odd),
+             urllib.parse.quote(odd, safe=""), urllib.parse.quote_plus(odd),
+             base64.b64encode(odd.encode()).decode()]
+    text = " | ".join(forms) + "\r\nAuthorization: Digest whatever=1\r\nX: y"
+    clean = ntrip.scrub(text, USER, secret)
+    assert not any(f in clean for f in forms) and "whatever" not in clean and "X: y" in clean
+    assert ntrip.scrub("authorization:Basic abc", USER, None) == "authorization:***"
+
+    caplog.set_level(logging.DEBUG)
+
+    def echo(conn: socket.socket, req: bytes) -> None:  # a caster echoing the request
+        auth = next(x for x in req.split(b"\r\n") if x.startswith(b"Authorization"))
+        conn.sendall(b"HTTP/1.1 400 Bad Request; got " + auth + b"\r\n\r\n")
+
+    def bad_password(conn: socket.socket, req: bytes) -> None:
+        conn.sendall(f"ERROR - Bad Password {PASSWORD}\r\n".encode())
+
+    token = base64.b64encode(f"{USER}:{PASSWORD}".encode()).decode()
+    for handler in (echo, bad_password):
+        c = stack.enter_context(ScriptedCaster(handler))
+        cl = ntrip.NtripClient(ntrip_settings(c.port, pwfile), MonotonicClock(), lambda f: None)
+        cl.start()
+        assert wait_for(lambda cl=cl: cl.machine.attempts >= 1
+                        and cl.status().state is not CorrectionState.CONNECTING, 2.0)
+        cl.stop()
+        seen = (caplog.text + repr(cl.status()) + " ".join(m for _, _, m in cl.transitions()))
+        assert PASSWORD not in seen and token not in seen
+        assert "***" in seen
+        rc = main(["gnss", "--ntrip", "--caster", "127.0.0.1", "--caster-port", str(c.port),
+                   "--user", USER, "--password-file", str(pwfile), "--sourcetable"])
+        err = capsys.readouterr().err
+        assert rc in (3, 5) and "***" in err
+        assert PASSWORD not in err and token not in err
+
+
 def test_tls_on_never_falls_back_to_plain(pty: Pty, pwfile: Path, caster: Caster,
                                           stack: contextlib.ExitStack) -> None:
     drv = stack.enter_context(running(pty, ntrip_settings(caster.port, pwfile, tls="on")))

@@ -202,10 +202,12 @@ def run_ntrip(args: argparse.Namespace) -> int:
         try:
             entries = ntrip.fetch_sourcetable(s, secret)
         except ntrip.Refused as exc:
-            print(f"rowpilot gnss --ntrip: {exc}", file=sys.stderr)
+            print(f"rowpilot gnss --ntrip: {ntrip.scrub(str(exc), s.user, secret)}",
+                  file=sys.stderr)
             return EXIT_REFUSED
-        except (OSError, ntrip.ProtocolError) as exc:
-            print(f"rowpilot gnss --ntrip: {exc}", file=sys.stderr)
+        except (OSError, ValueError) as exc:  # ProtocolError is a ValueError
+            print(f"rowpilot gnss --ntrip: {ntrip.scrub(str(exc), s.user, secret)}",
+                  file=sys.stderr)
             return EXIT_UNREACHABLE
         _print_sourcetable(entries, args.json)
         return 0
@@ -265,7 +267,7 @@ def _stream(args: argparse.Namespace, s: Any, secret: Any) -> int:
         while not stop["now"] and (end is None or time.monotonic() < end):
             time.sleep(0.05)
             st = client.status()
-            if st.state is CorrectionState.REFUSED:
+            if st.state is CorrectionState.REFUSED:  # the client's messages are scrubbed
                 print(f"rowpilot gnss --ntrip: {st.message}", file=sys.stderr)
                 rc = (EXIT_NO_MOUNTPOINT if client.refusal is ntrip.Verdict.NO_MOUNTPOINT
                       else EXIT_REFUSED)
