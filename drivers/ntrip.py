@@ -42,6 +42,7 @@ import contextlib
 import dataclasses
 import enum
 import errno
+import ipaddress
 import logging
 import math
 import os
@@ -748,11 +749,27 @@ class NtripMachine:
             self._window[k] = 0
         self._window[k] += len(frame)
 
-    def write_failed(self) -> None:
+    def write_failed(self, now_ns: int = 0) -> None:
         self.write_errors += 1
 
     def dropped(self, n_bytes: int) -> None:
         self.dropped_bytes += n_bytes
+
+    def dropped_at(self, now_ns: int, n_bytes: int) -> None:
+        self.dropped(n_bytes)
+
+    def stopped(self, now_ns: int) -> None:
+        """The client was stopped: OFF until :meth:`restart`."""
+        self._set(now_ns, CorrectionState.OFF, "stopped")
+
+    def restart(self, now_ns: int) -> None:
+        """A clean start (the client started again): connect now, no back-off, no
+        refusal; the counters and the last frame's time (``age_s``) are kept."""
+        self.failures = 0
+        self._connect_due = True
+        self.next_connect_ns = now_ns
+        self._conn_frames = 0
+        self._set(now_ns, CorrectionState.CONNECTING, "starting")
 
     def refused(self, now_ns: int, message: str) -> None:
         self._set(now_ns, CorrectionState.REFUSED, message)
@@ -776,7 +793,7 @@ class NtripMachine:
 
     def tick(self, now_ns: int) -> Action:
         st = self.state
-        if st is CorrectionState.REFUSED:
+        if st in (CorrectionState.REFUSED, CorrectionState.OFF):
             return Action.IDLE
         if st is CorrectionState.BACKOFF:
             return Action.CONNECT if now_ns >= self.next_connect_ns else Action.WAIT
@@ -857,6 +874,48 @@ def _wait_io(sock: socket.socket, write: bool, deadline: float, stop: threading.
             return
 
 
+def resolve(host: str, port: int, deadline: float, stop: threading.Event
+            ) -> list[tuple[int, int, int, str, tuple[object, ...]]]:
+    """``getaddrinfo`` for a TCP connection, given up when ``stop`` is set or at
+    ``deadline``: a name is resolved on a short-lived daemon thread of its own (the
+    C resolver cannot be interrupted; a dead DNS server blocks it for ~10 s), which
+    is abandoned then and ends when the resolver gives up. An address is not looked up.
+
+    :raises Unreachable: naming the host, port and the reason.
+    """
+    where = f"{host}:{port}"
+    try:
+        ipaddress.ip_address(host)
+        numeric = True
+    except ValueError:
+        numeric = False
+    box: dict[str, object] = {}
+    done = threading.Event()
+
+    def lookup() -> None:
+        try:
+            box["infos"] = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+        except OSError as exc:
+            box["error"] = exc
+        except Exception as exc:  # a bad name (UnicodeError ...) as well
+            box["error"] = OSError(str(exc))
+        done.set()
+
+    if numeric:
+        lookup()
+    else:
+        threading.Thread(target=lookup, name="ntrip-resolve", daemon=True).start()
+    while not done.wait(IO_TICK_S):
+        if stop.is_set():
+            raise Unreachable(f"caster {where}: stopped while resolving")
+        if time.monotonic() > deadline:
+            raise Unreachable(f"caster {where}: cannot resolve: no answer in time")
+    err = box.get("error")
+    if isinstance(err, OSError):
+        raise Unreachable(f"caster {where}: cannot resolve: {err.strerror or err}")
+    return box["infos"]  # type: ignore[return-value]
+
+
 def open_socket(host: str, port: int, tls: bool, timeout_s: float,
                 stop: threading.Event | None = None,
                 ssl_context: ssl.SSLContext | None = None) -> socket.socket:
@@ -868,10 +927,7 @@ def open_socket(host: str, port: int, tls: bool, timeout_s: float,
     stop = stop or threading.Event()
     deadline = time.monotonic() + timeout_s
     where = f"{host}:{port}"
-    try:
-        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
-    except OSError as exc:
-        raise Unreachable(f"caster {where}: cannot resolve: {exc.strerror or exc}") from None
+    infos = resolve(host, port, deadline, stop)
     last: str = "no address"
     for family, kind, proto, _name, addr in infos:
         sock = socket.socket(family, kind, proto)
@@ -1022,8 +1078,10 @@ class NtripClient:
         self.framer = Rtcm3Framer()
         self.gga_sent = 0
         self.refusal: Verdict | None = None  # why the caster refused, once it did
-        self._stop = threading.Event()
+        self._stop = threading.Event()  # the running thread's (each start has its own)
         self._thread: threading.Thread | None = None
+        self._gen = 0  # bumped by start() and stop(): an older thread's events are ignored
+        self.stale_threads = 0  # starts that found the last thread still alive
 
     def __repr__(self) -> str:
         s = self.settings
@@ -1058,8 +1116,23 @@ class NtripClient:
             return list(self.machine.transitions)
 
     def start(self) -> None:
-        if self._thread is not None and self._thread.is_alive():
-            return
+        """Start the thread, from a clean state (after :meth:`stop` too: a new
+        connection, the back-off and a refusal forgotten). A thread of an earlier
+        start that has not ended yet (it did not stop in time) is left to end on its
+        own: its events are of an old generation and ignored, and it is logged and
+        counted (``stale_threads``)."""
+        old = self._thread
+        if old is not None and old.is_alive():
+            if not self._stop.is_set():
+                return  # running
+            self.stale_threads += 1
+            log.warning("ntrip: the client thread of the last start has not ended yet; "
+                        "starting a new one (the old one's events are ignored)")
+        with self._lock:
+            self._gen += 1
+            gen = self._gen
+            self.refusal = None
+            self.machine.restart(self._now())
         if self._secret is None:
             try:
                 self._secret = read_password_file(self.settings.password_file)
@@ -1068,13 +1141,19 @@ class NtripClient:
                 with self._lock:
                     self.machine.refused(self._now(), str(exc))
                 return
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name="ntrip-client", daemon=True)
+        self._stop = stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, args=(stop, gen),
+                                        name="ntrip-client", daemon=True)
         self._thread.start()
 
     def stop(self, timeout_s: float = JOIN_TIMEOUT_S) -> bool:
-        """Stop the thread; True when it ended within ``timeout_s``."""
+        """Stop the thread; True when it ended within ``timeout_s``. The state is
+        OFF ("stopped") at once, whether or not the thread has ended: what it does
+        from now on is ignored."""
         self._stop.set()
+        with self._lock:
+            self._gen += 1
+            self.machine.stopped(self._now())
         t = self._thread
         if t is None:
             return True
@@ -1083,50 +1162,67 @@ class NtripClient:
 
     # the thread ---------------------------------------------------------------
 
-    def _event(self, fn: Callable[..., object], *args: object) -> None:
+    def _event(self, gen: int, fn: Callable[..., object], *args: object) -> None:
+        """``fn(now, *args)`` on the machine, unless ``gen`` is an old thread's."""
         with self._lock:
-            fn(self._now(), *args)
+            if gen == self._gen:
+                fn(self._now(), *args)
 
-    def _run(self) -> None:
+    def _run(self, stop: threading.Event, gen: int) -> None:
         s = self.settings
-        while not self._stop.is_set():
+        while not stop.is_set():
             with self._lock:
+                if gen != self._gen:
+                    return
                 now = self._now()
                 action = self.machine.tick(now)
                 wait = self.machine.wait_s(now)
             if action is Action.IDLE:
                 return
-            if action is not Action.CONNECT:
-                self._stop.wait(min(max(wait, 0.001), IO_TICK_S * 4))
+            if action is Action.WAIT:
+                stop.wait(min(max(wait, 0.001), IO_TICK_S * 4))
+                continue
+            if action is Action.DROP:  # no connection is open here: count it as lost
+                self._event(gen, self.machine.lost, "connection dropped")
                 continue
             gga = self._gga() if s.gga_interval_s > 0 else None  # 0: never uploaded
             if s.gga_interval_s > 0 and gga is None:
-                self._event(self.machine.waiting, "waiting for the receiver's first GGA "
+                self._event(gen, self.machine.waiting, "waiting for the receiver's first GGA "
                             "(gga_interval_s > 0: the caster needs the position)")
-                self._stop.wait(IO_TICK_S)
+                stop.wait(IO_TICK_S)
                 continue
-            self._event(self.machine.connecting, f"connecting to {s.host}:{s.port}")
+            if stop.is_set():  # stopped while the GGA source was asked
+                break
+            self._event(gen, self.machine.connecting, f"connecting to {s.host}:{s.port}")
             try:
-                self._session(gga)
+                self._session(gga, stop, gen)
             except Refused as exc:
-                self.refusal = exc.verdict
                 msg = self._scrub(str(exc))
                 log.error("ntrip: %s", msg)
-                self._event(self.machine.refused, msg)
+                with self._lock:
+                    if gen == self._gen:
+                        self.refusal = exc.verdict
+                        self.machine.refused(self._now(), msg)
                 return
-            except (OSError, ProtocolError, ValueError) as exc:
-                if self._stop.is_set():
+            except Exception as exc:  # OSError, ProtocolError, or a bug: nothing a
+                # caster sends may end the corrections for good
+                if stop.is_set():
                     break
                 msg = self._scrub(str(exc) or type(exc).__name__)
+                if not isinstance(exc, (OSError, ValueError)):
+                    msg = f"{type(exc).__name__}: {msg}"
+                    log.error("ntrip: unexpected %s", msg)
                 with self._lock:
-                    if isinstance(exc, ProtocolError):
+                    if gen != self._gen:
+                        return
+                    if not isinstance(exc, OSError):
                         self.machine.protocol_errors += 1
                     delay = self.machine.lost(self._now(), msg)
                 log.warning("ntrip: %s; reconnecting in %.1f s", msg, delay)
 
-    def _session(self, gga: bytes | None) -> None:
+    def _session(self, gga: bytes | None, stop: threading.Event, gen: int) -> None:
         s = self.settings
-        sock = open_socket(bare_host(s.host), s.port, use_tls(s), s.connect_timeout_s, self._stop,
+        sock = open_socket(bare_host(s.host), s.port, use_tls(s), s.connect_timeout_s, stop,
                            self._ssl_context)
         try:
             deadline = time.monotonic() + s.connect_timeout_s
@@ -1136,22 +1232,23 @@ class NtripClient:
             if gga is not None:
                 self.gga_sent += 1
             gga_at = time.monotonic()
-            resp, rest = read_response(sock, deadline, self._stop, time.monotonic)
+            resp, rest = read_response(sock, deadline, stop, time.monotonic)
             verdict, message = classify(resp, rest, s.mountpoint)
             if verdict in (Verdict.REFUSED, Verdict.NO_MOUNTPOINT):
                 raise Refused(message, verdict)
             if verdict is not Verdict.STREAM:
                 raise ProtocolError(message)
             partial = self.framer.reset()  # the last connection's unfinished frame
-            with self._lock:
-                self.machine.dropped(partial)
+            self._event(gen, self.machine.dropped_at, partial)
             message = self._scrub(message)
-            self._event(self.machine.accepted, f"{message} from {s.host}:{s.port}")
+            self._event(gen, self.machine.accepted, f"{message} from {s.host}:{s.port}")
             log.info("ntrip: %s from %s:%d", message, s.host, s.port)
             decode = _body_reader(resp)
-            self._forward(decode(rest))
-            while not self._stop.is_set():
+            self._forward(decode(rest), gen)
+            while not stop.is_set():
                 with self._lock:
+                    if gen != self._gen:
+                        return
                     action = self.machine.tick(self._now())
                 if action is Action.DROP:
                     raise OSError(f"no RTCM3 frame for {STALL_DROP_FACTOR * s.stall_timeout_s:g}"
@@ -1170,28 +1267,26 @@ class NtripClient:
                     continue
                 if not chunk:
                     raise OSError("the caster closed the connection")
-                self._forward(decode(chunk))
+                self._forward(decode(chunk), gen)
         finally:
             with contextlib.suppress(OSError):
                 sock.close()
 
-    def _forward(self, data: bytes) -> None:
-        if not data:
+    def _forward(self, data: bytes, gen: int) -> None:
+        if not data or gen != self._gen:
             return
         before = self.framer.dropped_bytes
         frames = self.framer.feed(data)
         dropped = self.framer.dropped_bytes - before
         if dropped:
-            with self._lock:
-                self.machine.dropped(dropped)
+            self._event(gen, self.machine.dropped_at, dropped)
         for f in frames:
-            self._event(self.machine.received)
+            self._event(gen, self.machine.received)
             try:
                 self._sink(f)
             except OSError as exc:
-                with self._lock:
-                    self.machine.write_failed()
+                self._event(gen, self.machine.write_failed)
                 log.debug("ntrip: writing a frame to the receiver failed: %s",
                           self._scrub(str(exc)))
                 continue
-            self._event(self.machine.frame, f)
+            self._event(gen, self.machine.frame, f)

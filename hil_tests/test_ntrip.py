@@ -955,6 +955,79 @@ def test_without_gnss_ntrip_the_corrections_are_off(pty: Pty) -> None:
         assert drv.reader.accepted is None  # no GGA kept without a client
 
 
+def test_stop_then_start_reconnects(pwfile: Path, stack: contextlib.ExitStack) -> None:
+    obs = rtcm_frame(1077, 60)
+    c = stack.enter_context(ScriptedCaster(
+        lambda conn, req: (conn.sendall(b"ICY 200 OK\r\n\r\n"),
+                           c.until_stopped(conn, 0.05, obs))))
+    out: list[bytes] = []
+    cl = ntrip.NtripClient(ntrip_settings(c.port, pwfile, version=1), MonotonicClock(),
+                           out.append)
+    stack.callback(cl.stop)
+    cl.start()
+    assert wait_for(lambda: len(out) >= 3, 2.0)
+    assert cl.stop()  # mid-stream
+    st = cl.status()
+    assert (st.state, st.message) == (CorrectionState.OFF, "stopped")
+    assert cl.machine.tick(cl._now()) is ntrip.Action.IDLE
+    n = len(out)
+    cl.start()
+    assert wait_for(lambda: c.accepts == 2 and len(out) >= n + 3, 2.0), cl.status()
+    assert cl.status().state is CorrectionState.STREAMING and cl.machine.failures == 0
+    cl.start()  # running: a no-op
+    time.sleep(0.2)
+    assert c.accepts == 2 and cl.stale_threads == 0
+
+
+def test_stop_is_bounded_while_resolving_and_a_late_thread_is_ignored(
+        pwfile: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture,
+        stack: contextlib.ExitStack) -> None:
+    dns = threading.Event()
+    real = socket.getaddrinfo
+
+    def dead_dns(host: str, *a: object, **k: object) -> object:
+        if host == "127.0.0.1":
+            return real(host, *a, **k)  # type: ignore[arg-type]
+        dns.wait(5)  # what glibc does with an unreachable DNS server
+        raise socket.gaierror(socket.EAI_AGAIN, "Temporary failure in name resolution")
+
+    monkeypatch.setattr(socket, "getaddrinfo", dead_dns)
+    stack.callback(dns.set)
+    cl = ntrip.NtripClient(ntrip_settings(2101, pwfile, host="caster.example.net",
+                                          connect_timeout_s=30), MonotonicClock(),
+                           lambda f: None)
+    cl.start()
+    assert wait_for(lambda: cl.machine.attempts == 1, 1.0)
+    time.sleep(0.1)
+    t0 = time.monotonic()
+    assert cl.stop(0.3)  # the client thread abandons the resolver's
+    assert time.monotonic() - t0 < 0.3
+    # a thread that has not ended at start() (here: held in the GGA source) is stated,
+    # and what it does later is ignored
+    held, release = threading.Event(), threading.Event()
+    stack.callback(release.set)
+
+    def slow_gga() -> bytes:
+        held.set()
+        release.wait(5)
+        return format_sentence(GGA_BODY).encode()
+
+    c = stack.enter_context(RecordingCaster())
+    cl = ntrip.NtripClient(ntrip_settings(c.port, pwfile, version=1, gga_interval_s=5.0),
+                           MonotonicClock(), lambda f: None, slow_gga)
+    stack.callback(cl.stop)
+    cl.start()
+    assert held.wait(1.0)
+    assert not cl.stop(0.1)
+    old = cl._thread
+    cl.start()
+    assert cl.stale_threads == 1 and "has not ended yet" in caplog.text
+    release.set()
+    assert wait_for(lambda: old is not None and not old.is_alive(), 1.0)
+    assert wait_for(lambda: cl.status().state is CorrectionState.STREAMING, 2.0)
+    assert c.connections == 1  # the new thread's only: the old one's connect was dropped
+
+
 def test_close_stops_the_client_quickly_and_write_errors_are_counted(pwfile: Path,
                                                                      caster: Caster) -> None:
     def broken(frame: bytes) -> None:
