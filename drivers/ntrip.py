@@ -71,6 +71,8 @@ log = logging.getLogger("rowpilot.ntrip")
 RATE_WINDOW_S = 5
 STALL_DROP_FACTOR = 2.0  # silent for this many stall_timeout_s: drop and reconnect
 TLS_PORTS = frozenset({443})  # tls: auto uses TLS on these caster ports
+BODY_PEEK_S = 0.5  # a 200 the header does not explain: wait this long for the body's start
+BODY_PEEK_BYTES = 16  # ... or this many bytes of it (the longest table prefix is 14)
 MAX_HEADER_BYTES = 16384  # a response header longer than this is not a caster's
 MAX_SOURCETABLE_BYTES = 4 << 20  # a national network's table is a few hundred kB
 MAX_PASSWORD_FILE_BYTES = 1024
@@ -514,7 +516,9 @@ class Verdict(enum.Enum):
 
 def classify(resp: Response, body_start: bytes, mountpoint: str) -> tuple[Verdict, str]:
     """What the answer to a request for ``mountpoint`` ("" for the table) means,
-    with a message for the operator."""
+    with a message for the operator; ``body_start`` is the body's first line at
+    least (:func:`read_body_start`). A redirect or a web page is REFUSED (a retry
+    would get the same), naming what to change."""
     where = f"mountpoint {mountpoint!r}" if mountpoint else "the source table"
     if resp.protocol == "ERROR":
         return Verdict.REFUSED, f"caster refused {where}: {resp.reason or 'ERROR'}"
@@ -524,6 +528,15 @@ def classify(resp: Response, body_start: bytes, mountpoint: str) -> tuple[Verdic
                                  "check ntrip.user and the password file")
     if resp.code == 404:
         return Verdict.NO_MOUNTPOINT, f"caster has no {where} (HTTP 404)"
+    if resp.code in (301, 302, 303, 307, 308):
+        location = _printable(resp.headers.get("location", "")) or "elsewhere"
+        return Verdict.REFUSED, (f"the caster redirects {where} to {location} "
+                                 f"(HTTP {resp.code}): set host/port to it")
+    ctype = resp.headers.get("content-type", "").lower()
+    if resp.code == 200 and (ctype.startswith("text/html") or body_start.lstrip()[:14].lower()
+                             .startswith((b"<!doctype html", b"<html"))):
+        return Verdict.REFUSED, (f"the caster answered {where} with a web page (HTTP 200, "
+                                 "text/html), not NTRIP: check host, port and tls")
     is_table = (resp.protocol == "SOURCETABLE"
                 or resp.headers.get("content-type", "").lower().startswith("gnss/sourcetable")
                 or body_start.lstrip().startswith(SOURCETABLE_PREFIXES))
@@ -999,6 +1012,37 @@ def read_response(sock: socket.socket, deadline: float, stop: threading.Event,
         data += chunk
 
 
+def _classifiable(resp: Response, body: bytes) -> bool:
+    """Enough of the body is here for :func:`classify`: a 200 that its header does
+    not explain needs the body's first line (a source table or a web page after
+    ``ICY 200 OK``?), its first 16 bytes, or an RTCM3 preamble."""
+    ctype = resp.headers.get("content-type", "").lower()
+    if (resp.code != 200 or resp.protocol in ("SOURCETABLE", "ERROR")
+            or ctype.startswith(("gnss/sourcetable", "text/html"))):
+        return True
+    b = body.lstrip()
+    return b[:1] == b"\xd3" or len(b) >= BODY_PEEK_BYTES or b"\n" in b
+
+
+def read_body_start(sock: socket.socket, resp: Response, body: bytes,
+                    decode: Callable[[bytes], bytes], deadline: float,
+                    stop: threading.Event) -> bytes:
+    """``body`` (decoded), with more read until :func:`_classifiable`, for at most
+    ``BODY_PEEK_S`` (or ``deadline``): the verdict must not depend on how TCP cut the
+    answer. A stream that says nothing yet is taken as a stream (the stall logic
+    watches it)."""
+    end = min(deadline, time.monotonic() + BODY_PEEK_S)
+    while not _classifiable(resp, body) and time.monotonic() < end and not stop.is_set():
+        try:
+            chunk = sock.recv(RECV_BYTES)
+        except (TimeoutError, ssl.SSLWantReadError):
+            continue
+        if not chunk:
+            break
+        body += decode(chunk)
+    return body
+
+
 def _body_reader(resp: Response) -> Callable[[bytes], bytes]:
     if "chunked" in resp.headers.get("transfer-encoding", "").lower():
         return ChunkDecoder().feed
@@ -1019,13 +1063,14 @@ def fetch_sourcetable(s: NtripSettings, secret: Secret | None,
     try:
         sock.sendall(build_request(s.host, s.port, s.version, "", s.user, secret, None))
         resp, rest = read_response(sock, deadline, stop, time.monotonic)
-        verdict, message = classify(resp, rest, "")
+        decode = _body_reader(resp)
+        body_start = read_body_start(sock, resp, decode(rest), decode, deadline, stop)
+        verdict, message = classify(resp, body_start, "")
         if verdict in (Verdict.REFUSED, Verdict.NO_MOUNTPOINT):
             raise Refused(message, verdict)
         if verdict is not Verdict.SOURCETABLE:
             raise ProtocolError(message)
-        decode = _body_reader(resp)
-        body = bytearray(decode(rest))
+        body = bytearray(body_start)
         while b"ENDSOURCETABLE" not in body and len(body) < MAX_SOURCETABLE_BYTES:
             if time.monotonic() > deadline + s.stall_timeout_s:
                 raise Unreachable(f"caster {s.host}:{s.port}: the source table did not end")
@@ -1233,7 +1278,9 @@ class NtripClient:
                 self.gga_sent += 1
             gga_at = time.monotonic()
             resp, rest = read_response(sock, deadline, stop, time.monotonic)
-            verdict, message = classify(resp, rest, s.mountpoint)
+            decode = _body_reader(resp)
+            body_start = read_body_start(sock, resp, decode(rest), decode, deadline, stop)
+            verdict, message = classify(resp, body_start, s.mountpoint)
             if verdict in (Verdict.REFUSED, Verdict.NO_MOUNTPOINT):
                 raise Refused(message, verdict)
             if verdict is not Verdict.STREAM:
@@ -1243,8 +1290,7 @@ class NtripClient:
             message = self._scrub(message)
             self._event(gen, self.machine.accepted, f"{message} from {s.host}:{s.port}")
             log.info("ntrip: %s from %s:%d", message, s.host, s.port)
-            decode = _body_reader(resp)
-            self._forward(decode(rest), gen)
+            self._forward(body_start, gen)
             while not stop.is_set():
                 with self._lock:
                     if gen != self._gen:

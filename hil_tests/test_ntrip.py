@@ -955,6 +955,53 @@ def test_without_gnss_ntrip_the_corrections_are_off(pty: Pty) -> None:
         assert drv.reader.accepted is None  # no GGA kept without a client
 
 
+@pytest.mark.parametrize(("answer", "later", "verdict", "words"), [
+    (b"ICY 200 OK\r\n\r\n", b"SOURCETABLE 200 OK\r\nSTR;OTHER;;RTCM 3;;2;GPS;N;DEU;50;8;0;0;"
+     b"s;none;B;N;9600;\r\nENDSOURCETABLE\r\n", ntrip.Verdict.NO_MOUNTPOINT, "source table"),
+    (b"ICY 200 OK\r\n\r\n", b"STR;OTHER;;RTCM 3;\r\n", ntrip.Verdict.NO_MOUNTPOINT,
+     "source table"),
+    (b"HTTP/1.1 200 OK\r\nContent-Type: text/html\r\n\r\n", b"<html>login</html>",
+     ntrip.Verdict.REFUSED, "web page"),
+    (b"HTTP/1.1 200 OK\r\n\r\n", b"<!DOCTYPE html><html>", ntrip.Verdict.REFUSED, "web page"),
+    (b"HTTP/1.1 302 Found\r\nLocation: http://ntrip.example.net:2102/MP\r\n\r\n", b"",
+     ntrip.Verdict.REFUSED, "redirects mountpoint 'pygnssutils' to "
+     "http://ntrip.example.net:2102/MP (HTTP 302): set host/port to it"),
+    (b"HTTP/1.1 307 Temporary Redirect\r\nLocation: https://x/MP\r\n\r\n", b"",
+     ntrip.Verdict.REFUSED, "set host/port"),
+])
+def test_the_verdict_does_not_depend_on_tcp_segmentation(
+        answer: bytes, later: bytes, verdict: ntrip.Verdict, words: str, pwfile: Path,
+        stack: contextlib.ExitStack) -> None:
+    def handler(conn: socket.socket, req: bytes) -> None:
+        conn.sendall(answer)  # the header alone, the body in a later segment
+        time.sleep(0.15)
+        conn.sendall(later)
+        c.stopped.wait(2)
+
+    c = stack.enter_context(ScriptedCaster(handler))
+    cl = ntrip.NtripClient(ntrip_settings(c.port, pwfile), MonotonicClock(), lambda f: None)
+    stack.callback(cl.stop)
+    cl.start()
+    assert wait_for(lambda: cl.status().state is CorrectionState.REFUSED, 2.0), cl.status()
+    assert cl.refusal is verdict and words in cl.status().message
+    time.sleep(0.2)
+    assert c.accepts == 1  # not retried
+
+
+def test_icy_then_a_late_frame_is_a_stream(pwfile: Path, stack: contextlib.ExitStack) -> None:
+    obs = rtcm_frame(1077)
+    c = stack.enter_context(ScriptedCaster(lambda conn, req: (
+        conn.sendall(b"ICY 200 OK\r\n\r\n"), time.sleep(0.15), conn.sendall(b"\r\n" + obs),
+        c.stopped.wait(2))))
+    out: list[bytes] = []
+    cl = ntrip.NtripClient(ntrip_settings(c.port, pwfile, version=1), MonotonicClock(),
+                           out.append)
+    stack.callback(cl.stop)
+    cl.start()
+    assert wait_for(lambda: out == [obs], 2.0)
+    assert cl.status().state is CorrectionState.STREAMING
+
+
 def test_stop_then_start_reconnects(pwfile: Path, stack: contextlib.ExitStack) -> None:
     obs = rtcm_frame(1077, 60)
     c = stack.enter_context(ScriptedCaster(
