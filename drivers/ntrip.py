@@ -42,10 +42,12 @@ import contextlib
 import dataclasses
 import enum
 import errno
+import ipaddress
 import logging
 import math
 import os
 import random
+import re
 import select
 import socket
 import ssl
@@ -64,13 +66,20 @@ log = logging.getLogger("rowpilot.ntrip")
 
 # --------------------------------------------------------------------------- constants
 
-RATE_WINDOW_S = 5.0  # bytes_per_s is the RTCM3 forwarded over this sliding window
+#: bytes_per_s: the RTCM3 forwarded in the last this many 1-s buckets (the current,
+#: partial second one of them), divided by as many seconds
+RATE_WINDOW_S = 5
 STALL_DROP_FACTOR = 2.0  # silent for this many stall_timeout_s: drop and reconnect
 TLS_PORTS = frozenset({443})  # tls: auto uses TLS on these caster ports
+BODY_PEEK_S = 0.5  # a 200 the header does not explain: wait this long for the body's start
+BODY_PEEK_BYTES = 16  # ... or this many bytes of it (the longest table prefix is 14)
 MAX_HEADER_BYTES = 16384  # a response header longer than this is not a caster's
 MAX_SOURCETABLE_BYTES = 4 << 20  # a national network's table is a few hundred kB
 MAX_PASSWORD_FILE_BYTES = 1024
 RECV_BYTES = 4096
+MAX_CHUNK_BYTES = 64 << 10  # a chunk of a caster's stream is a few frames
+#: a chunk-size line: 1-8 hex digits, an optional ``;extension`` (ignored), nothing else
+_CHUNK_SIZE = re.compile(rb"([0-9A-Fa-f]{1,8})(?:;[\x20-\x7e\t]*)?")
 IO_TICK_S = 0.05  # socket waits are cut into ticks this long, so stop() is prompt
 JOIN_TIMEOUT_S = 0.5  # stop() waits this long for the thread at most
 TRANSITIONS_KEPT = 64  # the last state changes, for tests and the CLI
@@ -78,6 +87,15 @@ USER_AGENT = "NTRIP rowpilot/0.1"
 RTCM3_PREAMBLE = 0xD3
 RTCM3_MAX_PAYLOAD = 1023
 SOURCETABLE_PREFIXES = (b"SOURCETABLE", b"STR;", b"CAS;", b"NET;", b"ENDSOURCETABLE")
+#: The RTCM3 messages a receiver computes RTK from: the observations of the
+#: reference station(s), legacy GPS (1001-1004) and GLONASS (1009-1012), and the
+#: MSM1-7 of GPS, GLONASS, Galileo, SBAS, QZSS, BeiDou and NavIC (1071-1077 ...
+#: 1131-1137). Only these make ``age_s`` young: a stream of station positions
+#: (1005/1006), antenna (1033), GLONASS biases (1230), text (1029) or ephemerides
+#: alone gives no fix, so those are forwarded (the receiver needs them too) but
+#: are not "corrections" for the step's freshness.
+OBSERVATION_TYPES = frozenset([*range(1001, 1005), *range(1009, 1013),
+                               *(base + k for base in range(1071, 1132, 10) for k in range(7))])
 
 # --------------------------------------------------------------------------- the password
 
@@ -106,6 +124,29 @@ class Secret:
         raise TypeError("a Secret is not pickled")
 
 
+_AUTH_HEADER = re.compile(r"(authorization\s*:\s*)[^\r\n]*", re.IGNORECASE)
+
+
+def scrub(text: str, user: str, secret: Secret | None) -> str:
+    """``text`` without the password in any form a caster may echo: plain, the
+    base64 of ``user:password`` (the Basic credentials) or of the password alone,
+    percent-encoded, and without any ``Authorization:`` header's value. Every
+    message for a log, an exception, the status or the CLI goes through it."""
+    text = _AUTH_HEADER.sub(r"\1***", text)
+    if secret is None or not secret.reveal():
+        return text
+    import urllib.parse
+
+    pw = secret.reveal()
+    forms = {pw, urllib.parse.quote(pw), urllib.parse.quote(pw, safe=""),
+             urllib.parse.quote_plus(pw),
+             base64.b64encode(f"{user}:{pw}".encode()).decode("ascii"),
+             base64.b64encode(pw.encode()).decode("ascii")}
+    for form in sorted(forms, key=len, reverse=True):  # any case: %2b is %2B too
+        text = re.sub(re.escape(form), "***", text, flags=re.IGNORECASE)
+    return text
+
+
 def _systemd_credential(path: Path) -> bool:
     """``path`` is in the service's ``$CREDENTIALS_DIRECTORY`` (``LoadCredential=``):
     systemd makes such a file readable by the service's user alone, but owned by
@@ -122,8 +163,9 @@ def _systemd_credential(path: Path) -> bool:
 def read_password_file(path: Path) -> Secret:
     """The password in ``path``: a regular file of mode 0600 or stricter (no group
     or other bits), owned by this process's user; one line, the trailing newline
-    dropped. A systemd credential (a file in ``$CREDENTIALS_DIRECTORY``) is taken
-    as systemd made it.
+    dropped, and a UTF-8 byte order mark at its start. Not a symbolic link (the
+    checks would be of the link's target, which may change). A systemd credential
+    (a file in ``$CREDENTIALS_DIRECTORY``) is taken as systemd made it.
 
     :raises PasswordFileError: with the reason and the fix, never the content.
     """
@@ -132,6 +174,9 @@ def read_password_file(path: Path) -> Secret:
         fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOFOLLOW", 0)
                      | getattr(os, "O_CLOEXEC", 0))
     except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise PasswordFileError(f"ntrip password file {path} is a symbolic link: point "
+                                    "password_file at the file itself") from None
         raise PasswordFileError(f"ntrip password file {path}: cannot open: "
                                 f"{exc.strerror or exc}") from None
     try:
@@ -157,6 +202,7 @@ def read_password_file(path: Path) -> Secret:
         text = data.decode("utf-8")
     except UnicodeDecodeError:
         raise PasswordFileError(f"ntrip password file {path}: not UTF-8 text") from None
+    text = text.removeprefix("\ufeff")  # a UTF-8 BOM (an editor's) is not the password's
     text = text.removesuffix("\n").removesuffix("\r")
     if not text:
         raise PasswordFileError(f"ntrip password file {path} is empty")
@@ -192,26 +238,85 @@ def crc24q(data: bytes | bytearray | memoryview) -> int:
     return c
 
 
+def _shift_tables() -> tuple[tuple[tuple[int, ...], tuple[int, ...], tuple[int, ...]], ...]:
+    """``[k]``: the CRC state after ``2**k`` zero bytes, as three byte tables of the
+    state's bytes (the CRC is linear: ``crc(A + B) == shift(crc(A), len(B)) ^ crc(B)``)."""
+    def one(c: int) -> int:  # one zero byte
+        return ((c << 8) & 0xFFFFFF) ^ _CRC24Q[c >> 16]
+
+    level = [tuple(one(b << sh) for b in range(256)) for sh in (16, 8, 0)]
+    out = []
+    for _ in range(11):  # 2**10 = 1024 bytes; a body is at most 3 + 1023
+        hi, mid, lo = level
+        out.append((hi, mid, lo))
+        level = [tuple(_shift_by(_shift_by(b << sh, hi, mid, lo), hi, mid, lo)
+                       for b in range(256)) for sh in (16, 8, 0)]
+    return tuple(out)
+
+
+def _shift_by(c: int, hi: tuple[int, ...], mid: tuple[int, ...], lo: tuple[int, ...]) -> int:
+    return hi[c >> 16] ^ mid[(c >> 8) & 0xFF] ^ lo[c & 0xFF]
+
+
+_SHIFT = _shift_tables()
+
+
+def crc24q_span(before: int, after: int, n: int) -> int:
+    """The CRC-24Q of ``n`` bytes, from the running CRC ``before`` them and ``after``
+    them: ``after ^ shift(before, n)``, in at most 11 table steps whatever ``n``."""
+    k = 0
+    while n:
+        if n & 1:
+            before = _shift_by(before, *_SHIFT[k])
+        n >>= 1
+        k += 1
+    return after ^ before
+
+
 def rtcm3_type(frame: bytes) -> int:
     """The message number of a whole frame (the payload's first 12 bits)."""
     return (frame[3] << 4) | (frame[4] >> 4) if len(frame) >= 5 else 0
 
 
+RTCM3_TYPES = range(1001, 4096)  # a plausible message number (4001-4095: proprietary)
+
+
 class Rtcm3Framer:
     """Bytes in, whole CRC-valid RTCM3 frames out (header, payload, CRC).
 
-    A byte that cannot start a valid frame (no preamble, non-zero reserved bits,
-    a CRC that does not match) is dropped and counted in ``dropped_bytes``; the
-    search resumes at the next byte, so a frame right after garbage is found.
+    A byte that cannot start a valid frame is dropped and counted in
+    ``dropped_bytes``; the search resumes at the next byte, so a frame right
+    after garbage is found. The cheap tests come first: the preamble, the 6
+    reserved bits (zero), a payload of 2 bytes at least (an empty frame is
+    dropped) and a message number in 1001..4095; only then the CRC.
+
+    The work is linear in the input, whatever it is: a running CRC-24Q is kept
+    for every byte held (one table step a byte, once), and the CRC of any
+    candidate comes from the running CRCs at its two ends (:func:`crc24q_span`,
+    at most 11 table steps), so a stream of false candidates (``D3 03 FF ...``,
+    each claiming 1023 bytes) costs a few times a valid stream per byte, not
+    the ~340 CRC bytes per byte of checking each candidate in full.
+
+    A candidate that still lacks bytes holds back what follows it: a valid frame
+    right after a stray ``D3`` with a plausible length comes out only once that
+    candidate is complete (at most 1029 bytes after its start) and failed.
     """
 
     def __init__(self) -> None:
         self._buf = bytearray()
+        self._crc = [0]  # _crc[k]: the running CRC-24Q before _buf[k] (of some base)
         self.dropped_bytes = 0
         self.frames = 0
 
     def feed(self, data: bytes) -> list[bytes]:
         buf = self._buf
+        crc = self._crc
+        c = crc[-1]
+        table = _CRC24Q
+        shifts = _SHIFT
+        for b in data:
+            c = ((c << 8) & 0xFFFFFF) ^ table[(c >> 16) ^ b]
+            crc.append(c)
         buf += data
         out: list[bytes] = []
         i = 0
@@ -223,24 +328,40 @@ class Rtcm3Framer:
                 self.dropped_bytes += j - i
                 i = j
                 continue
-            if n - i < 3:
+            if n - i < 2:
                 break
             if buf[i + 1] & 0xFC:  # 6 reserved bits must be zero
                 self.dropped_bytes += 1
                 i += 1
                 continue
+            if n - i < 5:
+                break
             length = ((buf[i + 1] & 0x03) << 8) | buf[i + 2]
+            kind = (buf[i + 3] << 4) | (buf[i + 4] >> 4)
+            if length < 2 or kind not in RTCM3_TYPES:  # no message (an empty one is dropped)
+                self.dropped_bytes += 1
+                i += 1
+                continue
             end = i + 3 + length + 3
             if n < end:
                 break
-            body = buf[i:end - 3]
-            if crc24q(body) != int.from_bytes(buf[end - 3:end], "big"):
+            got = crc[i]  # crc24q_span(crc[i], crc[end - 3], length + 3), inlined
+            k = 0
+            span = length + 3
+            while span:
+                if span & 1:
+                    hi, mid, lo = shifts[k]
+                    got = hi[got >> 16] ^ mid[(got >> 8) & 0xFF] ^ lo[got & 0xFF]
+                span >>= 1
+                k += 1
+            if got ^ crc[end - 3] != (buf[end - 3] << 16) | (buf[end - 2] << 8) | buf[end - 1]:
                 self.dropped_bytes += 1
                 i += 1
                 continue
             out.append(bytes(buf[i:end]))
             i = end
         del buf[:i]
+        del crc[:i]
         self.frames += len(out)
         return out
 
@@ -249,6 +370,7 @@ class Rtcm3Framer:
         n = len(self._buf)
         self.dropped_bytes += n
         self._buf.clear()
+        del self._crc[:-1]
         return n
 
     @property
@@ -276,7 +398,9 @@ class ChunkDecoder:
     def feed(self, data: bytes) -> bytes:
         """The payload in ``data`` (and what was held back before).
 
-        :raises ProtocolError: on a malformed chunk size or separator.
+        :raises ProtocolError: on a malformed chunk size (anything but 1-8 ASCII hex
+            digits and an optional ``;extension``; a sign, ``0x``, ``_`` or space is
+            malformed), a chunk over ``MAX_CHUNK_BYTES``, or a missing separator.
         """
         self._buf += data
         out = bytearray()
@@ -303,12 +427,13 @@ class ChunkDecoder:
                 if len(buf) > 64:
                     raise ProtocolError("chunked encoding: chunk size line too long")
                 break
-            size_text = bytes(buf[:eol]).split(b";", 1)[0].strip()
-            try:
-                size = int(size_text, 16)
-            except ValueError:
-                raise ProtocolError(f"chunked encoding: bad chunk size {size_text[:16]!r}"
-                                    ) from None
+            m = _CHUNK_SIZE.fullmatch(bytes(buf[:eol]))
+            if m is None:
+                raise ProtocolError(f"chunked encoding: bad chunk size {bytes(buf[:eol])[:16]!r}")
+            size = int(m.group(1), 16)
+            if size > MAX_CHUNK_BYTES:
+                raise ProtocolError(f"chunked encoding: a chunk of {size} bytes (more than "
+                                    f"{MAX_CHUNK_BYTES})")
             del buf[:eol + 2]
             if size == 0:
                 self.done = True
@@ -331,7 +456,9 @@ class Response:
         return f"{self.protocol} {self.code or ''} {self.reason}".replace("  ", " ").strip()
 
 
-def _printable(text: str, limit: int = 100) -> str:
+def _printable(text: str, limit: int = 200) -> str:
+    """Printable ASCII, cut at ``limit``: long enough that a password or the Basic
+    credentials echoed in a status line are whole, so :func:`scrub` finds them."""
     return "".join(c if 32 <= ord(c) < 127 else "?" for c in text)[:limit]
 
 
@@ -341,17 +468,17 @@ def split_header(data: bytes) -> tuple[bytes, bytes] | None:
     NTRIP 1 casters end the header with an empty line, and some send only
     ``ICY 200 OK\\r\\n`` before the data; a v1 ``ERROR - ...`` may be one line.
     """
-    end = data.find(b"\r\n\r\n")
-    if end >= 0:
-        return data[:end], data[end + 4:]
     first_end = data.find(b"\r\n")
-    if first_end >= 0:
+    if first_end >= 0:  # first: a frame may hold a blank line (\r\n\r\n) of its own
         first = data[:first_end]
         rest = data[first_end + 2:]
         if first.startswith(b"ICY 200") and rest[:1] == b"\xd3":
             return first, rest
         if first.startswith(b"ERROR"):
             return first, rest
+    end = data.find(b"\r\n\r\n")  # the first blank line ends the header, the rest is body
+    if end >= 0:
+        return data[:end], data[end + 4:]
     if len(data) > MAX_HEADER_BYTES:
         raise ProtocolError(f"no end of the response header in {MAX_HEADER_BYTES} bytes")
     return None
@@ -367,8 +494,8 @@ def parse_response(header: bytes) -> Response:
     if first.upper().startswith("ERROR"):
         return Response("ERROR", 0, _printable(first.split("-", 1)[-1].strip()), {})
     parts = first.split(None, 2)
-    if len(parts) < 2 or not parts[1][:3].isdigit():
-        raise ProtocolError(f"not an NTRIP answer: {_printable(first, 60)!r}")
+    if len(parts) < 2 or not re.fullmatch(r"[0-9]{3}", parts[1][:3], re.ASCII):
+        raise ProtocolError(f"not an NTRIP answer: {_printable(first)!r}")
     headers: dict[str, str] = {}
     for line in lines[1:]:
         name, sep, value = line.partition(":")
@@ -376,7 +503,7 @@ def parse_response(header: bytes) -> Response:
             headers[name.strip().lower()] = value.strip()
     # pygnssutils 1.3.1's v2 data answer lacks a CRLF: "HTTP/1.1 200 OKNtrip-Version: ..."
     reason = parts[2] if len(parts) > 2 else ""
-    return Response(parts[0].upper(), int(parts[1][:3]), _printable(reason, 60), headers)
+    return Response(parts[0].upper(), int(parts[1][:3]), _printable(reason), headers)
 
 
 class Verdict(enum.Enum):
@@ -389,7 +516,9 @@ class Verdict(enum.Enum):
 
 def classify(resp: Response, body_start: bytes, mountpoint: str) -> tuple[Verdict, str]:
     """What the answer to a request for ``mountpoint`` ("" for the table) means,
-    with a message for the operator."""
+    with a message for the operator; ``body_start`` is the body's first line at
+    least (:func:`read_body_start`). A redirect or a web page is REFUSED (a retry
+    would get the same), naming what to change."""
     where = f"mountpoint {mountpoint!r}" if mountpoint else "the source table"
     if resp.protocol == "ERROR":
         return Verdict.REFUSED, f"caster refused {where}: {resp.reason or 'ERROR'}"
@@ -399,6 +528,15 @@ def classify(resp: Response, body_start: bytes, mountpoint: str) -> tuple[Verdic
                                  "check ntrip.user and the password file")
     if resp.code == 404:
         return Verdict.NO_MOUNTPOINT, f"caster has no {where} (HTTP 404)"
+    if resp.code in (301, 302, 303, 307, 308):
+        location = _printable(resp.headers.get("location", "")) or "elsewhere"
+        return Verdict.REFUSED, (f"the caster redirects {where} to {location} "
+                                 f"(HTTP {resp.code}): set host/port to it")
+    ctype = resp.headers.get("content-type", "").lower()
+    if resp.code == 200 and (ctype.startswith("text/html") or body_start.lstrip()[:14].lower()
+                             .startswith((b"<!doctype html", b"<html"))):
+        return Verdict.REFUSED, (f"the caster answered {where} with a web page (HTTP 200, "
+                                 "text/html), not NTRIP: check host, port and tls")
     is_table = (resp.protocol == "SOURCETABLE"
                 or resp.headers.get("content-type", "").lower().startswith("gnss/sourcetable")
                 or body_start.lstrip().startswith(SOURCETABLE_PREFIXES))
@@ -415,13 +553,19 @@ def classify(resp: Response, body_start: bytes, mountpoint: str) -> tuple[Verdic
     return Verdict.FAILED, f"caster answered {resp.status_line!r} for {where}"
 
 
+def bare_host(host: str) -> str:
+    """The host to resolve and connect to: an IPv6 literal without its brackets."""
+    return host[1:-1] if host.startswith("[") and host.endswith("]") else host
+
+
 def build_request(host: str, port: int, version: int, mountpoint: str, user: str,
                   secret: Secret | None, gga: bytes | None) -> bytes:
     """The GET for ``mountpoint`` ("" for the source table), with Basic auth and,
     when given, the GGA (v2: the ``Ntrip-GGA`` header; v1: the line after the
     request, as BKG's ntripclient sends it)."""
+    name = f"[{bare_host(host)}]" if ":" in host else host  # an IPv6 literal in brackets
     lines = [f"GET /{mountpoint} HTTP/1.{1 if version == 2 else 0}",
-             f"Host: {host}:{port}" if version == 2 else f"Host: {host}",
+             f"Host: {name}:{port}" if version == 2 else f"Host: {name}",
              f"User-Agent: {USER_AGENT}"]
     if version == 2:
         lines.append("Ntrip-Version: Ntrip/2.0")
@@ -529,11 +673,15 @@ class NtripMachine:
 
     The shell asks :meth:`tick` what to do, and reports what happened with
     :meth:`connecting`, :meth:`accepted`, :meth:`frame`, :meth:`refused` and
-    :meth:`lost`. A connection silent (no complete frame) for ``stall_timeout_s``
-    is STALLED; for ``STALL_DROP_FACTOR`` times that, :meth:`tick` says DROP.
-    The back-off exponent resets only after a connection that streamed frames
-    for at least ``backoff_max_s``, so a caster that accepts and drops at once
-    still sees growing waits.
+    :meth:`lost`. Two things are told apart: frames *received* from the caster
+    (:meth:`received`: the caster is alive) and frames *written* to the receiver
+    (:meth:`frame`: the port is alive). A connection that received no complete
+    frame for ``stall_timeout_s`` is STALLED; for ``STALL_DROP_FACTOR`` times
+    that, :meth:`tick` says DROP; a receiver that takes no writes (unplugged)
+    never drops a healthy caster. ``age_s`` is since the last observation frame
+    written. The back-off exponent resets only after a connection that received
+    frames for at least ``backoff_max_s``, so a caster that accepts and drops at
+    once still sees growing waits.
     """
 
     def __init__(self, timing: Timing, now_ns: int, rng: random.Random | None = None) -> None:
@@ -550,12 +698,17 @@ class NtripMachine:
         self.rtcm_bytes = 0
         self.dropped_bytes = 0
         self.write_errors = 0
+        self.protocol_errors = 0  # connections dropped for an answer that is not NTRIP
         self.frame_types: collections.Counter[int] = collections.Counter()
-        self.last_frame_ns: int | None = None
+        self.last_frame_ns: int | None = None  # the last observation frame written
         self.delays_s: collections.deque[float] = collections.deque(maxlen=TRANSITIONS_KEPT)
         self._accepted_ns = now_ns
-        self._conn_frames = 0
-        self._window: collections.deque[tuple[int, int]] = collections.deque()
+        self._conn_frames = 0  # frames received on this connection
+        self._last_rx_ns = now_ns  # the last frame received from the caster
+        # bytes forwarded per second, a ring of RATE_WINDOW_S buckets: O(1) a frame,
+        # O(RATE_WINDOW_S) a status, however many frames a caster sends
+        self._window = [0] * RATE_WINDOW_S
+        self._window_s = [-1] * RATE_WINDOW_S  # the second (now_ns // 1e9) of each bucket
         self.transitions: collections.deque[tuple[int, CorrectionState, str]] = (
             collections.deque(maxlen=TRANSITIONS_KEPT))
         self._set(now_ns, CorrectionState.CONNECTING, "starting")
@@ -584,23 +737,52 @@ class NtripMachine:
         self._conn_frames = 0
         self._set(now_ns, CorrectionState.STREAMING, message)
 
-    def frame(self, now_ns: int, frame: bytes) -> None:
-        """A whole frame was written to the receiver."""
-        self.frames += 1
+    def received(self, now_ns: int) -> None:
+        """A whole CRC-valid frame came from the caster (the caster is alive, whether
+        or not the receiver's port takes it): what the stall logic and the back-off
+        reset count."""
         self._conn_frames += 1
-        self.rtcm_bytes += len(frame)
-        self.frame_types[rtcm3_type(frame)] += 1
-        self.last_frame_ns = now_ns
-        self._window.append((now_ns, len(frame)))
-        self._prune(now_ns)
+        self._last_rx_ns = now_ns
         if self.state is CorrectionState.STALLED:
             self._set(now_ns, CorrectionState.STREAMING, "streaming again")
 
-    def write_failed(self) -> None:
+    def frame(self, now_ns: int, frame: bytes) -> None:
+        """A whole frame was written to the receiver; only an observation frame
+        (:data:`OBSERVATION_TYPES`) makes ``age_s`` young."""
+        self.frames += 1
+        self.rtcm_bytes += len(frame)
+        kind = rtcm3_type(frame)
+        self.frame_types[kind] += 1
+        if kind in OBSERVATION_TYPES:
+            self.last_frame_ns = now_ns
+        sec = now_ns // 1_000_000_000
+        k = sec % RATE_WINDOW_S
+        if self._window_s[k] != sec:
+            self._window_s[k] = sec
+            self._window[k] = 0
+        self._window[k] += len(frame)
+
+    def write_failed(self, now_ns: int = 0) -> None:
         self.write_errors += 1
 
     def dropped(self, n_bytes: int) -> None:
         self.dropped_bytes += n_bytes
+
+    def dropped_at(self, now_ns: int, n_bytes: int) -> None:
+        self.dropped(n_bytes)
+
+    def stopped(self, now_ns: int) -> None:
+        """The client was stopped: OFF until :meth:`restart`."""
+        self._set(now_ns, CorrectionState.OFF, "stopped")
+
+    def restart(self, now_ns: int) -> None:
+        """A clean start (the client started again): connect now, no back-off, no
+        refusal; the counters and the last frame's time (``age_s``) are kept."""
+        self.failures = 0
+        self._connect_due = True
+        self.next_connect_ns = now_ns
+        self._conn_frames = 0
+        self._set(now_ns, CorrectionState.CONNECTING, "starting")
 
     def refused(self, now_ns: int, message: str) -> None:
         self._set(now_ns, CorrectionState.REFUSED, message)
@@ -624,7 +806,7 @@ class NtripMachine:
 
     def tick(self, now_ns: int) -> Action:
         st = self.state
-        if st is CorrectionState.REFUSED:
+        if st in (CorrectionState.REFUSED, CorrectionState.OFF):
             return Action.IDLE
         if st is CorrectionState.BACKOFF:
             return Action.CONNECT if now_ns >= self.next_connect_ns else Action.WAIT
@@ -639,8 +821,8 @@ class NtripMachine:
         if self.state not in (CorrectionState.STREAMING, CorrectionState.STALLED):
             return 0.0
         since = self._accepted_ns
-        if self._conn_frames and self.last_frame_ns is not None:
-            since = max(since, self.last_frame_ns)
+        if self._conn_frames:
+            since = max(since, self._last_rx_ns)
         silent_s = (now_ns - since) / 1e9
         if silent_s > self.t.stall_timeout_s and self.state is CorrectionState.STREAMING:
             self._set(now_ns, CorrectionState.STALLED,
@@ -653,18 +835,13 @@ class NtripMachine:
             return max(0.0, (self.next_connect_ns - now_ns) / 1e9)
         return IO_TICK_S
 
-    def _prune(self, now_ns: int) -> None:
-        horizon = now_ns - int(RATE_WINDOW_S * 1e9)
-        w = self._window
-        while w and w[0][0] <= horizon:
-            w.popleft()
-
     def status(self, now_ns: int) -> CorrectionStatus:
-        self._prune(now_ns)
         self._silent_s(now_ns)
         age = (math.inf if self.last_frame_ns is None
                else max(0.0, (now_ns - self.last_frame_ns) / 1e9))
-        rate = sum(n for _, n in self._window) / RATE_WINDOW_S
+        sec = now_ns // 1_000_000_000
+        rate = sum(n for n, at in zip(self._window, self._window_s, strict=True)
+                   if sec - RATE_WINDOW_S < at <= sec) / RATE_WINDOW_S
         return CorrectionStatus(t_ns=now_ns, state=self.state, age_s=age, bytes_per_s=rate,
                                 frames=self.frames,
                                 reconnects=max(0, self.accepted_count - 1),
@@ -673,7 +850,8 @@ class NtripMachine:
     def counters(self) -> dict[str, int]:
         return {"attempts": self.attempts, "accepted": self.accepted_count,
                 "frames": self.frames, "rtcm_bytes": self.rtcm_bytes,
-                "dropped_bytes": self.dropped_bytes, "write_errors": self.write_errors}
+                "dropped_bytes": self.dropped_bytes, "write_errors": self.write_errors,
+                "protocol_errors": self.protocol_errors}
 
 
 # --------------------------------------------------------------------------- sockets
@@ -709,6 +887,48 @@ def _wait_io(sock: socket.socket, write: bool, deadline: float, stop: threading.
             return
 
 
+def resolve(host: str, port: int, deadline: float, stop: threading.Event
+            ) -> list[tuple[int, int, int, str, tuple[object, ...]]]:
+    """``getaddrinfo`` for a TCP connection, given up when ``stop`` is set or at
+    ``deadline``: a name is resolved on a short-lived daemon thread of its own (the
+    C resolver cannot be interrupted; a dead DNS server blocks it for ~10 s), which
+    is abandoned then and ends when the resolver gives up. An address is not looked up.
+
+    :raises Unreachable: naming the host, port and the reason.
+    """
+    where = f"{host}:{port}"
+    try:
+        ipaddress.ip_address(host)
+        numeric = True
+    except ValueError:
+        numeric = False
+    box: dict[str, object] = {}
+    done = threading.Event()
+
+    def lookup() -> None:
+        try:
+            box["infos"] = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+        except OSError as exc:
+            box["error"] = exc
+        except Exception as exc:  # a bad name (UnicodeError ...) as well
+            box["error"] = OSError(str(exc))
+        done.set()
+
+    if numeric:
+        lookup()
+    else:
+        threading.Thread(target=lookup, name="ntrip-resolve", daemon=True).start()
+    while not done.wait(IO_TICK_S):
+        if stop.is_set():
+            raise Unreachable(f"caster {where}: stopped while resolving")
+        if time.monotonic() > deadline:
+            raise Unreachable(f"caster {where}: cannot resolve: no answer in time")
+    err = box.get("error")
+    if isinstance(err, OSError):
+        raise Unreachable(f"caster {where}: cannot resolve: {err.strerror or err}")
+    return box["infos"]  # type: ignore[return-value]
+
+
 def open_socket(host: str, port: int, tls: bool, timeout_s: float,
                 stop: threading.Event | None = None,
                 ssl_context: ssl.SSLContext | None = None) -> socket.socket:
@@ -720,10 +940,7 @@ def open_socket(host: str, port: int, tls: bool, timeout_s: float,
     stop = stop or threading.Event()
     deadline = time.monotonic() + timeout_s
     where = f"{host}:{port}"
-    try:
-        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
-    except OSError as exc:
-        raise Unreachable(f"caster {where}: cannot resolve: {exc.strerror or exc}") from None
+    infos = resolve(host, port, deadline, stop)
     last: str = "no address"
     for family, kind, proto, _name, addr in infos:
         sock = socket.socket(family, kind, proto)
@@ -795,6 +1012,37 @@ def read_response(sock: socket.socket, deadline: float, stop: threading.Event,
         data += chunk
 
 
+def _classifiable(resp: Response, body: bytes) -> bool:
+    """Enough of the body is here for :func:`classify`: a 200 that its header does
+    not explain needs the body's first line (a source table or a web page after
+    ``ICY 200 OK``?), its first 16 bytes, or an RTCM3 preamble."""
+    ctype = resp.headers.get("content-type", "").lower()
+    if (resp.code != 200 or resp.protocol in ("SOURCETABLE", "ERROR")
+            or ctype.startswith(("gnss/sourcetable", "text/html"))):
+        return True
+    b = body.lstrip()
+    return b[:1] == b"\xd3" or len(b) >= BODY_PEEK_BYTES or b"\n" in b
+
+
+def read_body_start(sock: socket.socket, resp: Response, body: bytes,
+                    decode: Callable[[bytes], bytes], deadline: float,
+                    stop: threading.Event) -> bytes:
+    """``body`` (decoded), with more read until :func:`_classifiable`, for at most
+    ``BODY_PEEK_S`` (or ``deadline``): the verdict must not depend on how TCP cut the
+    answer. A stream that says nothing yet is taken as a stream (the stall logic
+    watches it)."""
+    end = min(deadline, time.monotonic() + BODY_PEEK_S)
+    while not _classifiable(resp, body) and time.monotonic() < end and not stop.is_set():
+        try:
+            chunk = sock.recv(RECV_BYTES)
+        except (TimeoutError, ssl.SSLWantReadError):
+            continue
+        if not chunk:
+            break
+        body += decode(chunk)
+    return body
+
+
 def _body_reader(resp: Response) -> Callable[[bytes], bytes]:
     if "chunked" in resp.headers.get("transfer-encoding", "").lower():
         return ChunkDecoder().feed
@@ -810,18 +1058,19 @@ def fetch_sourcetable(s: NtripSettings, secret: Secret | None,
     :raises ProtocolError: the answer was not a source table.
     """
     stop = stop or threading.Event()
-    sock = open_socket(s.host, s.port, use_tls(s), s.connect_timeout_s, stop)
+    sock = open_socket(bare_host(s.host), s.port, use_tls(s), s.connect_timeout_s, stop)
     deadline = time.monotonic() + s.connect_timeout_s
     try:
         sock.sendall(build_request(s.host, s.port, s.version, "", s.user, secret, None))
         resp, rest = read_response(sock, deadline, stop, time.monotonic)
-        verdict, message = classify(resp, rest, "")
+        decode = _body_reader(resp)
+        body_start = read_body_start(sock, resp, decode(rest), decode, deadline, stop)
+        verdict, message = classify(resp, body_start, "")
         if verdict in (Verdict.REFUSED, Verdict.NO_MOUNTPOINT):
             raise Refused(message, verdict)
         if verdict is not Verdict.SOURCETABLE:
             raise ProtocolError(message)
-        decode = _body_reader(resp)
-        body = bytearray(decode(rest))
+        body = bytearray(body_start)
         while b"ENDSOURCETABLE" not in body and len(body) < MAX_SOURCETABLE_BYTES:
             if time.monotonic() > deadline + s.stall_timeout_s:
                 raise Unreachable(f"caster {s.host}:{s.port}: the source table did not end")
@@ -874,8 +1123,10 @@ class NtripClient:
         self.framer = Rtcm3Framer()
         self.gga_sent = 0
         self.refusal: Verdict | None = None  # why the caster refused, once it did
-        self._stop = threading.Event()
+        self._stop = threading.Event()  # the running thread's (each start has its own)
         self._thread: threading.Thread | None = None
+        self._gen = 0  # bumped by start() and stop(): an older thread's events are ignored
+        self.stale_threads = 0  # starts that found the last thread still alive
 
     def __repr__(self) -> str:
         s = self.settings
@@ -886,10 +1137,8 @@ class NtripClient:
         return self.clock.monotonic_ns()
 
     def _scrub(self, text: str) -> str:
-        """Never a password in a message, even one a caster echoed."""
-        if self._secret is not None and self._secret.reveal() and self._secret.reveal() in text:
-            return text.replace(self._secret.reveal(), "***")
-        return text
+        """Never a password in a message, even one a caster echoed (:func:`scrub`)."""
+        return scrub(text, self.settings.user, self._secret)
 
     # the loop's side ----------------------------------------------------------
 
@@ -912,8 +1161,23 @@ class NtripClient:
             return list(self.machine.transitions)
 
     def start(self) -> None:
-        if self._thread is not None and self._thread.is_alive():
-            return
+        """Start the thread, from a clean state (after :meth:`stop` too: a new
+        connection, the back-off and a refusal forgotten). A thread of an earlier
+        start that has not ended yet (it did not stop in time) is left to end on its
+        own: its events are of an old generation and ignored, and it is logged and
+        counted (``stale_threads``)."""
+        old = self._thread
+        if old is not None and old.is_alive():
+            if not self._stop.is_set():
+                return  # running
+            self.stale_threads += 1
+            log.warning("ntrip: the client thread of the last start has not ended yet; "
+                        "starting a new one (the old one's events are ignored)")
+        with self._lock:
+            self._gen += 1
+            gen = self._gen
+            self.refusal = None
+            self.machine.restart(self._now())
         if self._secret is None:
             try:
                 self._secret = read_password_file(self.settings.password_file)
@@ -922,13 +1186,19 @@ class NtripClient:
                 with self._lock:
                     self.machine.refused(self._now(), str(exc))
                 return
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name="ntrip-client", daemon=True)
+        self._stop = stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, args=(stop, gen),
+                                        name="ntrip-client", daemon=True)
         self._thread.start()
 
     def stop(self, timeout_s: float = JOIN_TIMEOUT_S) -> bool:
-        """Stop the thread; True when it ended within ``timeout_s``."""
+        """Stop the thread; True when it ended within ``timeout_s``. The state is
+        OFF ("stopped") at once, whether or not the thread has ended: what it does
+        from now on is ignored."""
         self._stop.set()
+        with self._lock:
+            self._gen += 1
+            self.machine.stopped(self._now())
         t = self._thread
         if t is None:
             return True
@@ -937,48 +1207,67 @@ class NtripClient:
 
     # the thread ---------------------------------------------------------------
 
-    def _event(self, fn: Callable[..., object], *args: object) -> None:
+    def _event(self, gen: int, fn: Callable[..., object], *args: object) -> None:
+        """``fn(now, *args)`` on the machine, unless ``gen`` is an old thread's."""
         with self._lock:
-            fn(self._now(), *args)
+            if gen == self._gen:
+                fn(self._now(), *args)
 
-    def _run(self) -> None:
+    def _run(self, stop: threading.Event, gen: int) -> None:
         s = self.settings
-        while not self._stop.is_set():
+        while not stop.is_set():
             with self._lock:
+                if gen != self._gen:
+                    return
                 now = self._now()
                 action = self.machine.tick(now)
                 wait = self.machine.wait_s(now)
             if action is Action.IDLE:
                 return
-            if action is not Action.CONNECT:
-                self._stop.wait(min(max(wait, 0.001), IO_TICK_S * 4))
+            if action is Action.WAIT:
+                stop.wait(min(max(wait, 0.001), IO_TICK_S * 4))
+                continue
+            if action is Action.DROP:  # no connection is open here: count it as lost
+                self._event(gen, self.machine.lost, "connection dropped")
                 continue
             gga = self._gga() if s.gga_interval_s > 0 else None  # 0: never uploaded
             if s.gga_interval_s > 0 and gga is None:
-                self._event(self.machine.waiting, "waiting for the receiver's first GGA "
+                self._event(gen, self.machine.waiting, "waiting for the receiver's first GGA "
                             "(gga_interval_s > 0: the caster needs the position)")
-                self._stop.wait(IO_TICK_S)
+                stop.wait(IO_TICK_S)
                 continue
-            self._event(self.machine.connecting, f"connecting to {s.host}:{s.port}")
+            if stop.is_set():  # stopped while the GGA source was asked
+                break
+            self._event(gen, self.machine.connecting, f"connecting to {s.host}:{s.port}")
             try:
-                self._session(gga)
+                self._session(gga, stop, gen)
             except Refused as exc:
-                self.refusal = exc.verdict
                 msg = self._scrub(str(exc))
                 log.error("ntrip: %s", msg)
-                self._event(self.machine.refused, msg)
+                with self._lock:
+                    if gen == self._gen:
+                        self.refusal = exc.verdict
+                        self.machine.refused(self._now(), msg)
                 return
-            except (OSError, ProtocolError, ValueError) as exc:
-                if self._stop.is_set():
+            except Exception as exc:  # OSError, ProtocolError, or a bug: nothing a
+                # caster sends may end the corrections for good
+                if stop.is_set():
                     break
                 msg = self._scrub(str(exc) or type(exc).__name__)
+                if not isinstance(exc, (OSError, ValueError)):
+                    msg = f"{type(exc).__name__}: {msg}"
+                    log.error("ntrip: unexpected %s", msg)
                 with self._lock:
+                    if gen != self._gen:
+                        return
+                    if not isinstance(exc, OSError):
+                        self.machine.protocol_errors += 1
                     delay = self.machine.lost(self._now(), msg)
                 log.warning("ntrip: %s; reconnecting in %.1f s", msg, delay)
 
-    def _session(self, gga: bytes | None) -> None:
+    def _session(self, gga: bytes | None, stop: threading.Event, gen: int) -> None:
         s = self.settings
-        sock = open_socket(s.host, s.port, use_tls(s), s.connect_timeout_s, self._stop,
+        sock = open_socket(bare_host(s.host), s.port, use_tls(s), s.connect_timeout_s, stop,
                            self._ssl_context)
         try:
             deadline = time.monotonic() + s.connect_timeout_s
@@ -988,21 +1277,24 @@ class NtripClient:
             if gga is not None:
                 self.gga_sent += 1
             gga_at = time.monotonic()
-            resp, rest = read_response(sock, deadline, self._stop, time.monotonic)
-            verdict, message = classify(resp, rest, s.mountpoint)
+            resp, rest = read_response(sock, deadline, stop, time.monotonic)
+            decode = _body_reader(resp)
+            body_start = read_body_start(sock, resp, decode(rest), decode, deadline, stop)
+            verdict, message = classify(resp, body_start, s.mountpoint)
             if verdict in (Verdict.REFUSED, Verdict.NO_MOUNTPOINT):
                 raise Refused(message, verdict)
             if verdict is not Verdict.STREAM:
                 raise ProtocolError(message)
             partial = self.framer.reset()  # the last connection's unfinished frame
-            with self._lock:
-                self.machine.dropped(partial)
-            self._event(self.machine.accepted, f"{message} from {s.host}:{s.port}")
+            self._event(gen, self.machine.dropped_at, partial)
+            message = self._scrub(message)
+            self._event(gen, self.machine.accepted, f"{message} from {s.host}:{s.port}")
             log.info("ntrip: %s from %s:%d", message, s.host, s.port)
-            decode = _body_reader(resp)
-            self._forward(decode(rest))
-            while not self._stop.is_set():
+            self._forward(body_start, gen)
+            while not stop.is_set():
                 with self._lock:
+                    if gen != self._gen:
+                        return
                     action = self.machine.tick(self._now())
                 if action is Action.DROP:
                     raise OSError(f"no RTCM3 frame for {STALL_DROP_FACTOR * s.stall_timeout_s:g}"
@@ -1021,26 +1313,26 @@ class NtripClient:
                     continue
                 if not chunk:
                     raise OSError("the caster closed the connection")
-                self._forward(decode(chunk))
+                self._forward(decode(chunk), gen)
         finally:
             with contextlib.suppress(OSError):
                 sock.close()
 
-    def _forward(self, data: bytes) -> None:
-        if not data:
+    def _forward(self, data: bytes, gen: int) -> None:
+        if not data or gen != self._gen:
             return
         before = self.framer.dropped_bytes
         frames = self.framer.feed(data)
         dropped = self.framer.dropped_bytes - before
         if dropped:
-            with self._lock:
-                self.machine.dropped(dropped)
+            self._event(gen, self.machine.dropped_at, dropped)
         for f in frames:
+            self._event(gen, self.machine.received)
             try:
                 self._sink(f)
             except OSError as exc:
-                with self._lock:
-                    self.machine.write_failed()
-                log.debug("ntrip: writing a frame to the receiver failed: %s", exc)
+                self._event(gen, self.machine.write_failed)
+                log.debug("ntrip: writing a frame to the receiver failed: %s",
+                          self._scrub(str(exc)))
                 continue
-            self._event(self.machine.frame, f)
+            self._event(gen, self.machine.frame, f)

@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import io
 import logging
+import math
 import os
 import queue
 import random
@@ -175,6 +176,66 @@ class RecordingCaster:
         self.close()
 
 
+class ScriptedCaster:
+    """A hostile or odd caster on 127.0.0.1: ``handler(conn, request)`` answers each
+    connection (on its own thread) as the test scripts it."""
+
+    def __init__(self, handler: Callable[[socket.socket, bytes], object]) -> None:
+        self.sock = socket.create_server(("127.0.0.1", 0))
+        self.port = int(self.sock.getsockname()[1])
+        self.handler = handler
+        self.requests: list[bytes] = []
+        self.accepts = 0
+        self.stopped = threading.Event()
+        threading.Thread(target=self._run, daemon=True).start()
+
+    def _run(self) -> None:
+        self.sock.settimeout(0.05)
+        while not self.stopped.is_set():
+            try:
+                conn, _ = self.sock.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            self.accepts += 1
+            threading.Thread(target=self._serve, args=(conn,), daemon=True).start()
+
+    def _serve(self, conn: socket.socket) -> None:
+        with conn, contextlib.suppress(OSError):
+            conn.settimeout(2.0)
+            req = b""
+            while b"\r\n\r\n" not in req:
+                got = conn.recv(4096)
+                if not got:
+                    return
+                req += got
+            self.requests.append(req)
+            self.handler(conn, req)
+
+    def until_stopped(self, conn: socket.socket, every_s: float, data: bytes) -> None:
+        """Send ``data`` every ``every_s`` until the test ends (a live stream)."""
+        while not self.stopped.wait(every_s):
+            conn.sendall(data)
+
+    def close(self) -> None:
+        self.stopped.set()
+        self.sock.close()
+
+    def __enter__(self) -> ScriptedCaster:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def rtcm_frame(msg_type: int, n_payload: int = 20) -> bytes:
+    """A CRC-valid RTCM3 frame of message ``msg_type`` (its payload zero-padded)."""
+    payload = bytes([msg_type >> 4, (msg_type & 0xF) << 4]) + bytes(max(0, n_payload - 2))
+    body = bytes([0xD3, len(payload) >> 8, len(payload) & 0xFF]) + payload
+    return body + ntrip.crc24q(body).to_bytes(3, "big")
+
+
 @pytest.fixture
 def caster() -> Iterator[Caster]:
     with Caster() as c:
@@ -312,6 +373,37 @@ def test_framer_drops_a_corrupted_frame_and_keeps_the_next() -> None:
     assert fr.feed(frames[2][9:] + frames[3]) == [frames[3]]  # never spliced together
 
 
+def test_the_framer_costs_linear_work_on_false_candidates() -> None:
+    rng = random.Random(3)
+    for _ in range(200):  # the CRC of any span from the running CRCs at its ends
+        data = rng.randbytes(rng.randrange(0, 1100))
+        i = rng.randrange(0, len(data) + 1)
+        j = rng.randrange(i, len(data) + 1)
+        assert ntrip.crc24q_span(ntrip.crc24q(data[:i]), ntrip.crc24q(data[:j]),
+                                 j - i) == ntrip.crc24q(data[i:j])
+    valid = b"".join(rtcm_frame(1077, 200) for _ in range(150))  # 31 kB
+    evil = b"\xd3\x03\xff" * (len(valid) // 3)  # a candidate of 1023 bytes every 3 bytes
+
+    def cost(data: bytes) -> float:
+        best = math.inf
+        for _ in range(3):
+            fr = ntrip.Rtcm3Framer()
+            t0 = time.perf_counter()
+            for i in range(0, len(data), 4096):
+                fr.feed(data[i:i + 4096])
+            best = min(best, time.perf_counter() - t0)
+        return best / len(data)
+
+    v, e = cost(valid), cost(evil)
+    print(f"framer: valid {1e-6 / v:.2f} MB/s, D3 03 FF {1e-6 / e:.2f} MB/s ({e / v:.1f} x)")
+    assert e < 20 * v  # ~6 x here; checking each candidate's 1026 bytes was ~150 x
+    # a stray candidate holds a valid frame back until it is complete (1029 bytes)
+    fr = ntrip.Rtcm3Framer()
+    good = rtcm_frame(1005, 19)
+    assert fr.feed(b"\xd3\x03\xff" + good) == [] and fr.pending == 3 + len(good)
+    assert fr.feed(bytes(1029 - 3 - len(good))) == [good]
+
+
 def test_chunked_decoding_in_any_split() -> None:
     body = b"".join(f"{len(p):x}\r\n".encode() + p + b"\r\n"
                     for p in (b"\xd3\x00\x13abc", b"x" * 300, b"z")) + b"0\r\n\r\n"
@@ -327,6 +419,31 @@ def test_chunked_decoding_in_any_split() -> None:
         assert out == b"\xd3\x00\x13abc" + b"x" * 300 + b"z" and dec.done
     with pytest.raises(ntrip.ProtocolError):
         ntrip.ChunkDecoder().feed(b"zz\r\n")
+
+
+@pytest.mark.parametrize("size", [b"-1", b"-0", b"+5", b"0x5", b"1_0", b" 5", b"5 ", b"\xd9\xa5",
+                                  b"", b";x", b"123456789", b"FFFFFFFF", b"10001"])
+def test_a_chunk_size_is_strict_hex_and_bounded(size: bytes) -> None:
+    dec = ntrip.ChunkDecoder()
+    with pytest.raises(ntrip.ProtocolError, match="chunk"):
+        dec.feed(size + b"\r\nHELLO\r\n3\r\nXYZ\r\n0\r\n\r\n")
+
+
+def test_a_chunk_size_may_have_an_extension_and_leading_zeros() -> None:
+    assert ntrip.ChunkDecoder().feed(b"05;name=v\r\nHELLO\r\n0\r\n\r\n") == b"HELLO"
+    assert ntrip.ChunkDecoder().feed(b"a\r\n0123456789\r\n") == b"0123456789"
+
+
+def test_a_bad_chunk_drops_the_connection_and_is_counted(pwfile: Path,
+                                                        stack: contextlib.ExitStack) -> None:
+    c = stack.enter_context(ScriptedCaster(lambda conn, req: (conn.sendall(
+        b"HTTP/1.1 200 OK\r\nContent-Type: gnss/data\r\nTransfer-Encoding: chunked\r\n\r\n"
+        + b"-1\r\n" + rtcm_frame(1077)), c.stopped.wait(2))))
+    cl = ntrip.NtripClient(ntrip_settings(c.port, pwfile), MonotonicClock(), lambda f: None)
+    cl.start()
+    stack.callback(cl.stop)
+    assert wait_for(lambda: cl.counters()["protocol_errors"] >= 1, 2.0)
+    assert "bad chunk size" in cl.status().message and cl.counters()["frames"] == 0
 
 
 @pytest.mark.parametrize(("answer", "mount", "verdict", "words"), [
@@ -356,6 +473,60 @@ def test_what_an_answer_means(answer: bytes, mount: str, verdict: ntrip.Verdict,
 def test_a_v1_icy_answer_with_one_crlf_then_data() -> None:
     assert ntrip.split_header(b"ICY 200 OK\r\n\xd3\x00") == (b"ICY 200 OK", b"\xd3\x00")
     assert ntrip.split_header(b"ICY 200 OK\r\n") is None  # more may follow
+
+
+@pytest.mark.parametrize("header", [b"HTTP/1.1 \xb200 OK", b"ICY \xb9\xb2\xb3", b"HTTP/1.1 2 OK",
+                                    b"HTTP/1.1", b"\xff\xfe"])
+def test_a_status_line_is_ascii_or_a_protocol_error(header: bytes) -> None:
+    with pytest.raises(ntrip.ProtocolError, match="not an NTRIP answer"):
+        ntrip.parse_response(header)
+
+
+def test_the_header_ends_at_the_first_blank_line_and_a_frame_keeps_its_own() -> None:
+    frame = rtcm_frame(1077, 4)[:5] + b"\r\n\r\n" + bytes(10)
+    body = bytes([0xD3, 0, len(frame) - 3]) + frame[3:]
+    first = body + ntrip.crc24q(body).to_bytes(3, "big")  # holds a \r\n\r\n of its own
+    second = rtcm_frame(1005)
+    assert ntrip.split_header(b"ICY 200 OK\r\n" + first + second) == (b"ICY 200 OK",
+                                                                         first + second)
+    assert ntrip.Rtcm3Framer().feed(first + second) == [first, second]
+    head = b"HTTP/1.1 200 OK\r\nContent-Type: gnss/data"
+    assert ntrip.split_header(head + b"\r\n\r\n" + first) == (head, first)
+
+
+def test_host_port_and_gga_are_checked(tmp_path: Path, capsys: pytest.CaptureFixture[str]
+                                       ) -> None:
+    from pipeline.cli import main
+
+    def problems(**kw: object) -> list[str]:
+        base: dict[str, object] = dict(host="caster.example.net", mountpoint="M", user="u",
+                                       password_file=Path("/x"))
+        return [k for k, _ in NtripSettings(**{**base, **kw}).check()]  # type: ignore[arg-type]
+
+    assert problems(host="caster.example.net:2101") == ["host"]
+    assert problems(host="[caster]") == ["host"] and problems(host="1.2.3.4:80") == ["host"]
+    assert problems(host="2001:db8::1") == [] and problems(host="[2001:db8::1]") == []
+    assert problems(port=0) == ["port"] and problems(port=65536) == ["port"]
+    assert problems(port=1) == problems(port=65535) == []
+    for v in (1, 2):
+        req = ntrip.build_request("[2001:db8::1]", 2101, v, "M", "u", None, None)
+        assert (b"Host: [2001:db8::1]:2101\r\n" if v == 2 else b"Host: [2001:db8::1]\r\n") in req
+    assert b"Host: [::1]:2101\r\n" in ntrip.build_request("::1", 2101, 2, "M", "u", None, None)
+    pw = tmp_path / "pw"
+    pw.write_text("x")
+    pw.chmod(0o600)
+    flags = ["gnss", "--ntrip", "--caster", "127.0.0.1", "--user", "u", "--password-file",
+             str(pw)]
+    for port in ("0", "65536", "x"):
+        with pytest.raises(SystemExit) as info:
+            main([*flags, "--caster-port", port, "--sourcetable"])
+        assert info.value.code == 2
+        assert "TCP port" in capsys.readouterr().err or port == "x"
+    assert main([*flags, "--caster", "h:2101", "--sourcetable"]) == 2
+    assert "without ':port'" in capsys.readouterr().err
+    rc = main([*flags, "--caster-port", "1", "--mountpoint", "M", "--out",
+               str(tmp_path / "o"), "--gga", "$GPGGA,12\u00b03*00"])
+    assert rc == 2 and "--gga must be" in capsys.readouterr().err
 
 
 def test_requests_v1_and_v2() -> None:
@@ -409,7 +580,8 @@ def test_machine_on_an_injected_clock() -> None:
     m.connecting(0)
     assert m.status(0).state is CorrectionState.CONNECTING
     m.accepted(1 * s, "ok")
-    frame = pyrtcm_frames(capture("rtcm3.log"))[0]
+    frame = rtcm_frame(1077, 40)  # an observation frame: it makes age_s young
+    m.received(1 * s)
     m.frame(1 * s, frame)
     st = m.status(2 * s)
     assert (st.state, st.age_s, st.frames, st.bytes_per_s) == (
@@ -426,6 +598,84 @@ def test_machine_on_an_injected_clock() -> None:
     assert m.tick(int(5.1 * s) + int(delay * s)) is ntrip.Action.CONNECT
     m.refused(20 * s, "login refused")
     assert m.tick(10_000 * s) is ntrip.Action.IDLE and m.lost(21 * s, "x") == 0.0
+
+
+def test_only_observation_frames_make_the_corrections_fresh() -> None:
+    s = 1_000_000_000
+    assert {1001, 1004, 1009, 1012, 1071, 1077, 1087, 1097, 1127, 1131, 1137
+            } <= ntrip.OBSERVATION_TYPES
+    assert not {1005, 1006, 1008, 1013, 1019, 1029, 1033, 1070, 1078, 1080, 1138, 1230,
+                4072} & ntrip.OBSERVATION_TYPES
+    t = ntrip.Timing(connect_timeout_s=1, stall_timeout_s=2, backoff_min_s=1, backoff_max_s=8)
+    m = ntrip.NtripMachine(t, 0, random.Random(1))
+    m.connecting(0)
+    m.accepted(0, "ok")
+    for i, kind in enumerate((1005, 1006, 1033, 1230, 1029, 1019)):  # forwarded, not fresh
+        m.received(i * s // 10)
+        m.frame(i * s // 10, rtcm_frame(kind))
+    st = m.status(s)
+    assert st.age_s == float("inf") and st.frames == 6 and st.state is CorrectionState.STREAMING
+    m.frame(s, rtcm_frame(1077))
+    m.frame(2 * s, rtcm_frame(1005))
+    assert m.status(3 * s).age_s == 2.0  # since the 1077, not the 1005
+    # an empty frame (CRC-valid, no message number) is dropped and counted, never forwarded
+    empty = b"\xd3\x00\x00" + ntrip.crc24q(b"\xd3\x00\x00").to_bytes(3, "big")
+    fr = ntrip.Rtcm3Framer()
+    assert fr.feed(empty * 3 + rtcm_frame(1074)) == [rtcm_frame(1074)]
+    assert fr.dropped_bytes == 18
+
+
+def test_the_rate_window_is_bounded_however_many_frames() -> None:
+    s = 1_000_000_000
+    t = ntrip.Timing(connect_timeout_s=1, stall_timeout_s=2, backoff_min_s=1, backoff_max_s=8)
+    m = ntrip.NtripMachine(t, 0, random.Random(1))
+    m.accepted(0, "ok")
+    empty6 = rtcm_frame(1005, 2)  # 8 bytes: a flood of tiny frames
+    n = 60_000
+    for i in range(n):  # 60 000 frames over 6 s
+        m.frame(i * (6 * s // n), empty6)
+    assert len(m._window) == ntrip.RATE_WINDOW_S  # one bucket a second, not one a frame
+    t0 = time.perf_counter()
+    for _ in range(100):
+        st = m.status(6 * s)
+    per_call = (time.perf_counter() - t0) / 100
+    assert per_call < 0.0005, per_call
+    # the buckets of seconds 2..6 are the window at 6.0 s: 2..5 full (10 000 frames of
+    # 8 bytes each), the current one (6) still empty
+    assert st.bytes_per_s == pytest.approx(n // 6 * 4 * len(empty6) / ntrip.RATE_WINDOW_S)
+    assert m.status(12 * s).bytes_per_s == 0.0
+
+
+def test_an_unplugged_receiver_is_not_blamed_on_the_caster(pwfile: Path,
+                                                          stack: contextlib.ExitStack) -> None:
+    obs = rtcm_frame(1077, 60)
+    c = stack.enter_context(ScriptedCaster(
+        lambda conn, req: (conn.sendall(b"ICY 200 OK\r\n\r\n"),
+                           c.until_stopped(conn, 0.05, obs))))
+    plugged = threading.Event()
+    plugged.set()
+    written: list[bytes] = []
+
+    def sink(frame: bytes) -> None:
+        if not plugged.is_set():
+            raise OSError("gnss: /dev/ttyACM0 is not open")
+        written.append(frame)
+
+    cl = ntrip.NtripClient(ntrip_settings(c.port, pwfile, version=1, stall_timeout_s=0.2),
+                           MonotonicClock(), sink)
+    cl.start()
+    stack.callback(cl.stop)
+    assert wait_for(lambda: len(written) >= 2, 2.0)
+    plugged.clear()
+    time.sleep(0.9)  # more than 2 x stall_timeout_s without a frame written
+    st = cl.status()
+    assert st.state is CorrectionState.STREAMING, st.message  # the caster is healthy
+    assert st.age_s > 0.6  # but the receiver has had no corrections
+    assert c.accepts == 1 and cl.machine.failures == 0
+    assert cl.counters()["write_errors"] >= 10
+    plugged.set()
+    assert wait_for(lambda: cl.status().age_s < 0.2, 1.0)
+    assert c.accepts == 1
 
 
 # --------------------------------------------------------------------------- the real caster
@@ -639,6 +889,52 @@ def test_the_password_shows_nowhere(pty: Pty, pwfile: Path, caster: Caster,
     assert repr(drv.settings).count("password_file=") == 1
 
 
+def test_an_echoed_password_is_scrubbed_in_every_form(tmp_path: Path, pwfile: Path,
+                                                      caplog: pytest.LogCaptureFixture,
+                                                      capsys: pytest.CaptureFixture[str],
+                                                      stack: contextlib.ExitStack) -> None:
+    import base64
+    import urllib.parse
+
+    from pipeline.cli import main
+
+    odd = "p@ss w/rd%+x"  # its percent-encoding differs from it
+    secret = ntrip.Secret(odd)
+    forms = [odd, base64.b64encode(f"{USER}:{odd}".encode()).decode(), urllib.parse.quote(odd),
+             urllib.parse.quote(odd, safe=""), urllib.parse.quote_plus(odd),
+             base64.b64encode(odd.encode()).decode()]
+    text = " | ".join(forms) + "\r\nAuthorization: Digest whatever=1\r\nX: y"
+    clean = ntrip.scrub(text, USER, secret)
+    assert not any(f in clean for f in forms) and "whatever" not in clean and "X: y" in clean
+    assert ntrip.scrub("authorization:Basic abc", USER, None) == "authorization:***"
+
+    caplog.set_level(logging.DEBUG)
+
+    def echo(conn: socket.socket, req: bytes) -> None:  # a caster echoing the request
+        auth = next(x for x in req.split(b"\r\n") if x.startswith(b"Authorization"))
+        conn.sendall(b"HTTP/1.1 400 Bad Request; got " + auth + b"\r\n\r\n")
+
+    def bad_password(conn: socket.socket, req: bytes) -> None:
+        conn.sendall(f"ERROR - Bad Password {PASSWORD}\r\n".encode())
+
+    token = base64.b64encode(f"{USER}:{PASSWORD}".encode()).decode()
+    for handler in (echo, bad_password):
+        c = stack.enter_context(ScriptedCaster(handler))
+        cl = ntrip.NtripClient(ntrip_settings(c.port, pwfile), MonotonicClock(), lambda f: None)
+        cl.start()
+        assert wait_for(lambda cl=cl: cl.machine.attempts >= 1
+                        and cl.status().state is not CorrectionState.CONNECTING, 2.0)
+        cl.stop()
+        seen = (caplog.text + repr(cl.status()) + " ".join(m for _, _, m in cl.transitions()))
+        assert PASSWORD not in seen and token not in seen
+        assert "***" in seen
+        rc = main(["gnss", "--ntrip", "--caster", "127.0.0.1", "--caster-port", str(c.port),
+                   "--user", USER, "--password-file", str(pwfile), "--sourcetable"])
+        err = capsys.readouterr().err
+        assert rc in (3, 5) and "***" in err
+        assert PASSWORD not in err and token not in err
+
+
 def test_tls_on_never_falls_back_to_plain(pty: Pty, pwfile: Path, caster: Caster,
                                           stack: contextlib.ExitStack) -> None:
     drv = stack.enter_context(running(pty, ntrip_settings(caster.port, pwfile, tls="on")))
@@ -657,6 +953,126 @@ def test_without_gnss_ntrip_the_corrections_are_off(pty: Pty) -> None:
         st = drv.corrections()
         assert st is not None and st.state is CorrectionState.OFF and drv.ntrip is None
         assert drv.reader.accepted is None  # no GGA kept without a client
+
+
+@pytest.mark.parametrize(("answer", "later", "verdict", "words"), [
+    (b"ICY 200 OK\r\n\r\n", b"SOURCETABLE 200 OK\r\nSTR;OTHER;;RTCM 3;;2;GPS;N;DEU;50;8;0;0;"
+     b"s;none;B;N;9600;\r\nENDSOURCETABLE\r\n", ntrip.Verdict.NO_MOUNTPOINT, "source table"),
+    (b"ICY 200 OK\r\n\r\n", b"STR;OTHER;;RTCM 3;\r\n", ntrip.Verdict.NO_MOUNTPOINT,
+     "source table"),
+    (b"HTTP/1.1 200 OK\r\nContent-Type: text/html\r\n\r\n", b"<html>login</html>",
+     ntrip.Verdict.REFUSED, "web page"),
+    (b"HTTP/1.1 200 OK\r\n\r\n", b"<!DOCTYPE html><html>", ntrip.Verdict.REFUSED, "web page"),
+    (b"HTTP/1.1 302 Found\r\nLocation: http://ntrip.example.net:2102/MP\r\n\r\n", b"",
+     ntrip.Verdict.REFUSED, "redirects mountpoint 'pygnssutils' to "
+     "http://ntrip.example.net:2102/MP (HTTP 302): set host/port to it"),
+    (b"HTTP/1.1 307 Temporary Redirect\r\nLocation: https://x/MP\r\n\r\n", b"",
+     ntrip.Verdict.REFUSED, "set host/port"),
+])
+def test_the_verdict_does_not_depend_on_tcp_segmentation(
+        answer: bytes, later: bytes, verdict: ntrip.Verdict, words: str, pwfile: Path,
+        stack: contextlib.ExitStack) -> None:
+    def handler(conn: socket.socket, req: bytes) -> None:
+        conn.sendall(answer)  # the header alone, the body in a later segment
+        time.sleep(0.15)
+        conn.sendall(later)
+        c.stopped.wait(2)
+
+    c = stack.enter_context(ScriptedCaster(handler))
+    cl = ntrip.NtripClient(ntrip_settings(c.port, pwfile), MonotonicClock(), lambda f: None)
+    stack.callback(cl.stop)
+    cl.start()
+    assert wait_for(lambda: cl.status().state is CorrectionState.REFUSED, 2.0), cl.status()
+    assert cl.refusal is verdict and words in cl.status().message
+    time.sleep(0.2)
+    assert c.accepts == 1  # not retried
+
+
+def test_icy_then_a_late_frame_is_a_stream(pwfile: Path, stack: contextlib.ExitStack) -> None:
+    obs = rtcm_frame(1077)
+    c = stack.enter_context(ScriptedCaster(lambda conn, req: (
+        conn.sendall(b"ICY 200 OK\r\n\r\n"), time.sleep(0.15), conn.sendall(b"\r\n" + obs),
+        c.stopped.wait(2))))
+    out: list[bytes] = []
+    cl = ntrip.NtripClient(ntrip_settings(c.port, pwfile, version=1), MonotonicClock(),
+                           out.append)
+    stack.callback(cl.stop)
+    cl.start()
+    assert wait_for(lambda: out == [obs], 2.0)
+    assert cl.status().state is CorrectionState.STREAMING
+
+
+def test_stop_then_start_reconnects(pwfile: Path, stack: contextlib.ExitStack) -> None:
+    obs = rtcm_frame(1077, 60)
+    c = stack.enter_context(ScriptedCaster(
+        lambda conn, req: (conn.sendall(b"ICY 200 OK\r\n\r\n"),
+                           c.until_stopped(conn, 0.05, obs))))
+    out: list[bytes] = []
+    cl = ntrip.NtripClient(ntrip_settings(c.port, pwfile, version=1), MonotonicClock(),
+                           out.append)
+    stack.callback(cl.stop)
+    cl.start()
+    assert wait_for(lambda: len(out) >= 3, 2.0)
+    assert cl.stop()  # mid-stream
+    st = cl.status()
+    assert (st.state, st.message) == (CorrectionState.OFF, "stopped")
+    assert cl.machine.tick(cl._now()) is ntrip.Action.IDLE
+    n = len(out)
+    cl.start()
+    assert wait_for(lambda: c.accepts == 2 and len(out) >= n + 3, 2.0), cl.status()
+    assert cl.status().state is CorrectionState.STREAMING and cl.machine.failures == 0
+    cl.start()  # running: a no-op
+    time.sleep(0.2)
+    assert c.accepts == 2 and cl.stale_threads == 0
+
+
+def test_stop_is_bounded_while_resolving_and_a_late_thread_is_ignored(
+        pwfile: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture,
+        stack: contextlib.ExitStack) -> None:
+    dns = threading.Event()
+    real = socket.getaddrinfo
+
+    def dead_dns(host: str, *a: object, **k: object) -> object:
+        if host == "127.0.0.1":
+            return real(host, *a, **k)  # type: ignore[arg-type]
+        dns.wait(5)  # what glibc does with an unreachable DNS server
+        raise socket.gaierror(socket.EAI_AGAIN, "Temporary failure in name resolution")
+
+    monkeypatch.setattr(socket, "getaddrinfo", dead_dns)
+    stack.callback(dns.set)
+    cl = ntrip.NtripClient(ntrip_settings(2101, pwfile, host="caster.example.net",
+                                          connect_timeout_s=30), MonotonicClock(),
+                           lambda f: None)
+    cl.start()
+    assert wait_for(lambda: cl.machine.attempts == 1, 1.0)
+    time.sleep(0.1)
+    t0 = time.monotonic()
+    assert cl.stop(0.3)  # the client thread abandons the resolver's
+    assert time.monotonic() - t0 < 0.3
+    # a thread that has not ended at start() (here: held in the GGA source) is stated,
+    # and what it does later is ignored
+    held, release = threading.Event(), threading.Event()
+    stack.callback(release.set)
+
+    def slow_gga() -> bytes:
+        held.set()
+        release.wait(5)
+        return format_sentence(GGA_BODY).encode()
+
+    c = stack.enter_context(RecordingCaster())
+    cl = ntrip.NtripClient(ntrip_settings(c.port, pwfile, version=1, gga_interval_s=5.0),
+                           MonotonicClock(), lambda f: None, slow_gga)
+    stack.callback(cl.stop)
+    cl.start()
+    assert held.wait(1.0)
+    assert not cl.stop(0.1)
+    old = cl._thread
+    cl.start()
+    assert cl.stale_threads == 1 and "has not ended yet" in caplog.text
+    release.set()
+    assert wait_for(lambda: old is not None and not old.is_alive(), 1.0)
+    assert wait_for(lambda: cl.status().state is CorrectionState.STREAMING, 2.0)
+    assert c.connections == 1  # the new thread's only: the old one's connect was dropped
 
 
 def test_close_stops_the_client_quickly_and_write_errors_are_counted(pwfile: Path,
@@ -780,6 +1196,45 @@ def test_cli_exit_codes(tmp_path: Path, pwfile: Path, caster: Caster,
     bad.chmod(0o640)
     rc, err = run("--sourcetable", pw=bad)
     assert rc == 2 and "mode 0640" in err
+
+
+def test_a_password_file_with_a_bom_or_behind_a_symlink(tmp_path: Path) -> None:
+    pw = tmp_path / "bom.pw"
+    pw.write_bytes(b"\xef\xbb\xbf" + PASSWORD.encode() + b"\r\n")  # an editor's UTF-8 BOM
+    pw.chmod(0o600)
+    assert ntrip.read_password_file(pw).reveal() == PASSWORD
+    link = tmp_path / "link.pw"
+    link.symlink_to(pw)
+    with pytest.raises(ntrip.PasswordFileError,
+                       match="is a symbolic link: point password_file at the file itself"):
+        ntrip.read_password_file(link)
+
+
+def test_the_reader_closes_a_lost_port_under_the_write_lock(tmp_path: Path) -> None:
+    import serial
+
+    s = NmeaSerialGnssSettings(driver="nmea_serial", port=str(tmp_path / "none"), baud=115200,
+                               rate_hz=10, max_age_s=0.35, antenna=Antenna(x_m=0, y_m=0, z_m=2),
+                               reopen_min_s=5.0, reopen_max_s=5.0)
+    drv = NmeaSerialGnss(s, MonotonicClock())
+    held: list[bool] = []
+
+    class Lost:
+        in_waiting = 0
+
+        def read(self, n: int) -> bytes:
+            raise serial.SerialException("device reports readiness to read but returned no data")
+
+        def close(self) -> None:
+            held.append(drv._write_lock.locked())
+
+    drv._port = Lost()  # type: ignore[assignment]
+    t = threading.Thread(target=drv._run, daemon=True)
+    t.start()
+    assert wait_for(lambda: drv._port is None, 1.0)
+    drv._stop.set()
+    t.join(1.0)
+    assert held == [True]  # never closed under a frame the NTRIP thread is writing
 
 
 def test_a_systemd_credential_is_taken_as_systemd_made_it(tmp_path: Path,

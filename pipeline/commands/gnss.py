@@ -22,6 +22,16 @@ CLI_GGA_INTERVAL_S = 10.0  # --gga is uploaded this often unless gnss.ntrip says
 EXIT_REFUSED, EXIT_NO_MOUNTPOINT, EXIT_UNREACHABLE = 3, 4, 5
 
 
+def _tcp_port(text: str) -> int:
+    try:
+        port = int(text, 10)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
+    if not 1 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"{port} is not a TCP port (1-65535)")
+    return port
+
+
 def add_parser(sub: Any) -> None:
     p = sub.add_parser(NAME, help=HELP)
     src = p.add_mutually_exclusive_group(required=True)
@@ -32,7 +42,7 @@ def add_parser(sub: Any) -> None:
     n = p.add_argument_group("--ntrip", "caster settings: flags, else --config's gnss.ntrip")
     n.add_argument("--config", metavar="MACHINE.yaml", help="take gnss.ntrip from this file")
     n.add_argument("--caster", metavar="HOST", help="caster host")
-    n.add_argument("--caster-port", type=int, metavar="N", help="caster port (2101)")
+    n.add_argument("--caster-port", type=_tcp_port, metavar="N", help="caster port (2101)")
     n.add_argument("--user", help="NTRIP user")
     n.add_argument("--password-file", metavar="FILE", help="the password (mode 0600)")
     n.add_argument("--ntrip-version", type=int, choices=(1, 2), help="NTRIP version (2)")
@@ -192,10 +202,12 @@ def run_ntrip(args: argparse.Namespace) -> int:
         try:
             entries = ntrip.fetch_sourcetable(s, secret)
         except ntrip.Refused as exc:
-            print(f"rowpilot gnss --ntrip: {exc}", file=sys.stderr)
+            print(f"rowpilot gnss --ntrip: {ntrip.scrub(str(exc), s.user, secret)}",
+                  file=sys.stderr)
             return EXIT_REFUSED
-        except (OSError, ntrip.ProtocolError) as exc:
-            print(f"rowpilot gnss --ntrip: {exc}", file=sys.stderr)
+        except (OSError, ValueError) as exc:  # ProtocolError is a ValueError
+            print(f"rowpilot gnss --ntrip: {ntrip.scrub(str(exc), s.user, secret)}",
+                  file=sys.stderr)
             return EXIT_UNREACHABLE
         _print_sourcetable(entries, args.json)
         return 0
@@ -206,6 +218,10 @@ def run_ntrip(args: argparse.Namespace) -> int:
     if not (args.out or args.out_port):
         print("rowpilot gnss --ntrip: --mountpoint needs --out FILE or --out-port DEV",
               file=sys.stderr)
+        return 2
+    if args.gga is not None and not (args.gga.isascii() and args.gga.isprintable()):
+        print("rowpilot gnss --ntrip: --gga must be an NMEA sentence of printable ASCII "
+              "characters", file=sys.stderr)
         return 2
     return _stream(args, s, secret)
 
@@ -251,7 +267,7 @@ def _stream(args: argparse.Namespace, s: Any, secret: Any) -> int:
         while not stop["now"] and (end is None or time.monotonic() < end):
             time.sleep(0.05)
             st = client.status()
-            if st.state is CorrectionState.REFUSED:
+            if st.state is CorrectionState.REFUSED:  # the client's messages are scrubbed
                 print(f"rowpilot gnss --ntrip: {st.message}", file=sys.stderr)
                 rc = (EXIT_NO_MOUNTPOINT if client.refusal is ntrip.Verdict.NO_MOUNTPOINT
                       else EXIT_REFUSED)
