@@ -63,7 +63,8 @@ class RtkMemory:
     alarm_ns: int | None = None  # and when
     alarm_cur: str = ""  # what the alarm would say now
     alarm_changes: int = 0  # changes of alarm_cur since the last alarm
-    last_pos: tuple[float | None, float | None] | None = None  # the last fix's (lat, lon)
+    #: the last fix taken: (seq, lat, lon)
+    last_pos: tuple[int, float | None, float | None] | None = None
     not_fixed_seen: int | None = None  # the reader's count of epochs not RTK fixed, last seen
     jump_ns: tuple[int, ...] = ()  # when the recent dropped jumps came
     jump_events_ns: int | None = None  # the last rtk_jump_dropped event
@@ -167,13 +168,13 @@ def read_fix(cfg: RtkConfig, frame: LocalFrame | None, line: Polyline | None, an
     fixed and the operator's alarm."""
     mem_in = mem
     if fix is not None and fix.seq == mem.last_seq and mem.last_pos is not None \
-            and (fix.lat_deg, fix.lon_deg) != mem.last_pos:
+            and mem.last_pos[0] == fix.seq and (fix.lat_deg, fix.lon_deg) != mem.last_pos[1:]:
         # the same seq with another position (a source that revises a fix in place):
         # a new sample, checked for a jump like any other
         mem_in = replace(mem, last_seq=None)
     m, r = _read_fix(cfg, frame, line, ant, mem_in, fix, alive, now_ns, corrections)
-    if fix is not None:
-        m = replace(m, last_pos=(fix.lat_deg, fix.lon_deg))
+    if fix is not None and fix_problem(fix) is None:  # (a rejected fix leaves nothing)
+        m = replace(m, last_pos=(fix.seq, fix.lat_deg, fix.lon_deg))
     degraded = r.reason not in NEUTRAL_REASONS and not (
         r.reason == "rtk_stale" and mem.last_seq is None)  # no fix yet at the start
     if fix is not None and alive and fix.has_position and fix_problem(fix) is None:
