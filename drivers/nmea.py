@@ -486,6 +486,10 @@ RTK_FIXED_QUALITY = 4  # GGA quality: RTK fixed
 #: two position sentences of one epoch farther apart than this disagree: no fix for
 #: the epoch (an RMC's 1e-4 minute is 0.19 m: a GGA refining it stays within)
 EPOCH_POSITION_TOLERANCE_M = 0.5
+#: two GGA/GNS of one epoch (full-precision positions of the same solution) farther
+#: apart than this disagree: a GP and a GN solution, both RTK fixed, 5 cm apart, are
+#: two answers
+EPOCH_POSITION_TOLERANCE_PRECISE_M = 0.05
 M_PER_DEG = 111_320.0  # a degree of latitude, near enough for a tolerance
 
 
@@ -570,6 +574,7 @@ class FixAssembler:
     #: every fix carries it, so a consumer reading only the newest fix still sees
     #: the epochs between its reads
     not_fixed_epochs: int = 0
+    _pos_from: str = ""  # the kind of sentence the epoch's position is from
 
     def _revise(self, f: GnssFix, **changes: Any) -> GnssFix:
         """The current epoch's fix with ``changes``: a new ``seq`` when anything
@@ -615,6 +620,7 @@ class FixAssembler:
     def _new_fix(self, d: Decoded, t_rx_ns: int) -> GnssFix:
         self.seq += 1
         gst = self._gst if self._gst is not None and self._gst.time_utc == d.time_utc else None
+        self._pos_from = d.kind
         self._quality_from = "gga" if d.kind == "GGA" else "none" if d.quality is None \
             else "mode"
         # (a VTG joins the epoch it comes in: one from before this epoch is not used)
@@ -721,7 +727,9 @@ class FixAssembler:
             else:
                 q = d.quality
             self._quality_from = "mode"
-        if _apart_m(f, d) > EPOCH_POSITION_TOLERANCE_M:
+        tol = (EPOCH_POSITION_TOLERANCE_PRECISE_M if d.kind != "RMC" and self._pos_from != "RMC"
+               else EPOCH_POSITION_TOLERANCE_M)
+        if _apart_m(f, d) > tol:
             # two positions for one epoch (GP and GN talkers, a spliced sentence): which
             # is right is unknown, so the epoch has none
             self.counters["disagree:position"] += 1
@@ -730,6 +738,7 @@ class FixAssembler:
         if d.kind == "RMC":
             f = self._revise(f, quality=q, speed_mps=d.speed_mps, course_deg=d.course_deg)
         else:  # GGA, GNS: the position, its height and quality, the satellites
+            self._pos_from = d.kind
             f = self._revise(f, lat_deg=d.lat_deg, lon_deg=d.lon_deg, alt_m=d.alt_m,
                              quality=q, satellites=d.satellites, hdop=d.hdop, age_s=d.age_s,
                              talker=d.talker)

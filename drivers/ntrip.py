@@ -127,23 +127,58 @@ class Secret:
 _AUTH_HEADER = re.compile(r"(authorization\s*:\s*)[^\r\n]*", re.IGNORECASE)
 
 
-def scrub(text: str, user: str, secret: Secret | None) -> str:
-    """``text`` without the password in any form a caster may echo: plain, the
-    base64 of ``user:password`` (the Basic credentials) or of the password alone,
-    percent-encoded, and without any ``Authorization:`` header's value. Every
-    message for a log, an exception, the status or the CLI goes through it."""
-    text = _AUTH_HEADER.sub(r"\1***", text)
-    if secret is None or not secret.reveal():
-        return text
+#: this many frames forwarded and no observation message for NO_OBSERVATIONS_AGE_S:
+#: the status says the stream carries nothing RTK is computed from
+NO_OBSERVATIONS_AFTER = 10
+NO_OBSERVATIONS_AGE_S = 5.0
+#: a cut-off tail of a secret's form this long or longer is scrubbed too (a caster's
+#: text is cut at a limit, which may fall inside an echoed password)
+SCRUB_PARTIAL_MIN_CHARS = 4
+
+
+def _secret_forms(user: str, pw: str) -> set[str]:
+    """Every way the password may come back in a caster's text, after our own
+    escaping too: plain, percent-encoded, the base64 of ``user:password`` and of the
+    password alone, Python-escaped (``repr``), and with non-ASCII characters as the
+    ``?`` that :func:`_printable` makes of them."""
     import urllib.parse
 
-    pw = secret.reveal()
     forms = {pw, urllib.parse.quote(pw), urllib.parse.quote(pw, safe=""),
              urllib.parse.quote_plus(pw),
              base64.b64encode(f"{user}:{pw}".encode()).decode("ascii"),
              base64.b64encode(pw.encode()).decode("ascii")}
-    for form in sorted(forms, key=len, reverse=True):  # any case: %2b is %2B too
+    for f in list(forms):
+        forms.add(repr(f)[1:-1])  # a backslash doubled, a quote escaped
+        esc = f.replace("\\", "\\\\")
+        forms.add(esc.replace("'", "\\'"))  # repr of a text holding both quotes
+        forms.add(esc.replace('"', '\\"'))
+        forms.add(f.encode("unicode_escape").decode("ascii"))
+        printable = "".join(c if 32 <= ord(c) < 127 else "?" for c in f)
+        forms.add(printable)
+        forms.add(repr(printable)[1:-1])
+        # a UTF-8 password decoded as Latin-1 on the way back, and that made printable
+        latin = f.encode("utf-8").decode("latin-1")
+        forms.add(latin)
+        forms.add("".join(c if 32 <= ord(c) < 127 else "?" for c in latin))
+    return {f for f in forms if f}
+
+
+def scrub(text: str, user: str, secret: Secret | None) -> str:
+    """``text`` without the password in any form a caster may echo (see
+    :func:`_secret_forms`), whole or cut off (a tail of at least
+    SCRUB_PARTIAL_MIN_CHARS characters of a form, where the text or a quoted part
+    of it ends), and without any ``Authorization:`` header's value. Every message
+    for a log, an exception, the status or the CLI goes through it."""
+    text = _AUTH_HEADER.sub(r"\1***", text)
+    if secret is None or not secret.reveal():
+        return text
+    forms = sorted(_secret_forms(user, secret.reveal()), key=len, reverse=True)
+    for form in forms:  # any case: %2b is %2B too
         text = re.sub(re.escape(form), "***", text, flags=re.IGNORECASE)
+    for form in forms:  # a form cut short, before the end, a quote or a space
+        for k in range(len(form) - 1, SCRUB_PARTIAL_MIN_CHARS - 1, -1):
+            pat = re.escape(form[:k]) + r"(?=$|['\"\s)\]}>,;])"
+            text = re.sub(pat, "***", text, flags=re.IGNORECASE)
     return text
 
 
@@ -842,10 +877,19 @@ class NtripMachine:
         sec = now_ns // 1_000_000_000
         rate = sum(n for n, at in zip(self._window, self._window_s, strict=True)
                    if sec - RATE_WINDOW_S < at <= sec) / RATE_WINDOW_S
+        message = self.message
+        if (self.state is CorrectionState.STREAMING and self.frames >= NO_OBSERVATIONS_AFTER
+                and not age <= NO_OBSERVATIONS_AGE_S):
+            # frames arrive but none a receiver computes RTK from (SSR, ephemerides,
+            # station data only): say why RTK will not be used
+            message = (f"{self.frames} frames but no observation message (RTCM 1001-1004, "
+                       "1009-1012, MSM 1071-1137) for "
+                       + ("ever" if not math.isfinite(age) else f"{age:.0f} s")
+                       + ": is this an RTK mountpoint?")
         return CorrectionStatus(t_ns=now_ns, state=self.state, age_s=age, bytes_per_s=rate,
                                 frames=self.frames,
                                 reconnects=max(0, self.accepted_count - 1),
-                                message=self.message)
+                                message=message)
 
     def counters(self) -> dict[str, int]:
         return {"attempts": self.attempts, "accepted": self.accepted_count,

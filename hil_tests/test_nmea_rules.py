@@ -1035,3 +1035,16 @@ def test_every_fix_carries_the_count_of_epochs_not_rtk_fixed() -> None:
         assert r.latest is not None
         counts.append(r.latest.not_fixed_epochs)
     assert counts == [0, 0, 1, 1, 2, 2, 2]
+
+
+def test_two_full_precision_positions_of_one_epoch_must_agree_closely() -> None:
+    """GP and GN GGAs of one epoch 0.2 m apart (both RTK fixed): two answers, no fix;
+    an RMC's coarser position may differ from its GGA by its resolution."""
+    from drivers.nmea import EPOCH_POSITION_TOLERANCE_PRECISE_M
+
+    a = FixAssembler()
+    a.add(sentence(GGA.format(t="120000")), 1)
+    near = GGA.format(t="120000").replace("4807.0380", "4807.0381")  # 0.19 m north
+    fix, _ = a.add(sentence(near.replace("GNGGA", "GPGGA")), 2)
+    assert fix is None and a.counters["disagree:position"] == 1
+    assert EPOCH_POSITION_TOLERANCE_PRECISE_M < 0.19

@@ -27,6 +27,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -1295,3 +1296,40 @@ def test_after_the_port_is_reopened_frames_go_to_the_new_one(tmp_path: Path, pwf
     got = read_master(3 * len(frame))
     assert got[:3 * len(frame)] == frame * 3  # whole frames, on the new port
     assert state(drv) is CorrectionState.STREAMING  # the caster side never noticed
+
+
+def test_a_stream_without_observations_says_why_rtk_is_not_used() -> None:
+    """SSR, ephemerides or station data only: STREAMING, the age stays infinite (RTK
+    refused), and the status says the stream carries nothing RTK is computed from."""
+    s = 1_000_000_000
+    t = ntrip.Timing(connect_timeout_s=1, stall_timeout_s=2, backoff_min_s=1, backoff_max_s=8)
+    m = ntrip.NtripMachine(t, 0, random.Random(1))
+    m.connecting(0)
+    m.accepted(0, "ok")
+    for i in range(ntrip.NO_OBSERVATIONS_AFTER + 2):
+        m.received(i * s // 10)
+        m.frame(i * s // 10, rtcm_frame((1057, 1060, 1019, 1230)[i % 4]))
+    st = m.status(2 * s)
+    assert st.state is CorrectionState.STREAMING and st.age_s == float("inf")
+    assert "no observation message" in st.message
+    m.frame(2 * s, rtcm_frame(1077))
+    assert "no observation" not in m.status(2 * s + 1).message
+
+
+@pytest.mark.parametrize(("pw", "echo"), [
+    ("ab\\cd3fgh", lambda pw: repr(f"HTTP/1.1 400 bad login {pw}")),
+    ("it's\"both", lambda pw: repr(f"login {pw} 'x' \"y\"")),
+    ("pässwörd-geheim", lambda pw: "400 " + "".join(c if ord(c) < 127 else "?" for c in pw)),
+    ("pässwörd-geheim", lambda pw: "400 " + pw.encode().decode("latin-1")),
+    ("Tr4ctorPassw0rd", lambda pw: repr("x" * 20 + pw[:6])),  # cut off by a limit
+    ("Tr4ctorPassw0rd", lambda pw: "Basic " + __import__("base64").b64encode(
+        f"{USER}:{pw}".encode()).decode()[:16]),
+])
+def test_scrub_catches_escaped_replaced_and_cut_off_forms(pw: str, echo: Any) -> None:
+    text = echo(pw)
+    out = ntrip.scrub(text, USER, ntrip.Secret(pw))
+    assert "***" in out
+    for k in range(ntrip.SCRUB_PARTIAL_MIN_CHARS, len(pw) + 1):
+        for piece in (pw[:k], repr(pw[:k])[1:-1]):
+            if piece.isascii():
+                assert piece not in out, (text, out)

@@ -306,3 +306,35 @@ def test_a_status_read_that_fails_is_unknown_not_absent() -> None:
         assert svc.counters["input_error:gnss_corrections"] == 1
     finally:
         svc._shutdown()
+
+
+def test_a_dropped_jump_read_again_stays_dropped() -> None:
+    """A 1 Hz receiver read at 5 Hz: the fix that jumped is read five times; none of
+    them steers on it (through either guide)."""
+    from .test_nonfinite_guidance import health, inputs
+
+    mem = fixed()
+    jumped = fix(6, 2.4, 1.5)
+    for k in range(5):
+        mem, r = step(mem, jumped, now=jumped.t_rx_ns + k * NS // 5)
+        assert not r.usable and r.reason == "rtk_jump_dropped", k
+    g = guides.RtkGuide(M)
+    gm = g.initial()
+    for k in range(1, 20):
+        gm, e = g.update(gm, inputs(k, fix(k, 0.4 * k, 0.0)), health(), 2.0, k * NS // 5)
+    bad = fix(20, 8.0, 3.0)
+    offsets = []
+    for k in range(5):
+        gm, e = g.update(gm, inputs(20 + k, bad), health(), 2.0, (20 + k) * NS // 5)
+        offsets.append(e.lateral_offset_m)
+    assert all(o is None or abs(o) < 0.5 for o in offsets), offsets
+
+
+def test_a_reader_whose_count_goes_down_is_not_trusted_at_once() -> None:
+    mem = fixed()
+    mem, _ = step(mem, fix(6, 2.4, 0.0, not_fixed_epochs=4))
+    for k in range(7, 7 + ticks(HOLD_S) + 1):
+        mem, r = step(mem, fix(k, 0.4 * k, 0.0, not_fixed_epochs=4))
+    assert r.usable
+    _, r = step(mem, fix(30, 12.0, 0.0, not_fixed_epochs=0))  # a new reader
+    assert r.reason == "rtk_settling"

@@ -67,6 +67,7 @@ class RtkMemory:
     last_pos: tuple[int, float | None, float | None] | None = None
     not_fixed_seen: int | None = None  # the reader's count of epochs not RTK fixed, last seen
     jump_ns: tuple[int, ...] = ()  # when the recent dropped jumps came
+    dropped_seq: int | None = None  # the last fix dropped as a jump
     jump_events_ns: int | None = None  # the last rtk_jump_dropped event
     jump_events_held: int = 0  # dropped jumps since, not yet told
 
@@ -183,8 +184,10 @@ def read_fix(cfg: RtkConfig, frame: LocalFrame | None, line: Polyline | None, an
         degraded = degraded or quality_problem(cfg, fix, corrections) is not None
         # epochs between two ticks that were not RTK fixed (the tick reads the newest)
         seen = mem.not_fixed_seen if mem.not_fixed_seen is not None else 0
-        degraded = degraded or fix.not_fixed_epochs > seen
-        m = replace(m, not_fixed_seen=max(seen, fix.not_fixed_epochs))
+        # more epochs not fixed than last time; or fewer: a new reader, whose history
+        # is unknown
+        degraded = degraded or fix.not_fixed_epochs != seen
+        m = replace(m, not_fixed_seen=fix.not_fixed_epochs)
     if r.jump:
         window = int(JUMP_WINDOW_S * 1e9)
         m = replace(m, jump_ns=(*(t for t in m.jump_ns if now_ns - t < window), now_ns))
@@ -261,6 +264,10 @@ def _read_fix(cfg: RtkConfig, frame: LocalFrame | None, line: Polyline | None, a
     if not fix.has_position:
         return lost("rtk_no_fix", mem)
     new = fix.seq != mem.last_seq
+    if not new and fix.seq == mem.dropped_seq:
+        # the fix dropped as a jump, read again (the tick is faster than the receiver):
+        # still dropped, not a sample to steer on
+        return mem, RtkReading(False, "rtk_jump_dropped")
     course = fix.course_deg
     speed = fix.speed_mps or 0.0
     reverse = False
@@ -305,7 +312,8 @@ def _read_fix(cfg: RtkConfig, frame: LocalFrame | None, line: Polyline | None, a
             # a real relocation: start again from here
             m = replace(m, last_x=x, last_y=y, last_t_ns=fix.t_rx_ns)
             return m, RtkReading(False, "rtk_position_jump", jump=True, reverse=reverse)
-        return m, RtkReading(False, "rtk_jump_dropped", jump=True, reverse=reverse)
+        return (replace(m, dropped_seq=fix.seq),
+                RtkReading(False, "rtk_jump_dropped", jump=True, reverse=reverse))
     if new:
         m = replace(m, last_x=x, last_y=y, last_t_ns=fix.t_rx_ns, jumps_in_row=0)
     proj = line.project(x, y, mem.hint)
