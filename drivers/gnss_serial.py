@@ -71,6 +71,7 @@ class NmeaSerialGnss(GnssReceiver):
             self.reader.accepted = []  # the accepted lines, scanned for GGA in feed()
             self.ntrip = NtripClient(settings.ntrip, self.clock, self.write_rtcm,
                                      lambda: self.last_gga)
+            self.correction_source = self.ntrip
 
     def _open_port(self) -> serial.Serial:
         s = self.settings
@@ -176,15 +177,13 @@ class NmeaSerialGnss(GnssReceiver):
                 raise OSError(f"gnss: writing to {self.settings.port}: {exc}") from exc
 
     def _corrections(self) -> CorrectionStatus | None:
-        """The NTRIP client's status now; without ``gnss.ntrip`` the attached source's
-        (the simulator's link), else OFF."""
-        now = self.clock.monotonic_ns()
-        if self.ntrip is None and self.correction_source is not None:
-            return self.correction_source.status(now)
-        if self.ntrip is None:
-            return CorrectionStatus(t_ns=now, state=CorrectionState.OFF, age_s=math.inf,
-                                    bytes_per_s=0.0, message="gnss.ntrip is not set")
-        return self.ntrip.status(now)
+        """The correction source's status now (the NTRIP client, or the simulator's
+        link attached in its place); without one, OFF."""
+        got = super()._corrections()
+        if got is not None:
+            return got
+        return CorrectionStatus(t_ns=self.clock.monotonic_ns(), state=CorrectionState.OFF,
+                                age_s=math.inf, bytes_per_s=0.0, message="gnss.ntrip is not set")
 
     def stats(self) -> dict[str, int]:
         out = super().stats()

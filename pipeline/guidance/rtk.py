@@ -174,14 +174,18 @@ def read_fix(cfg: RtkConfig, frame: LocalFrame | None, line: Polyline | None, an
         # a new sample, checked for a jump like any other
         mem_in = replace(mem, last_seq=None)
     m, r = _read_fix(cfg, frame, line, ant, mem_in, fix, alive, now_ns, corrections)
-    if fix is not None and fix_problem(fix) is None:  # (a rejected fix leaves nothing)
+    valid = fix is not None and fix_problem(fix) is None  # (a rejected fix leaves nothing)
+    if valid:
+        assert fix is not None
         m = replace(m, last_pos=(fix.seq, fix.lat_deg, fix.lon_deg))
     degraded = r.reason not in NEUTRAL_REASONS and not (
         r.reason == "rtk_stale" and mem.last_seq is None)  # no fix yet at the start
-    if fix is not None and alive and fix.has_position and fix_problem(fix) is None:
+    if valid and alive and fix is not None and fix.has_position:
         # the fix's own word, whatever else was wrong with it (a float fix that also
-        # jumped is a loss of RTK fixed, not only a dropped sample)
-        degraded = degraded or quality_problem(cfg, fix, corrections) is not None
+        # jumped is a loss of RTK fixed, not only a dropped sample); a quality reason
+        # is already degraded above
+        degraded = degraded or (r.reason in NEUTRAL_REASONS
+                                and quality_problem(cfg, fix, corrections) is not None)
         # epochs between two ticks that were not RTK fixed (the tick reads the newest)
         seen = mem.not_fixed_seen if mem.not_fixed_seen is not None else 0
         # more epochs not fixed than last time; or fewer: a new reader, whose history
