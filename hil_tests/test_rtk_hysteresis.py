@@ -338,3 +338,16 @@ def test_a_reader_whose_count_goes_down_is_not_trusted_at_once() -> None:
     assert r.usable
     _, r = step(mem, fix(30, 12.0, 0.0, not_fixed_epochs=0))  # a new reader
     assert r.reason == "rtk_settling"
+
+
+def test_every_start_of_the_hold_reaches_the_operator() -> None:
+    """The alarm follows the hold's own decision: a loss seen only through the
+    reader's count of epochs not fixed (the tick never read a float fix) still
+    raises rtk_degraded."""
+    mem = fixed()
+    alarms = []
+    for k in range(6, 6 + ticks(ALARM_S + 1)):
+        mem, r = step(mem, fix(k, 0.4 * k, 0.0, not_fixed_epochs=k - 5))
+        alarms += [r.alarm[0]] if r.alarm else []
+        assert not r.usable
+    assert alarms == ["rtk_degraded"]

@@ -212,7 +212,7 @@ def read_fix(cfg: RtkConfig, frame: LocalFrame | None, line: Polyline | None, an
         # good fix through a dropped one only once RTK is trusted)
         r = replace(r, reason="rtk_settling")
     m, r = _jump_events(cfg, m, r, now_ns)
-    return _alarm(cfg, m, r, now_ns)
+    return _alarm(cfg, m, r, now_ns, degraded)
 
 
 def _jump_events(cfg: RtkConfig, m: RtkMemory, r: RtkReading, now_ns: int
@@ -230,12 +230,12 @@ def _jump_events(cfg: RtkConfig, m: RtkMemory, r: RtkReading, now_ns: int
             replace(r, jump_note=more or " "))
 
 
-def _alarm(cfg: RtkConfig, m: RtkMemory, r: RtkReading, now_ns: int
+def _alarm(cfg: RtkConfig, m: RtkMemory, r: RtkReading, now_ns: int, degraded: bool
            ) -> tuple[RtkMemory, RtkReading]:
-    """The operator's RTK alarm, rate-limited to one per ``alarm_min_interval_s``."""
-    cur = ("fixed" if r.usable else m.alarm_cur if r.reason in NEUTRAL_REASONS
-           or r.reason == "rtk_settling" or (r.reason == "rtk_stale" and m.last_seq is None)
-           else "degraded")
+    """The operator's RTK alarm, rate-limited to one per ``alarm_min_interval_s``:
+    "degraded" whenever the hold (re)starts (``degraded``, the hysteresis' own
+    decision), "fixed" once RTK is usable again."""
+    cur = "fixed" if r.usable else "degraded" if degraded else m.alarm_cur
     changes = m.alarm_changes + (1 if cur != m.alarm_cur and m.alarm_cur else 0)
     m = replace(m, alarm_cur=cur, alarm_changes=changes)
     if not cur or cur == m.alarm_state:
@@ -246,8 +246,9 @@ def _alarm(cfg: RtkConfig, m: RtkMemory, r: RtkReading, now_ns: int
         return m, r  # too soon after the last one: summed into the next
     more = (f" ({changes} changes in {(now_ns - (m.alarm_ns or now_ns)) / 1e9:.0f} s)"
             if changes > 1 else "")
+    why = r.reason if r.reason not in NEUTRAL_REASONS | {"rtk_settling"} else "RTK fixed did not hold"
     alarm = (("rtk_restored", f"RTK fixed again{more}") if cur == "fixed" else
-             ("rtk_degraded", f"RTK not usable: {r.reason}{more}"))
+             ("rtk_degraded", f"RTK not usable: {why}{more}"))
     return (replace(m, alarm_state=cur, alarm_ns=now_ns, alarm_changes=0),
             replace(r, alarm=alarm))
 
