@@ -246,7 +246,8 @@ def _alarm(cfg: RtkConfig, m: RtkMemory, r: RtkReading, now_ns: int, degraded: b
         return m, r  # too soon after the last one: summed into the next
     more = (f" ({changes} changes in {(now_ns - (m.alarm_ns or now_ns)) / 1e9:.0f} s)"
             if changes > 1 else "")
-    why = r.reason if r.reason not in NEUTRAL_REASONS | {"rtk_settling"} else "RTK fixed did not hold"
+    why = (r.reason if r.reason not in NEUTRAL_REASONS | {"rtk_settling"}
+           else "RTK fixed did not hold")
     alarm = (("rtk_restored", f"RTK fixed again{more}") if cur == "fixed" else
              ("rtk_degraded", f"RTK not usable: {why}{more}"))
     return (replace(m, alarm_state=cur, alarm_ns=now_ns, alarm_changes=0),
