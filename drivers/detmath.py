@@ -56,11 +56,7 @@ def matmul(a: F64, b: F64) -> F64:
                         a2.shape[0], b2.shape[1])
     if A.ndim == 1 and B.ndim == 1:
         return out.reshape(())
-    if A.ndim == 1:
-        return out.reshape(-1)
-    if B.ndim == 1:
-        return out.reshape(-1)
-    return out
+    return out.reshape(-1) if 1 in (A.ndim, B.ndim) else out
 
 
 def chain(*ms: F64) -> F64:
