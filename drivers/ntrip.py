@@ -60,7 +60,7 @@ from pathlib import Path
 
 from drivers.clock import Clock
 from drivers.samples import CorrectionState, CorrectionStatus
-from drivers.settings import NtripSettings
+from drivers.settings import NtripSettings, bare_host
 
 log = logging.getLogger("rowpilot.ntrip")
 
@@ -153,13 +153,13 @@ def _secret_forms(user: str, pw: str) -> set[str]:
         forms.add(esc.replace("'", "\\'"))  # repr of a text holding both quotes
         forms.add(esc.replace('"', '\\"'))
         forms.add(f.encode("unicode_escape").decode("ascii"))
-        printable = "".join(c if 32 <= ord(c) < 127 else "?" for c in f)
+        printable = _ascii(f)
         forms.add(printable)
         forms.add(repr(printable)[1:-1])
         # a UTF-8 password decoded as Latin-1 on the way back, and that made printable
         latin = f.encode("utf-8").decode("latin-1")
         forms.add(latin)
-        forms.add("".join(c if 32 <= ord(c) < 127 else "?" for c in latin))
+        forms.add(_ascii(latin))
     return {f for f in forms if f}
 
 
@@ -491,10 +491,15 @@ class Response:
         return f"{self.protocol} {self.code or ''} {self.reason}".replace("  ", " ").strip()
 
 
+def _ascii(text: str) -> str:
+    """``text`` with every character but printable ASCII as ``?``."""
+    return "".join(c if 32 <= ord(c) < 127 else "?" for c in text)
+
+
 def _printable(text: str, limit: int = 200) -> str:
     """Printable ASCII, cut at ``limit``: long enough that a password or the Basic
     credentials echoed in a status line are whole, so :func:`scrub` finds them."""
-    return "".join(c if 32 <= ord(c) < 127 else "?" for c in text)[:limit]
+    return _ascii(text)[:limit]
 
 
 def split_header(data: bytes) -> tuple[bytes, bytes] | None:
@@ -573,7 +578,7 @@ def classify(resp: Response, body_start: bytes, mountpoint: str) -> tuple[Verdic
         return Verdict.REFUSED, (f"the caster answered {where} with a web page (HTTP 200, "
                                  "text/html), not NTRIP: check host, port and tls")
     is_table = (resp.protocol == "SOURCETABLE"
-                or resp.headers.get("content-type", "").lower().startswith("gnss/sourcetable")
+                or ctype.startswith("gnss/sourcetable")
                 or body_start.lstrip().startswith(SOURCETABLE_PREFIXES))
     if resp.code == 200 and is_table:
         if mountpoint:
@@ -586,11 +591,6 @@ def classify(resp: Response, body_start: bytes, mountpoint: str) -> tuple[Verdic
             return Verdict.FAILED, "caster sent a stream where its source table was asked"
         return Verdict.STREAM, f"streaming {mountpoint}"
     return Verdict.FAILED, f"caster answered {resp.status_line!r} for {where}"
-
-
-def bare_host(host: str) -> str:
-    """The host to resolve and connect to: an IPv6 literal without its brackets."""
-    return host[1:-1] if host.startswith("[") and host.endswith("]") else host
 
 
 def build_request(host: str, port: int, version: int, mountpoint: str, user: str,
@@ -797,14 +797,11 @@ class NtripMachine:
             self._window[k] = 0
         self._window[k] += len(frame)
 
-    def write_failed(self, now_ns: int = 0) -> None:
+    def write_failed(self, now_ns: int) -> None:
         self.write_errors += 1
 
-    def dropped(self, n_bytes: int) -> None:
-        self.dropped_bytes += n_bytes
-
     def dropped_at(self, now_ns: int, n_bytes: int) -> None:
-        self.dropped(n_bytes)
+        self.dropped_bytes += n_bytes
 
     def stopped(self, now_ns: int) -> None:
         """The client was stopped: OFF until :meth:`restart`."""
@@ -1093,6 +1090,25 @@ def _body_reader(resp: Response) -> Callable[[bytes], bytes]:
     return lambda b: b
 
 
+def _read_answer(sock: socket.socket, mountpoint: str, expected: Verdict, deadline: float,
+                 stop: threading.Event) -> tuple[Callable[[bytes], bytes], bytes, str]:
+    """The answer to the request for ``mountpoint`` just sent: the body's decoder, its
+    start (decoded) and :func:`classify`'s message, when the verdict is ``expected``.
+
+    :raises Refused: the login or the mountpoint was refused.
+    :raises ProtocolError: any other verdict.
+    """
+    resp, rest = read_response(sock, deadline, stop, time.monotonic)
+    decode = _body_reader(resp)
+    body_start = read_body_start(sock, resp, decode(rest), decode, deadline, stop)
+    verdict, message = classify(resp, body_start, mountpoint)
+    if verdict in (Verdict.REFUSED, Verdict.NO_MOUNTPOINT):
+        raise Refused(message, verdict)
+    if verdict is not expected:
+        raise ProtocolError(message)
+    return decode, body_start, message
+
+
 def fetch_sourcetable(s: NtripSettings, secret: Secret | None,
                       stop: threading.Event | None = None) -> list[SourceEntry]:
     """The caster's source table (GET /).
@@ -1106,14 +1122,7 @@ def fetch_sourcetable(s: NtripSettings, secret: Secret | None,
     deadline = time.monotonic() + s.connect_timeout_s
     try:
         sock.sendall(build_request(s.host, s.port, s.version, "", s.user, secret, None))
-        resp, rest = read_response(sock, deadline, stop, time.monotonic)
-        decode = _body_reader(resp)
-        body_start = read_body_start(sock, resp, decode(rest), decode, deadline, stop)
-        verdict, message = classify(resp, body_start, "")
-        if verdict in (Verdict.REFUSED, Verdict.NO_MOUNTPOINT):
-            raise Refused(message, verdict)
-        if verdict is not Verdict.SOURCETABLE:
-            raise ProtocolError(message)
+        decode, body_start, _ = _read_answer(sock, "", Verdict.SOURCETABLE, deadline, stop)
         body = bytearray(body_start)
         while b"ENDSOURCETABLE" not in body and len(body) < MAX_SOURCETABLE_BYTES:
             if time.monotonic() > deadline + s.stall_timeout_s:
@@ -1321,14 +1330,8 @@ class NtripClient:
             if gga is not None:
                 self.gga_sent += 1
             gga_at = time.monotonic()
-            resp, rest = read_response(sock, deadline, stop, time.monotonic)
-            decode = _body_reader(resp)
-            body_start = read_body_start(sock, resp, decode(rest), decode, deadline, stop)
-            verdict, message = classify(resp, body_start, s.mountpoint)
-            if verdict in (Verdict.REFUSED, Verdict.NO_MOUNTPOINT):
-                raise Refused(message, verdict)
-            if verdict is not Verdict.STREAM:
-                raise ProtocolError(message)
+            decode, body_start, message = _read_answer(sock, s.mountpoint, Verdict.STREAM,
+                                                       deadline, stop)
             partial = self.framer.reset()  # the last connection's unfinished frame
             self._event(gen, self.machine.dropped_at, partial)
             message = self._scrub(message)

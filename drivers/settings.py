@@ -212,12 +212,16 @@ def _ipv6_literal(host: str) -> bool:
     """``host`` is an IPv6 address, bare (``2001:db8::1``) or bracketed (``[2001:db8::1]``)."""
     import ipaddress
 
-    inner = host[1:-1] if host.startswith("[") and host.endswith("]") else host
     try:
-        ipaddress.IPv6Address(inner)
+        ipaddress.IPv6Address(bare_host(host))
     except ValueError:
         return False
     return True
+
+
+def bare_host(host: str) -> str:
+    """The host to resolve and connect to: an IPv6 literal without its brackets."""
+    return host[1:-1] if host.startswith("[") and host.endswith("]") else host
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -129,6 +129,20 @@ while True:
 """
 
 
+def _connections(sock: socket.socket, stopped: threading.Event) -> Iterator[socket.socket]:
+    """Each connection accepted on ``sock`` (polled every 50 ms), until ``stopped`` is
+    set or the socket is closed."""
+    sock.settimeout(0.05)
+    while not stopped.is_set():
+        try:
+            conn, _ = sock.accept()
+        except TimeoutError:
+            continue
+        except OSError:
+            return
+        yield conn
+
+
 class RecordingCaster:
     """A minimal NTRIP 1 caster that records every byte a client sends (GGA uploads)."""
 
@@ -143,12 +157,7 @@ class RecordingCaster:
         self.thread.start()
 
     def _run(self) -> None:
-        self.sock.settimeout(0.05)
-        while not self._stop.is_set():
-            try:
-                conn, _ = self.sock.accept()
-            except TimeoutError:
-                continue
+        for conn in _connections(self.sock, self._stop):
             self.connections += 1
             with conn:
                 conn.settimeout(0.05)
@@ -191,14 +200,7 @@ class ScriptedCaster:
         threading.Thread(target=self._run, daemon=True).start()
 
     def _run(self) -> None:
-        self.sock.settimeout(0.05)
-        while not self.stopped.is_set():
-            try:
-                conn, _ = self.sock.accept()
-            except TimeoutError:
-                continue
-            except OSError:
-                return
+        for conn in _connections(self.sock, self.stopped):
             self.accepts += 1
             threading.Thread(target=self._serve, args=(conn,), daemon=True).start()
 

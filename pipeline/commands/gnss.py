@@ -201,14 +201,10 @@ def run_ntrip(args: argparse.Namespace) -> int:
     if args.sourcetable:
         try:
             entries = ntrip.fetch_sourcetable(s, secret)
-        except ntrip.Refused as exc:
+        except (ntrip.Refused, OSError, ValueError) as exc:  # ProtocolError is a ValueError
             print(f"rowpilot gnss --ntrip: {ntrip.scrub(str(exc), s.user, secret)}",
                   file=sys.stderr)
-            return EXIT_REFUSED
-        except (OSError, ValueError) as exc:  # ProtocolError is a ValueError
-            print(f"rowpilot gnss --ntrip: {ntrip.scrub(str(exc), s.user, secret)}",
-                  file=sys.stderr)
-            return EXIT_UNREACHABLE
+            return EXIT_REFUSED if isinstance(exc, ntrip.Refused) else EXIT_UNREACHABLE
         _print_sourcetable(entries, args.json)
         return 0
     if not args.mountpoint and not args.config:
