@@ -45,7 +45,7 @@ from pipeline.guidance.guides import (
     save_bias,
 )
 from pipeline.guidance.lines import LineError, LocalFrame, build_line
-from pipeline.replay import ReplayError, replay, restore_attachments
+from pipeline.recording.replay import ReplayError, replay, restore_attachments
 
 from .conftest import CONFIG, ROOT
 
@@ -307,7 +307,7 @@ def crafted_recording(path: Path, attachments: dict[str, bytes]) -> Path:
     """A minimal recording: our metadata, one tick, the given attachments."""
     from mcap.writer import Writer
 
-    from pipeline.recording import TICK_TOPIC
+    from pipeline.recording.recorder import TICK_TOPIC
 
     machine = load_machine(CONFIG / "mock.yaml")
     with open(path, "wb") as f:

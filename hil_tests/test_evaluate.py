@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.evaluate import Line, Stats, budget, evaluate, track_from_rows
+from pipeline.evaluation.evaluate import Line, Stats, budget, evaluate, track_from_rows
 from pipeline.guidance.lines import LocalFrame
-from pipeline.simrun import run_scenario
+from pipeline.simulation.run import run_scenario
 
 from .conftest import CONFIG, ROOT, shared
 

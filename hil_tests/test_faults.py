@@ -12,7 +12,7 @@ import os
 
 import pytest
 
-from pipeline import faulttable as ft
+from pipeline.simulation import faulttable as ft
 
 SEEDS = range(1, int(os.environ.get("ROWPILOT_FAULT_SEEDS", "20")) + 1)
 

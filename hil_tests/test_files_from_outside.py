@@ -15,8 +15,8 @@ import pytest
 
 from pipeline.config.loader import ConfigError
 from pipeline.config.machine import load_machine
-from pipeline.recording import TICK_TOPIC, VCU_TOPIC
-from pipeline.replay import ReplayError, replay
+from pipeline.recording.recorder import TICK_TOPIC, VCU_TOPIC
+from pipeline.recording.replay import ReplayError, replay
 
 from .conftest import CONFIG, ROOT
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.simrun import run_scenario
+from pipeline.simulation.run import run_scenario
 
 from .conftest import CONFIG
 
@@ -124,7 +124,7 @@ def test_a_line_that_goes_back_on_itself_is_refused(tmp_path: Path) -> None:
 def test_far_off_the_line_it_neither_engages_nor_stays_engaged() -> None:
     """1.5 m off the line (more than safety.max_offset_m): engaging is refused, with
     the reason (the disengaging half: test_guidance.py)."""
-    from pipeline.simrun import SimRun, load_scenario
+    from pipeline.simulation.run import SimRun, load_scenario
 
     run = SimRun(load_scenario(SCEN / "rtk-ab.yaml",
                                ["drive.distance_m=20", "drive.start_offset_m=1.5"]))

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline import measure_track as mt
+from pipeline.evaluation import measure_track as mt
 from pipeline.guidance.lines import LocalFrame
 
 from .conftest import ROOT

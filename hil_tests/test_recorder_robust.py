@@ -24,10 +24,10 @@ from typing import Any
 import pytest
 
 from drivers.samples import GnssFix
-from pipeline import recording as rc
 from pipeline.config.machine import RecordingConfig
 from pipeline.guidance import record as pr
 from pipeline.guidance.lines import read_path_csv
+from pipeline.recording import recorder as rc
 from pipeline.service import SHUTDOWN_BUDGET_S
 
 from .helpers import mock_machine, mock_service

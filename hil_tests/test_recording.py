@@ -21,11 +21,11 @@ from pathlib import Path
 import pytest
 
 from drivers.mcap_frames import TOPIC as FRAME_TOPIC
-from pipeline import recording as rc
 from pipeline.config.machine import RecordingConfig
 from pipeline.config.scenario import load_scenario
-from pipeline.replay import first_difference, replay
-from pipeline.simrun import SimRun
+from pipeline.recording import recorder as rc
+from pipeline.recording.replay import first_difference, replay
+from pipeline.simulation.run import SimRun
 
 from .conftest import CONFIG, ROOT
 from .helpers import mock_service

@@ -246,7 +246,7 @@ def test_row_lock_lost_is_a_fault_of_its_own_name() -> None:
 # ------------------------------------------------------------------ closed loops
 
 def sim(*sets: str, scenario: str = "path-c.yaml") -> dict[str, object]:
-    from pipeline.simrun import run_scenario
+    from pipeline.simulation.run import run_scenario
     return run_scenario(ROOT / "config/scenarios" / scenario, list(sets))
 
 
@@ -275,7 +275,7 @@ def test_the_5_deg_engage_on_path_c_never_changes_row() -> None:
     # test fails on it: rows {0, 1}). Now the wheels' inter-row is the one kept, and
     # with the front tyre already on the row the press is refused, with its reason.
     from pipeline.config.scenario import load_scenario
-    from pipeline.simrun import SimRun
+    from pipeline.simulation.run import SimRun
 
     run = SimRun(load_scenario(ROOT / "config/scenarios/path-c.yaml",
                                ["drive.start_heading_deg=5"]))
@@ -326,7 +326,7 @@ def test_vision_on_another_inter_row_is_row_lock_lost_never_a_silent_switch(mode
     # the camera knocked 0.30 m sideways on its bracket at 10 s: every frame now puts
     # the rows 0.30 m off the locked inter-row, nearer the neighbour's crop row
     from pipeline.config.scenario import load_scenario
-    from pipeline.simrun import SimRun
+    from pipeline.simulation.run import SimRun
 
     sets = ["faults=[{at_s: 10, kind: camera_shift, duration_s: 3, value: 0.3}]",
             f"guidance.mode={mode}"]
@@ -441,7 +441,7 @@ def test_fused_a_creeping_camera_takes_vision_out_once_the_bias_passes_its_limit
     # 5 cm/s sideways from 5 s (vision alone cannot tell this from the machine crabbing
     # on a slope; the RTK line can): vision goes out, RTK carries, no row change
     from pipeline.config.scenario import load_scenario
-    from pipeline.simrun import SimRun
+    from pipeline.simulation.run import SimRun
 
     run = SimRun(load_scenario(ROOT / "config/scenarios/path-c.yaml", [
         "guidance.mode=fused", "guidance.rtk_line=planted", "drive.distance_m=60",

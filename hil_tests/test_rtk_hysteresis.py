@@ -20,7 +20,7 @@ from drivers.samples import CorrectionState, CorrectionStatus, GnssFix
 from pipeline.guidance import guides
 from pipeline.guidance.lines import build_line
 from pipeline.guidance.rtk import RtkMemory, RtkReading, read_fix
-from pipeline.recording import corrections_from_plain, plain
+from pipeline.recording.recorder import corrections_from_plain, plain
 
 from .conftest import CONFIG
 from .test_nonfinite_guidance import NS, fix, machine
@@ -157,8 +157,8 @@ SCENARIO = CONFIG / "scenarios" / "ntrip-outage.yaml"
 def test_an_ntrip_outage_hands_over_to_vision_and_back_after_the_hysteresis(
         tmp_path: Path) -> None:
     from pipeline.config.scenario import load_scenario
-    from pipeline.replay import replay
-    from pipeline.simrun import SimRun
+    from pipeline.recording.replay import replay
+    from pipeline.simulation.run import SimRun
 
     rec = tmp_path / "outage.mcap"
     res = SimRun(load_scenario(SCENARIO), record=rec).run()
@@ -178,7 +178,7 @@ def test_an_ntrip_outage_hands_over_to_vision_and_back_after_the_hysteresis(
 
 
 def _ticks(rec: Path) -> list[dict[str, Any]]:
-    from pipeline import recording as rc
+    from pipeline.recording import recorder as rc
 
     r = rc.read([rec])
     return [m for t, _, m in r.messages if t == rc.TICK_TOPIC]

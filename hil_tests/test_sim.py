@@ -14,7 +14,7 @@ import pytest
 
 from pipeline.config.loader import ConfigError
 from pipeline.config.scenario import load_scenario
-from pipeline.simrun import run_scenario
+from pipeline.simulation.run import run_scenario
 
 from .conftest import CONFIG, ROOT
 

@@ -19,7 +19,7 @@ from pipeline.config.loader import ConfigError
 from pipeline.config.scenario import load_scenario
 from pipeline.perception.projection import frame_to_vehicle_points
 from pipeline.perception.rows import RowDetector
-from pipeline.simrun import STEM_RADIUS_M, world_spec
+from pipeline.simulation.run import STEM_RADIUS_M, world_spec
 
 from .conftest import CONFIG
 from .scenes import TRACTOR, calibration, field, machine

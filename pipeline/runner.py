@@ -34,7 +34,7 @@ def use_camera_calibration(service: Service, machine: MachineConfig) -> None:
         log.info("vision uses the camera's calibration (fx %.1f px, baseline %.4f m)",
                  cal.fx_px, cal.baseline_m)
     if machine.recording.enabled and service.recorder is None:
-        from pipeline.recording import Recorder
+        from pipeline.recording.recorder import Recorder
 
         service.recorder = Recorder(machine.recording, machine, cal,
                                     extra_meta={"kernels": "auto"})
@@ -48,7 +48,7 @@ def run_config(path: Path, duration_s: float | None = None,
     :raises ConfigError: the file is broken (nothing has been opened).
     """
     if is_scenario(path):
-        from pipeline.simrun import run_scenario_realtime
+        from pipeline.simulation.run import run_scenario_realtime
 
         return run_scenario_realtime(path, overrides or [], duration_s)
     machine = load_machine(path)

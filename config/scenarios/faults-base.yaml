@@ -1,7 +1,7 @@
 # The fault table's base run: vision and RTK fused on path C, the RTK line the
-# planter's track 4 cm left of the rows. Every case of pipeline/faulttable.py
+# planter's track 4 cm left of the rows. Every case of pipeline/simulation/faulttable.py
 # adds its faults and a shorter distance.
-description: fused on path C at 2.5 m/s, the base of the fault table (pipeline/faulttable.py)
+description: fused on path C at 2.5 m/s, the base of the fault table (pipeline/simulation/faulttable.py)
 machine: config/machines/jd7700-soybean.yaml
 seed: 7
 field: {row_spacing_m: 0.75, plant_height_m: 0.4,

@@ -46,11 +46,11 @@ def add_parser(sub: Any) -> None:
 
 
 def _recording_track(paths: list[Path], min_quality: int, frame: Any) -> Any:
-    from pipeline.evaluate import EvaluateError, Track, track_from_rows
+    from pipeline.evaluation.evaluate import EvaluateError, Track, track_from_rows
     from pipeline.guidance.lines import build_line
     from pipeline.guidance.rtk import control_point, roll_rad
-    from pipeline.recording import FIX_TOPIC, TICK_TOPIC, fix_from_plain, read
-    from pipeline.replay import rebuild
+    from pipeline.recording.recorder import FIX_TOPIC, TICK_TOPIC, fix_from_plain, read
+    from pipeline.recording.replay import rebuild
 
     rec = read(paths)
     if "machine" not in rec.meta:
@@ -119,7 +119,7 @@ def _recording_track(paths: list[Path], min_quality: int, frame: Any) -> Any:
 
 def _nmea_track(path: Path, min_quality: int, frame: Any) -> Any:
     from drivers.nmea import NmeaReader
-    from pipeline.evaluate import track_from_rows
+    from pipeline.evaluation.evaluate import track_from_rows
 
     rd = NmeaReader()
     fixes = rd.feed(path.read_bytes(), 0)
@@ -144,7 +144,7 @@ def _nmea_track(path: Path, min_quality: int, frame: Any) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pipeline.evaluate import (
+    from pipeline.evaluation.evaluate import (
         EvaluateError,
         Line,
         evaluate,

@@ -1,6 +1,6 @@
 """``rowpilot fault-table``: issue 6's fault table measured on the simulated field.
 
-Every case of :mod:`pipeline.faulttable` at every seed, spread over
+Every case of :mod:`pipeline.simulation.faulttable` at every seed, spread over
 processes; prints one Markdown table (reaction, reaction time min / median /
 max from the fault's onset, deadline, seeds passed) and exits 1 if any run
 failed its row.
@@ -28,7 +28,7 @@ def add_parser(sub: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pipeline import faulttable as ft
+    from pipeline.simulation import faulttable as ft
 
     if args.seeds < 1:
         print("--seeds must be at least 1", file=sys.stderr)

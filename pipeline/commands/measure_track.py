@@ -47,7 +47,7 @@ def add_parser(sub: Any) -> None:
 
 
 def _range_test(args: argparse.Namespace) -> int:
-    from pipeline.measure_track import range_test
+    from pipeline.evaluation.measure_track import range_test
 
     intr, rows = range_test()
     if args.json:
@@ -67,8 +67,8 @@ def _range_test(args: argparse.Namespace) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pipeline import evaluate as ev
-    from pipeline import measure_track as mt
+    from pipeline.evaluation import evaluate as ev
+    from pipeline.evaluation import measure_track as mt
     from pipeline.guidance.lines import LocalFrame
 
     if args.range_test:

@@ -25,7 +25,7 @@ def add_parser(sub: Any) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from pipeline.config.loader import ConfigError
-    from pipeline.replay import ReplayError, replay
+    from pipeline.recording.replay import ReplayError, replay
 
     paths = [Path(p) for p in args.recording]
     for p in paths:

@@ -59,7 +59,7 @@ def table(res: dict[str, Any]) -> str:
 def run(args: argparse.Namespace) -> int:
     from pipeline.config.loader import ConfigError
     from pipeline.config.scenario import load_scenario
-    from pipeline.simrun import SimRun
+    from pipeline.simulation.run import SimRun
 
     try:
         scen = load_scenario(Path(args.scenario), args.set)
@@ -76,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
     if tty:
         print("\r" + _bar(1.0), file=sys.stderr)
     if args.png:
-        from pipeline.simplot import draw_run
+        from pipeline.simulation.plot import draw_run
 
         draw_run(Path(args.png), run_, res)
     if args.json:

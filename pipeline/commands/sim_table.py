@@ -41,7 +41,7 @@ def add_parser(sub: Any) -> None:
 
 
 def _one(job: tuple[str, list[str]]) -> dict[str, Any]:
-    from pipeline.simrun import run_scenario
+    from pipeline.simulation.run import run_scenario
 
     path, over = job
     return run_scenario(Path(path), over)

@@ -358,7 +358,7 @@ class SafetyConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class RecordingConfig:
-    """Every tick's inputs and outputs to MCAP (``pipeline/recording.py``)."""
+    """Every tick's inputs and outputs to MCAP (``pipeline/recording/recorder.py``)."""
 
     enabled: bool = param(False)
     dir: Path | None = param(None, doc="none: $STATE_DIRECTORY/recordings, else ./recordings")

@@ -32,7 +32,7 @@ class Observation:
         take a known curvature out of the offset and heading; None: unknown.
     :ivar reason: ``ok`` when found; otherwise why not, in the detector's words
         (rows: :data:`ROWS_REASONS`, edge: :data:`EDGE_REASONS`). Not part of the
-        recording (:func:`pipeline.recording.plain` leaves it out, so recordings
+        recording (:func:`pipeline.recording.recorder.plain` leaves it out, so recordings
         made before it replay bit for bit); a replay recomputes it.
     """
 

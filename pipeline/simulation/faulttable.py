@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-BASE = Path(__file__).resolve().parents[1] / "config" / "scenarios" / "faults-base.yaml"
+BASE = Path(__file__).resolve().parents[2] / "config" / "scenarios" / "faults-base.yaml"
 FAULT_AT_S = 4.0  # engaged at 1 s, settled by 4 s
 AFTER_S = 3.0  # the run goes on this long after the last fault starts
 SPEED_MPS = 2.5
@@ -221,7 +221,7 @@ def judge(case: Case, r: dict[str, Any]) -> str | None:
 
 def run_case(case: Case, seed: int) -> Outcome:
     """One closed-loop run of one case; the reaction to its last fault."""
-    from pipeline.simrun import run_scenario
+    from pipeline.simulation.run import run_scenario
 
     res = run_scenario(BASE, case.overrides(seed))
     reactions = res.get("reaction_times_s") or []

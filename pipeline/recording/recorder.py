@@ -14,7 +14,7 @@ Channels (JSON messages, JSON-schema schemas, so Foxglove shows them):
 A sample is written once, the first tick it is seen; the tick names it by
 ``seq``. The file's ``rowpilot`` metadata holds the machine config and the
 camera calibration the run used, and the files it read (an RTK path, a
-learned bias) are attachments, so :mod:`pipeline.replay` needs nothing else.
+learned bias) are attachments, so :mod:`pipeline.recording.replay` needs nothing else.
 
 Chunks are zstd-compressed and closed at least every ``flush_every_s`` (and
 synced to disk), so a killed process leaves a file readable up to its last

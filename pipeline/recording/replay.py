@@ -9,7 +9,7 @@ with its tick and field. A recording made under the simulator's
 step).
 
 A recording is a file from outside: its attachments are accepted only under
-the roles :class:`pipeline.recording.Recorder` writes (:data:`ATTACHMENT_ROLES`),
+the roles :class:`pipeline.recording.recorder.Recorder` writes (:data:`ATTACHMENT_ROLES`),
 each once, and are written under names of replay's own making inside its
 temporary folder (the recorded path is never used as a path); any other
 attachment refuses the replay, naming it. A recorded file the recording does
@@ -29,7 +29,7 @@ from typing import Any
 
 from drivers.samples import CameraCalibration
 from pipeline.config.machine import MachineConfig, machine_from_plain
-from pipeline.recording import (
+from pipeline.recording.recorder import (
     FIX_TOPIC,
     FRAME_TOPIC,
     TICK_TOPIC,

@@ -10,7 +10,7 @@ checkerboard standing in the field (spec section 6).
 3. Map the camera's ground position into the line's frame (002 eq. 28: a
    rotation by the board's heading and a translation to where the board
    stands, UTM at point A by default) and take the cross-track error
-   against the AB line (eq. 29) with :mod:`pipeline.evaluate`.
+   against the AB line (eq. 29) with :mod:`pipeline.evaluation.evaluate`.
 
 The accuracy of a visual measurement against known positions is 002's
 eq. 20-24: per-axis percentage error ``e = |X'/X - 1| * 100``, planar

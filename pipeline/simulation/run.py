@@ -42,7 +42,7 @@ from pipeline.guidance.core import GuidanceEstimate, GuidanceMemory
 from pipeline.guidance.lines import write_path_csv
 from pipeline.guidance.record import PathRecorder
 from pipeline.notify import Notifier
-from pipeline.recording import Recorder
+from pipeline.recording.recorder import Recorder
 from pipeline.safety import SupervisorState
 from pipeline.service import Service
 from pipeline.step import Inputs, Outputs, Pipeline

@@ -17,7 +17,7 @@ def draw_run(path: Path, run: Any, res: dict[str, Any]) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from pipeline.simrun import _lateral_errors
+    from pipeline.simulation.run import _lateral_errors
 
     w = run.world
     tr = w.truth

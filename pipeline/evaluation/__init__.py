@@ -1,0 +1,1 @@
+"""Judging tracks: the evaluator of logged tracks and the camera-based track measurement."""

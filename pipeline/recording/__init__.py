@@ -1,0 +1,1 @@
+"""Recordings of every tick (MCAP) and their bit-exact replay."""
