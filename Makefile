@@ -12,7 +12,7 @@ $(VENV)/.runtime: pyproject.toml
 	touch $@
 
 $(VENV)/.test: pyproject.toml $(VENV)/.runtime
-	$(PIP) install -e '.[test]'
+	$(PIP) install -e '.[test,cluster]'
 	touch $@
 
 ## demo: closed-loop run on the simulated field (the embedded default)
@@ -20,11 +20,13 @@ demo: $(VENV)/.runtime
 	mkdir -p out
 	$(VENV)/bin/rowpilot sim --scenario config/scenarios/path-c.yaml --png out/demo-path-c.png
 
-## system-deps: socat (slcan across processes) and systemd-analyze, from apt when missing
+## system-deps: socat (slcan across processes), systemd-analyze and chromium (browser
+## tests, headless), from apt when missing
 system-deps:
 	@missing=""; \
 	command -v socat >/dev/null || missing="$$missing socat"; \
 	command -v systemd-analyze >/dev/null || missing="$$missing systemd"; \
+	command -v chromium >/dev/null || missing="$$missing chromium"; \
 	if [ -n "$$missing" ]; then \
 	  if [ "$$(id -u)" = 0 ]; then SUDO=""; else SUDO="sudo"; fi; \
 	  echo "installing:$$missing"; \

@@ -22,6 +22,8 @@ def add_parser(sub: Any) -> None:
     p = sub.add_parser(NAME, help=HELP)
     p.add_argument("--seeds", type=int, default=20, help="seeds 1..N (default 20)")
     p.add_argument("--jobs", type=int, default=None, help="processes (default: all cores)")
+    p.add_argument("--ray", metavar="ADDRESS", default=None,
+                   help="run on a Ray cluster (HOST:PORT, or auto); needs rowpilot[cluster]")
     p.add_argument("--case", action="append", default=[], metavar="NAME",
                    help="only the cases whose name or row contains NAME")
     p.add_argument("--json", action="store_true", help="one JSON object per run, no table")
@@ -39,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
         print("no case matches", file=sys.stderr)
         return 2
     t0 = time.monotonic()
-    outs = ft.sweep(range(1, args.seeds + 1), idx, args.jobs)
+    outs = ft.sweep(range(1, args.seeds + 1), idx, args.jobs, args.ray)
     bad = [o for o in outs if o.problem is not None]
     if args.json:
         for o in outs:

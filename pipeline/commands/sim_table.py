@@ -17,7 +17,6 @@ import itertools
 import json
 import os
 import sys
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -33,18 +32,13 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="an override for every run")
     p.add_argument("--jobs", type=int, default=None, help="processes (default: all cores)")
+    p.add_argument("--ray", metavar="ADDRESS", default=None,
+                   help="run on a Ray cluster (HOST:PORT, or auto); needs rowpilot[cluster]")
     p.add_argument("--json", action="store_true", help="one JSON object per run, no table")
     p.add_argument("--summary", nargs="*", default=None, metavar="KEY",
                    help="one line per scenario (and per value of each KEY given): runs, "
                    "share steered, row changes, refusals, RMS after the approach, plants "
                    "run over while engaged")
-
-
-def _one(job: tuple[str, list[str]]) -> dict[str, Any]:
-    from pipeline.simulation.run import run_scenario
-
-    path, over = job
-    return run_scenario(Path(path), over)
 
 
 def _fmt(v: Any, scale: float = 100.0) -> str:
@@ -79,14 +73,24 @@ def run(args: argparse.Namespace) -> int:
             jobs.append((s, over))
             settings.append(dict(c))
             labels.append((Path(s).stem, ", ".join(f"{k.split('.')[-1]}={v}" for k, v in c)))
-    n = args.jobs or min(len(jobs), os.cpu_count() or 1)
-    if n <= 1:
-        results = [_one(j) for j in jobs]
-    else:
-        import multiprocessing as mp
+    from pipeline.campaign.engine import make_engine, run_all, scenario_tasks
 
-        with ProcessPoolExecutor(n, mp_context=mp.get_context("spawn")) as ex:
-            results = list(ex.map(_one, jobs))
+    try:
+        tasks = scenario_tasks((Path(sc), over) for sc, over in jobs)
+        engine = make_engine(args.jobs or min(len(jobs), os.cpu_count() or 1), args.ray)
+    except (ConfigError, OSError, RuntimeError, ConnectionError) as exc:
+        print(f"rowpilot sim-table: {exc}", file=sys.stderr)
+        return 1
+    try:
+        done = run_all(engine, tasks)
+    finally:
+        engine.close()
+    failed = [(lab, r.error) for lab, r in zip(labels, done, strict=True) if r.metrics is None]
+    for (sc, combo), err in failed:
+        print(f"rowpilot sim-table: {sc} {combo}: the run failed: {err}", file=sys.stderr)
+    if failed:
+        return 1
+    results = [r.metrics or {} for r in done]
     if args.json:
         for (sc, combo), r in zip(labels, results, strict=True):
             print(json.dumps({"scenario": sc, "settings": combo, **r}))

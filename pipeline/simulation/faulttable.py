@@ -13,7 +13,6 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -219,11 +218,41 @@ def judge(case: Case, r: dict[str, Any]) -> str | None:
     return None
 
 
+#: reactions that keep the machine on the safe side whatever the fault: it was not
+#: engaged and did not engage while the fault lasted, or stayed in FAULT
+SAFE_REACTIONS = ("engage_refused", "stays_fault")
+
+
+def judge_reaction(r: dict[str, Any]) -> str | None:
+    """A reaction to a fault injected anywhere (a campaign's random onset) against
+    the table: it passes when it is on the safe side or when some row of its fault
+    kind accepts it (None), else the first row's reason."""
+    if r.get("reaction") in SAFE_REACTIONS:
+        return None
+    cases = [c for c in CASES if c.faults[-1]["kind"] == r.get("kind")]
+    if not cases:
+        return f"no row of the fault table for {r.get('kind')!r}"
+    problems = []
+    for c in cases:
+        try:
+            problems.append(judge(c, r))
+        except KeyError as exc:  # the run ended before the reaction could be measured
+            problems.append(f"reaction not measured ({exc} missing)")
+    return None if any(p is None for p in problems) else problems[0]
+
+
 def run_case(case: Case, seed: int) -> Outcome:
-    """One closed-loop run of one case; the reaction to its last fault."""
+    """One closed-loop run of one case, here; the reaction to its last fault."""
     from pipeline.simulation.run import run_scenario
 
-    res = run_scenario(BASE, case.overrides(seed))
+    return outcome(case, seed, run_scenario(BASE, case.overrides(seed)))
+
+
+def outcome(case: Case, seed: int, res: dict[str, Any] | None, error: str | None = None
+            ) -> Outcome:
+    """A case's run judged against its row (``error``: the run did not finish)."""
+    if res is None:
+        return Outcome(case, seed, None, None, {}, f"the run failed: {error}")
     reactions = res.get("reaction_times_s") or []
     r = reactions[-1] if reactions else {"reaction": None, "reaction_s": None}
     if case.expect == ("mode_vision",) and res.get("disengagements"):
@@ -232,25 +261,29 @@ def run_case(case: Case, seed: int) -> Outcome:
     if case.row == "NaN or out-of-range command" and not res.get("commands_finite", True):
         return Outcome(case, seed, r["reaction"], r["reaction_s"], r,
                        "a non-finite command reached the VCU")
-    return Outcome(case, seed, r.get("reaction"), r.get("reaction_s"), r, judge(case, r))
+    try:
+        problem = judge(case, r)
+    except KeyError as exc:
+        problem = f"reaction not measured ({exc} missing)"
+    return Outcome(case, seed, r.get("reaction"), r.get("reaction_s"), r, problem)
 
 
-def _run(args: tuple[int, int]) -> Outcome:
-    return run_case(CASES[args[0]], args[1])
+def sweep(seeds: Sequence[int], cases: Sequence[int] | None = None, jobs: int | None = None,
+          ray_address: str | None = None) -> list[Outcome]:
+    """Every case (indices into CASES) at every seed, on the campaign runner's engine
+    (``jobs`` local processes, or a Ray cluster)."""
+    from pipeline.campaign.engine import make_engine, run_all, scenario_tasks
 
-
-def sweep(seeds: Sequence[int], cases: Sequence[int] | None = None, jobs: int | None = None
-          ) -> list[Outcome]:
-    """Every case (indices into CASES) at every seed, over ``jobs`` processes."""
     idx = range(len(CASES)) if cases is None else cases
     work = [(i, s) for i in idx for s in seeds]
-    jobs = jobs or min(len(work), os.cpu_count() or 1)
-    if jobs <= 1:
-        return [_run(w) for w in work]
-    import multiprocessing as mp
-
-    with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn")) as ex:
-        return list(ex.map(_run, work, chunksize=2))
+    tasks = scenario_tasks((BASE, CASES[i].overrides(s)) for i, s in work)
+    engine = make_engine(jobs or min(len(work), os.cpu_count() or 1), ray_address)
+    try:
+        results = run_all(engine, tasks)
+    finally:
+        engine.close()
+    return [outcome(CASES[i], s, r.metrics, r.error)
+            for (i, s), r in zip(work, results, strict=True)]
 
 
 def _stat(xs: list[float]) -> str:
