@@ -15,7 +15,9 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-SAMPLE_BUDGET_S = 240  # a hard stop; the run takes 140 s here with a second job on the cores
+#: a hard stop against a hang, not a speed test (timed figures are bench/'s): the run takes
+#: 140 s here with a second job on the cores, and three times that on cores shared wider
+SAMPLE_BUDGET_S = 900
 
 
 def test_every_mutant_of_the_fixed_sample_is_killed() -> None:

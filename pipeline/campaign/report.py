@@ -176,6 +176,7 @@ def summary(res: CampaignResult) -> dict[str, Any]:
             "errors": sum(r.error is not None for r in recs),
             "pass_rate": k / n if n else None, "pass_rate_ci95": [lo, hi],
             "criteria": crit, "retried": res.retried,
+            "steered": sum(bool((r.metrics or {}).get("steered")) for r in recs),
             "kept": sum(r.kept is not None for r in recs),
             "irreproducible": [r.draw.index for r in res.irreproducible],
             "wall_s": round(res.wall_s, 1)}
@@ -204,6 +205,26 @@ def _worst_list(res: CampaignResult) -> list[RunRecord]:
     return rank_worst(res.records, w.metric, w.largest, WORST_SHOWN)
 
 
+def _fmt(v: Any) -> str:
+    x = _number(v)
+    return f"{x:.4g}" if x is not None else str(v)
+
+
+def _settings(r: RunRecord) -> str:
+    """The run's drawn keys by their last name (the full key where two share one),
+    and its faults with their onsets."""
+    keys = [k for k in r.draw.values if k != "seed"]
+    last = [k.rsplit(".", 1)[-1] for k in keys]
+    parts = []
+    for k, name in zip(keys, last, strict=True):
+        v = r.draw.values[k]
+        x = _parse_float(v)
+        shown = _fmt(x) if x is not None and "." in v else v
+        parts.append(f"{name if last.count(name) == 1 else k}={shown}")
+    parts += [f"{f['kind']}@{_fmt(_parse_float(f.get('at_s', '')))}s" for f in r.draw.faults]
+    return ", ".join(parts)
+
+
 def _link(r: RunRecord) -> tuple[str, str]:
     if r.kept is None:
         return ("", "")
@@ -217,7 +238,8 @@ def markdown(res: CampaignResult) -> str:
     rate = s["pass_rate"] or 0.0
     lines = [f"# Campaign {res.campaign.path.name}", "",
              f"{s['runs']} runs (seed {s['seed']}, engine {s['engine']}): {s['passed']} passed, "
-             f"{s['failed']} failed ({s['errors']} errors); pass rate {100 * rate:.1f} % "
+             f"{s['failed']} failed ({s['errors']} errors), {s['steered']} steered; pass rate "
+             f"{100 * rate:.1f} % "
              f"(95 % interval {100 * lo:.1f}-{100 * hi:.1f} %). Runs lost with their worker "
              f"and retried: {s['retried']}. Kept recordings: {s['kept']}. "
              f"Irreproducible kept runs: {len(s['irreproducible'])}.", "",
@@ -235,8 +257,8 @@ def markdown(res: CampaignResult) -> str:
               "|---|---|---|---|---|---|"]
     for r in _worst_list(res):
         mcap, _ = _link(r)
-        v = (r.metrics or {}).get(w.metric)
-        lines.append(f"| {r.draw.index} | {r.draw.scenario.stem} | {r.draw.label} | {v} | "
+        v = _fmt((r.metrics or {}).get(w.metric))
+        lines.append(f"| {r.draw.index} | {r.draw.scenario.stem} | {_settings(r)} | {v} | "
                      f"{'pass' if r.passed else 'FAIL'} | {mcap or '-'} |")
     bad = [r for r in res.records if not r.passed]
     if bad:
@@ -245,7 +267,7 @@ def markdown(res: CampaignResult) -> str:
         for r in bad[:FAILED_SHOWN]:
             mcap, _ = _link(r)
             why = r.error or "; ".join(r.failed)
-            lines.append(f"| {r.draw.index} | {r.draw.scenario.stem} | {r.draw.label} | {why} "
+            lines.append(f"| {r.draw.index} | {r.draw.scenario.stem} | {_settings(r)} | {why} "
                          f"| {mcap or '-'} |")
     return "\n".join(lines) + "\n"
 
@@ -271,7 +293,8 @@ def page(res: CampaignResult, images: dict[str, bytes]) -> str:
              f"<p>{e(res.campaign.config.description)}</p>",
              f"<p><b>{s['runs']}</b> runs (seed {s['seed']}, engine {e(s['engine'])}, "
              f"{s['wall_s']} s): <span class='pass'>{s['passed']} passed</span>, "
-             f"<span class='fail'>{s['failed']} failed</span> ({s['errors']} errors). "
+             f"<span class='fail'>{s['failed']} failed</span> ({s['errors']} errors); "
+             f"{s['steered']} engaged and steered. "
              f"Pass rate <b>{100 * rate:.1f} %</b> (95 % interval {100 * lo:.1f}-"
              f"{100 * hi:.1f} %). Retried after a lost worker: {s['retried']}. "
              f"Irreproducible kept runs: {len(s['irreproducible'])}.</p>",
@@ -298,10 +321,10 @@ def page(res: CampaignResult, images: dict[str, bytes]) -> str:
         links = (f"<td><a href='{e(mcap)}'>run.mcap</a></td><td><a href='{e(yml)}'>"
                  "scenario.yaml</a></td>") if mcap else "<td>-</td><td>-</td>"
         return (f"<tr><td>{r.draw.index}</td><td>{e(r.draw.scenario.stem)}</td>"
-                f"<td>{e(r.draw.label)}</td><td>{e(value)}</td><td>{verdict}</td>{links}</tr>")
+                f"<td>{e(_settings(r))}</td><td>{e(value)}</td><td>{verdict}</td>{links}</tr>")
 
     for r in _worst_list(res):
-        parts.append(row(r, str((r.metrics or {}).get(w.metric))))
+        parts.append(row(r, _fmt((r.metrics or {}).get(w.metric))))
     parts.append("</table>")
     bad = [r for r in res.records if not r.passed]
     if bad:
