@@ -51,9 +51,13 @@ vary:
   - {{key: drive.speed_mps, kind: uniform, low: 1.5, high: 3.0}}
   - {{key: drive.start_offset_m, kind: normal, mean: 0, std: 0.04, low: -0.08, high: 0.08}}
   - {{key: machine.vehicle.tyre_width_m, kind: choice, values: [0.30, 0.45]}}
+faults:
+  - {{kind: rtk_float, probability: 0.5, set: [duration_s=1.0],
+     vary: [{{key: at_s, kind: uniform, low: 2, high: 4}}]}}
 pass:
   - plants_run_over_engaged == 0
   - rms_m <= 0.004
+  - reactions_failed == 0
 worst: {{metric: rms_m, count: 1}}
 """
 
@@ -72,6 +76,8 @@ worst: {{metric: rms_m, count: 1}}
     ("scenarios: [{b}]\npass:\n  - rms_m <= .nan\n", 3, "not a number"),
     ("scenarios: [{b}]\nfaults:\n  - {{kind: meteor, set: [at_s=3]}}\n", 3, "'meteor' is not"),
     ("scenarios: [{b}]\nfaults:\n  - {{kind: camera_loss}}\n", 3, "at_s is neither set"),
+    ("scenarios: [{b}]\nfaults:\n  - {{kind: bad_command, set: [at_s=3]}}\n", 3,
+     "does not replay"),
     ("scenarios: [{b}]\nfaults:\n  - {{kind: camera_loss, set: [at_s=3, speed=2]}}\n", 3,
      "'speed' is not a fault key"),
     ("scenarios: [{b}]\nvary:\n  - {{key: x, kind: choice, values: [1, 2], weights: [1]}}\n",
@@ -164,9 +170,11 @@ def test_distributions_keep_their_shape() -> None:
 
 
 def test_faults_draw_their_onsets_and_keep_the_scenarios_own(tmp_path: Path) -> None:
-    body = SMALL + ("faults:\n  - kind: camera_loss\n    probability: 0.5\n"
-                    "    set: [duration_s=0.5]\n"
-                    "    vary: [{key: at_s, kind: uniform, low: 3, high: 6}]\n")
+    head, _, rest = SMALL.partition("faults:\n")
+    body = head + ("faults:\n  - kind: camera_loss\n    probability: 0.5\n"
+                   "    set: [duration_s=0.5]\n"
+                   "    vary: [{key: at_s, kind: uniform, low: 3, high: 6}]\n"
+                   + rest[rest.index("pass:"):])
     camp = cs.load_campaign(_spec(tmp_path, body))
     own = [{"kind": "rtk_float", "at_s": "2.0"}]
     ds = [cs.draw(camp, 1, i, lambda p: list(own)) for i in range(40)]

@@ -86,6 +86,9 @@ class Stream:
 #: a normal draw outside [low, high] is drawn again, at most this often, then clipped
 NORMAL_REDRAWS = 64
 MAX_RUNS = 1_000_000
+#: faults a campaign refuses: a kept run must replay bit for bit, and these are
+#: injected between the step and the VCU
+NOT_REPLAYABLE_FAULTS = ("bad_command",)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -235,6 +238,9 @@ class FaultSpec:
     def check(self) -> list[tuple[str, str]]:
         if self.kind not in FAULT_KINDS:
             return [("kind", f"{self.kind!r} is not one of {', '.join(FAULT_KINDS)}")]
+        if self.kind in NOT_REPLAYABLE_FAULTS:
+            return [("kind", f"{self.kind}: a run with it does not replay (the fault is "
+                             "injected outside the step); the fault table covers it")]
         fields = {f for f in FaultConfig.__dataclass_fields__ if f != "kind"}
         out = _check_keys(self.vary, self.set, "set")
         keys = [d.key for d in self.vary] + [s.partition("=")[0] for s in self.set]
