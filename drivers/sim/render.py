@@ -14,6 +14,18 @@ Camera depth becomes disparity ``f * b / z`` with Gaussian disparity noise
 camera are invalidated (left-right check), small disparities
 (far range, sky) are invalid, and the result is quantised to 1/8 px as the
 OAK-D's subpixel mode delivers it (uint16, raw = 8 * d).
+
+Two renderers (``StereoRenderer(renderer=...)``, the scenario's ``sim.renderer``):
+
+- ``wavefront`` (the default): the same march, done a pixel row at a time from
+  the bottom of the image up (every pixel still starts from the hit of the one
+  below it), starting half a step before that hit and backing off one step at a
+  time; the disparity pass runs the left-right check once per row of ray blocks
+  and divides once per ray. Serial, no fastmath: the same bits on any machine
+  and for any ``NUMBA_NUM_THREADS``.
+- ``column``: the previous renderer (a column per thread, fastmath, 1.5 steps
+  of margin, 4-step back-off), kept so that ``bench/sim_speed.py`` and the tests
+  compare the two in one run.
 """
 
 from __future__ import annotations
@@ -25,7 +37,7 @@ import numpy as np
 import numpy.typing as npt
 
 from drivers import geometry
-from drivers.jit import jit_inline, jit_parallel, prange
+from drivers.jit import jit, jit_inline, jit_parallel, prange
 from drivers.samples import CameraCalibration
 from drivers.settings import Mount
 from drivers.sim.field import BLOCK_CELLS, Field
@@ -34,6 +46,10 @@ SUBPX = 8.0
 NOISE_BANK_SIZE = 1 << 20  # standard normals, indexed with a per-frame offset
 MARGIN_STEPS = 1.5  # a pixel's march starts this many steps before the hit of the one below
 STEP_CELLS = 1.5  # march step in height-grid cells (the hit is refined by a secant)
+#: the wavefront renderer's margin and back-off, in march steps (see the module's doc)
+WAVEFRONT_MARGIN_STEPS = 0.5
+WAVEFRONT_BACKOFF_STEPS = 1.0
+RENDERERS = ("wavefront", "column")
 
 
 def _height(g: npt.NDArray[np.float32], x0: float, y0: float, inv: float, x: float,
@@ -169,6 +185,132 @@ def _disparity_loop(zc: npt.NDArray[np.float32], scale: int, k_px_m: float, min_
 _disparity = jit_parallel(_disparity_loop)
 
 
+def _wavefront_loop(g: npt.NDArray[np.float32], bmax: npt.NDArray[np.float32], block: int,
+                    x0: float, y0: float, cell: float, zmin: float, zmax: float, ox: float,
+                    oy: float, oz: float, R: npt.NDArray[np.float64],
+                    rays: npt.NDArray[np.float64], max_s: float,
+                    out: npt.NDArray[np.float32]) -> None:
+    """Camera depth z_c (m, 0: no hit) of every ray, a pixel row at a time from the
+    bottom up; the march of :func:`_raycast_loop` with the wavefront margin and
+    back-off. A copy, not an inline function shared with the column renderer: that
+    compiles about 30 % slower here, and the column renderer stays as it was."""
+    H = out.shape[0]
+    W = out.shape[1]
+    inv = 1.0 / cell
+    inv_b = 1.0 / (cell * block)
+    nbj = bmax.shape[0]
+    nbi = bmax.shape[1]
+    prev = np.full(W, -1.0)  # per column: the hit (or end of march) of the ray below
+    for v in range(H - 1, -1, -1):
+        for u in range(W):
+            rx = rays[v, u, 0]
+            ry = rays[v, u, 1]
+            rz = rays[v, u, 2]
+            dx = R[0, 0] * rx + R[0, 1] * ry + R[0, 2] * rz
+            dy = R[1, 0] * rx + R[1, 1] * ry + R[1, 2] * rz
+            dz = R[2, 0] * rx + R[2, 1] * ry + R[2, 2] * rz
+            if oz > zmax:
+                if dz >= 0.0:
+                    out[v, u] = 0.0
+                    prev[u] = -1.0
+                    continue
+                s0 = (zmax - oz) / dz
+            else:
+                s0 = 0.0
+            s1 = max_s
+            if dz < 0.0:
+                s1 = min(max_s, (zmin - oz) / dz)
+            elif dz > 0.0:
+                s1 = min(max_s, (zmax - oz) / dz)
+            if s1 <= s0:
+                out[v, u] = 0.0
+                prev[u] = -1.0
+                continue
+            hor = max(math.sqrt(dx * dx + dy * dy), 1e-6)
+            step = STEP_CELLS * cell / hor
+            coarse = block * cell / hor
+            s = s0
+            p = prev[u]
+            if p > 0.0:
+                s = max(s0, p - WAVEFRONT_MARGIN_STEPS * step)
+            f = oz + s * dz - _height_jit(g, x0, y0, inv, ox + s * dx, oy + s * dy)
+            while f <= 0.0 and s > s0:  # started below the surface: back off
+                s = max(s0, s - WAVEFRONT_BACKOFF_STEPS * step)
+                f = oz + s * dz - _height_jit(g, x0, y0, inv, ox + s * dx, oy + s * dy)
+            hit = -1.0
+            if f <= 0.0:
+                hit = s
+            else:
+                while s < s1:
+                    bi = int((ox + s * dx - x0) * inv_b)
+                    bj = int((oy + s * dy - y0) * inv_b)
+                    top = -1e9
+                    if 0 <= bi < nbi and 0 <= bj < nbj:
+                        top = bmax[bj, bi]
+                    if min(oz + s * dz, oz + (s + coarse) * dz) > top:
+                        s += coarse
+                        f = oz + s * dz - _height_jit(g, x0, y0, inv, ox + s * dx, oy + s * dy)
+                        continue
+                    s2 = s + step
+                    f2 = oz + s2 * dz - _height_jit(g, x0, y0, inv, ox + s2 * dx, oy + s2 * dy)
+                    if f2 <= 0.0:
+                        hit = s + step * f / (f - f2)
+                        break
+                    s = s2
+                    f = f2
+            out[v, u] = hit if hit > 0.0 else 0.0
+            prev[u] = hit if hit > 0.0 else s
+
+
+_wavefront = jit(_wavefront_loop)
+
+
+def _disparity_rows_loop(zc: npt.NDArray[np.float32], scale: int, k_px_m: float,
+                         min_disp: float, noise: npt.NDArray[np.float32], offset: int,
+                         sigma_px: float, out: npt.NDArray[np.uint16]) -> None:
+    """As :func:`_disparity_loop`, bit for bit: the left-right check of a row of
+    ray blocks is done once for its ``scale`` pixel rows (they see the same depths),
+    ``f * b / z`` once per ray, then noise and quantisation per pixel."""
+    H = out.shape[0]
+    W = out.shape[1]
+    w = zc.shape[1]
+    mask = noise.shape[0] - 1  # a power of two
+    d = np.zeros(W)
+    ok = np.zeros(W, np.bool_)
+    for vz in range(H // scale):
+        reach = 1e18  # leftmost right-image column seen so far, scanning right to left
+        for ul in range(w - 1, -1, -1):
+            z = zc[vz, ul]
+            dd = k_px_m / z if z > 0.0 else 0.0
+            for k in range(scale - 1, -1, -1):
+                u = ul * scale + k
+                d[u] = dd
+                ok[u] = False
+                if z <= 0.0:
+                    continue
+                xr = u - dd
+                if xr >= reach - 0.5:  # hidden from the right camera by something nearer
+                    continue
+                reach = min(reach, xr)
+                ok[u] = xr >= 0.0  # else outside the right camera's view
+        for r in range(scale):
+            v = vz * scale + r
+            start = (offset + v * W) & mask
+            if start + W <= mask + 1:  # the row's noise is contiguous in the bank
+                for u in range(W):
+                    dn = d[u] + sigma_px * noise[start + u]
+                    q = min(65535, int(dn * SUBPX + 0.5))
+                    out[v, u] = q if ok[u] and dn >= min_disp else 0
+            else:
+                for u in range(W):
+                    dn = d[u] + sigma_px * noise[(start + u) & mask]
+                    q = min(65535, int(dn * SUBPX + 0.5))
+                    out[v, u] = q if ok[u] and dn >= min_disp else 0
+
+
+_disparity_rows = jit(_disparity_rows_loop)
+
+
 @dataclass(frozen=True)
 class Pose:
     """Vehicle pose in the world: position of the reference point (on the
@@ -192,10 +334,13 @@ class StereoRenderer:
 
     def __init__(self, cal: CameraCalibration, mount: Mount, max_range_m: float = 20.0,
                  noise_px: float = 0.05, min_disparity_px: float = 0.5, seed: int = 0,
-                 render_scale: int = 1) -> None:
+                 render_scale: int = 1, renderer: str = "wavefront") -> None:
         if render_scale not in (1, 2) or (cal.width_px % render_scale
                                           or cal.height_px % render_scale):
             raise ValueError("render_scale must be 1 or 2 and divide the frame size")
+        if renderer not in RENDERERS:
+            raise ValueError(f"renderer must be one of {', '.join(RENDERERS)}")
+        self.renderer = renderer
         self.cal = cal
         self.mount = mount
         self.scale = render_scale
@@ -222,7 +367,8 @@ class StereoRenderer:
         h, w = self.rays.shape[:2]
         out = np.zeros((h, w), np.float32)
         # the ray parameter is z_c (rays have z_c = 1); max range along the optical axis
-        _raycast(fld.height, fld.block_max, BLOCK_CELLS, fld.x0, fld.y0, fld.cell, fld.z_min,
+        march = _wavefront if self.renderer == "wavefront" else _raycast
+        march(fld.height, fld.block_max, BLOCK_CELLS, fld.x0, fld.y0, fld.cell, fld.z_min,
                  fld.z_max,
                  float(o[0]), float(o[1]), float(o[2]), np.ascontiguousarray(R), self.rays,
                  self.max_range_m, out)
@@ -238,11 +384,16 @@ class StereoRenderer:
     def disparity(self, zc: npt.NDArray[np.float32], frame_index: int) -> npt.NDArray[np.uint16]:
         """OAK-D raw subpixel disparity (uint16, 8 * d px; 0 = invalid) from the
         depth of :meth:`depth` (at 1/scale resolution)."""
-        out = np.zeros((self.cal.height_px, self.cal.width_px), np.uint16)
+        # the wavefront pass writes every pixel
+        new = np.empty if self.renderer == "wavefront" else np.zeros
+        out = new((self.cal.height_px, self.cal.width_px), np.uint16)
         offset = int(frame_index * 104729) % self.noise.shape[0]
-        _disparity(zc, self.scale, self.k_px_m, self.min_disparity_px, self.noise, offset,
+        pass_ = _disparity_rows if self.renderer == "wavefront" else _disparity
+        pass_(zc, self.scale, self.k_px_m, self.min_disparity_px, self.noise, offset,
                    self.noise_px, out)
         return out
 
     def render(self, fld: Field, pose: Pose, frame_index: int) -> npt.NDArray[np.uint16]:
+        """OAK-D raw subpixel disparity of the field seen from ``pose`` (world frame);
+        ``frame_index`` picks the frame's noise."""
         return self.disparity(self.depth(fld, pose), frame_index)

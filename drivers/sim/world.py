@@ -87,6 +87,7 @@ class WorldSpec:
     #: mount plus this, while perception keeps the machine's mount
     camera_mount_error_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
     gnss_correction_timeout_s: float = 5.0  # the receiver's RTK fixed without corrections
+    renderer: str = "wavefront"  # drivers.sim.render.RENDERERS
 
 
 def true_mount(mount: Mount, error_deg: tuple[float, float, float]) -> Mount:
@@ -130,7 +131,8 @@ class World:
         self.camera_mount = true_mount(mount, spec.camera_mount_error_deg)
         self.renderer = StereoRenderer(cal, self.camera_mount, noise_px=spec.camera_noise_px,
                                        min_disparity_px=min_disparity_px, seed=spec.seed,
-                                       render_scale=spec.render_scale)
+                                       render_scale=spec.render_scale,
+                                       renderer=spec.renderer)
         self._mount_t = self.renderer.t_mount.copy()  # camera_shift moves it from here
         self.plane = TangentPlane(*FIELD_ORIGIN)
         self.gnss = SimGnss(clock, self.plane, antenna, self.pose_speed_at, spec.seed,

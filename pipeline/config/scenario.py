@@ -149,6 +149,9 @@ class MountErrorConfig:
 @dataclass(frozen=True, kw_only=True)
 class SimConfig:
     render_scale: int = param(2, ge=1, le=2, doc="2: rays at half resolution (4x faster)")
+    renderer: Literal["wavefront", "column"] = param(
+        "wavefront", doc="the camera's ray caster: wavefront (default, serial, the same bits "
+        "everywhere) or column (the previous one, for comparisons; drivers/sim/render.py)")
     camera_noise_px: float = param(0.05, ge=0, le=5)
     camera_latency_s: float = param(0.05, ge=0, le=1)
     camera_rate_hz: float = param(15.0, gt=0, le=60)

@@ -129,6 +129,7 @@ def world_spec(scen: Scenario) -> WorldSpec:
                      camera_noise_px=s.camera_noise_px, gnss_rtk_sigma_m=s.gnss_rtk_sigma_m,
                      gnss_dual_antenna=s.gnss_dual_antenna,
                      gnss_correction_timeout_s=s.gnss_correction_timeout_s,
+                     renderer=s.renderer,
                      slip_per_roll=s.wheel_slip_per_roll,
                      start_ns=int(s.start_s * NS_PER_S),
                      pose_at_s=(sc.operator.engage_at_s or 0.0) if d.pose_at == "engage"

@@ -1,0 +1,137 @@
+"""The simulated camera's two renderers: the wavefront renderer (the default) gives
+the previous (column) renderer's frames within the camera's own 1/8 px, its
+disparity pass is the previous pass bit for bit, and neither depends on the
+number of numba threads."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.sim.field import Field, FieldSpec
+from drivers.sim.render import NOISE_BANK_SIZE, Pose, StereoRenderer
+from pipeline.config.loader import ConfigError
+from pipeline.config.scenario import load_scenario
+from pipeline.simulation.run import run_scenario
+
+from .conftest import CONFIG, ROOT
+from .scenes import COMBINE, CORN, TRACTOR, calibration, field, machine
+
+SUBPX_TOL_RAW = 1  # 1/8 px in raw subpixel units
+MIN_WITHIN = 0.999  # of the pixels valid in both, at least this share within 1/8 px
+MAX_VALID_IN_ONE = 1e-4  # at most this share of the pixels valid in only one frame
+
+
+def renderers(noise_px: float = 0.05, scale: int = 2, machine_file: Path = TRACTOR
+              ) -> dict[str, StereoRenderer]:
+    m = machine(str(machine_file))
+    return {r: StereoRenderer(calibration(m), m.camera.mount, noise_px=noise_px, seed=3,
+                              render_scale=scale, renderer=r) for r in ("column", "wavefront")}
+
+
+def poses(fld: Field, n: int = 4) -> list[Pose]:
+    out = []
+    for k, s in enumerate(np.linspace(8.0, 40.0, n)):
+        x, y, yaw = fld.path.point(float(s))
+        y += 0.1 * k  # off the path a little, turned a little
+        out.append(Pose(x, y, fld.ground_at(x, y), yaw + math.radians(2.0 * k - 3.0)))
+    return out
+
+
+@pytest.mark.parametrize("scale", [1, 2])
+def test_the_wavefront_disparity_pass_is_the_previous_one_bit_for_bit(scale: int) -> None:
+    fld = field()
+    rs = renderers(scale=scale)
+    W, H = rs["column"].cal.width_px, rs["column"].cal.height_px
+    # the last index wraps the noise bank inside a row
+    last = next(i for i in range(1000, 100000)
+                if (i * 104729) % NOISE_BANK_SIZE > NOISE_BANK_SIZE - W * H)
+    for i, pose in zip((0, 7, last), poses(fld, 3), strict=True):
+        z = rs["column"].depth(fld, pose)
+        a = rs["column"].disparity(z, i)
+        b = rs["wavefront"].disparity(z, i)
+        assert np.count_nonzero(a) > 0.5 * a.size
+        assert np.array_equal(a, b)
+
+
+@pytest.mark.parametrize("crop", ["soybean", "corn"])
+def test_wavefront_frames_match_the_column_renderer_within_an_eighth_pixel(crop: str) -> None:
+    # the corn seen by the combine's camera, above it
+    fld = field() if crop == "soybean" else field(**CORN)  # type: ignore[arg-type]
+    rs = renderers(machine_file=TRACTOR if crop == "soybean" else COMBINE)
+    for i, pose in enumerate(poses(fld)):
+        a = rs["column"].render(fld, pose, i).astype(np.int64)
+        b = rs["wavefront"].render(fld, pose, i).astype(np.int64)
+        both = (a > 0) & (b > 0)
+        assert both.mean() > 0.5
+        within = float((np.abs(a - b)[both] <= SUBPX_TOL_RAW).mean())
+        assert within >= MIN_WITHIN, (i, within)
+        assert float(((a > 0) != (b > 0)).mean()) <= MAX_VALID_IN_ONE
+
+
+def test_wavefront_finds_what_the_column_renderer_finds_on_a_bumpy_slope() -> None:
+    fld = Field(FieldSpec(length_m=40.0, bump_height_m=0.15, ground_roll_deg=4.0,
+                          ground_pitch_deg=-3.0, weeds_per_m2=2.0), 5)
+    rs = renderers(noise_px=0.0)
+    for pose in poses(fld, 3):
+        a = rs["column"].depth(fld, pose)
+        b = rs["wavefront"].depth(fld, pose)
+        both = (a > 0) & (b > 0)
+        rel = np.abs(a - b)[both] / a[both]
+        assert float((rel < 1e-3).mean()) >= MIN_WITHIN
+        assert float(((a > 0) != (b > 0)).mean()) <= MAX_VALID_IN_ONE
+
+
+def test_an_unknown_renderer_is_refused(tmp_path: Path) -> None:
+    m = machine()
+    with pytest.raises(ValueError, match="renderer"):
+        StereoRenderer(calibration(m), m.camera.mount, renderer="splat")
+    p = tmp_path / "s.yaml"
+    p.write_text((CONFIG / "scenarios" / "path-a.yaml").read_text().replace(
+        "machine: config/", f"machine: {CONFIG}/") + "sim: {renderer: splat}\n")
+    with pytest.raises(ConfigError) as e:
+        load_scenario(p)
+    msgs = [str(q) for q in e.value.problems]
+    assert any(f"{p}:" in q and "sim.renderer: 'splat' is not one of" in q for q in msgs), msgs
+
+
+def test_a_short_run_gives_the_same_result_with_either_renderer() -> None:
+    path = CONFIG / "scenarios" / "path-c.yaml"
+    a = run_scenario(path, ["drive.distance_m=20", "sim.renderer=column"])
+    b = run_scenario(path, ["drive.distance_m=20", "sim.renderer=wavefront"])
+    assert abs(a["rms_m"] - b["rms_m"]) < 0.002
+    assert a["plants_run_over"] == b["plants_run_over"]
+    assert a["disengagements"] == b["disengagements"] == 0
+
+
+RENDER_DIGEST = textwrap.dedent("""\
+    import hashlib, json, math
+    from drivers.sim.render import Pose, StereoRenderer
+    from hil_tests.scenes import calibration, field, machine
+    m, fld = machine(), field()
+    out = {}
+    for r in ("column", "wavefront"):
+        rr = StereoRenderer(calibration(m), m.camera.mount, seed=1, render_scale=2, renderer=r)
+        x, y, yaw = fld.path.point(12.0)
+        d = rr.render(fld, Pose(x, y + 0.05, fld.ground_at(x, y), yaw + math.radians(1)), 3)
+        out[r] = hashlib.sha256(d.tobytes()).hexdigest()
+    print(json.dumps(out))
+""")
+
+
+def test_frames_do_not_depend_on_the_number_of_numba_threads() -> None:
+    digests = []
+    for threads in ("1", "2"):
+        env = {**os.environ, "NUMBA_NUM_THREADS": threads, "PYTHONPATH": str(ROOT)}
+        p = subprocess.run([sys.executable, "-c", RENDER_DIGEST], capture_output=True,
+                           text=True, env=env, cwd=ROOT, timeout=300, check=True)
+        digests.append(json.loads(p.stdout.strip().splitlines()[-1]))
+    assert digests[0] == digests[1]
