@@ -43,6 +43,7 @@ from drivers.settings import Mount
 from drivers.sim.field import BLOCK_CELLS, Field
 
 SUBPX = 8.0
+RAW_MAX = 65535.0  # the largest raw subpixel disparity (uint16)
 NOISE_BANK_SIZE = 1 << 20  # standard normals, indexed with a per-frame offset
 MARGIN_STEPS = 1.5  # a pixel's march starts this many steps before the hit of the one below
 STEP_CELLS = 1.5  # march step in height-grid cells (the hit is refined by a secant)
@@ -299,12 +300,12 @@ def _disparity_rows_loop(zc: npt.NDArray[np.float32], scale: int, k_px_m: float,
             if start + W <= mask + 1:  # the row's noise is contiguous in the bank
                 for u in range(W):
                     dn = d[u] + sigma_px * noise[start + u]
-                    q = min(65535, int(dn * SUBPX + 0.5))
+                    q = np.int32(min(max(dn * SUBPX + 0.5, 0.0), RAW_MAX))
                     out[v, u] = q if ok[u] and dn >= min_disp else 0
             else:
                 for u in range(W):
                     dn = d[u] + sigma_px * noise[(start + u) & mask]
-                    q = min(65535, int(dn * SUBPX + 0.5))
+                    q = np.int32(min(max(dn * SUBPX + 0.5, 0.0), RAW_MAX))
                     out[v, u] = q if ok[u] and dn >= min_disp else 0
 
 
