@@ -1,14 +1,17 @@
 """Closed-loop simulator speed: the wavefront renderer against the previous (column)
 renderer, in the same run, on the 001 paths A-D at each scenario's own speed.
 
-Each path runs ``--runs`` times with each renderer, interleaved (old, new, old,
-new, ...) so both see the same machine load; medians. The real-time factor is
+Three variants: ``old`` (the column renderer), ``new`` (the wavefront renderer, the
+default), ``new, rows`` (wavefront, and only the pixel rows perception reads:
+``sim.camera_rows: perception``). Everything else is today's in all three (the
+simulated receiver's faster NMEA too). Each path runs ``--runs`` times with each,
+interleaved so all see the same machine load; medians. The real-time factor is
 ``rowpilot sim``'s (simulated seconds over the wall clock of the service's run,
 the field built before), and, next to it, over the process's CPU time (all its
 threads: the GNSS driver's reader too), which a shared machine disturbs less.
 Pin it to one core for the issue's figure::
 
-    NUMBA_NUM_THREADS=1 taskset -c 0 python bench/sim_speed.py [--runs 3]
+    NUMBA_NUM_THREADS=1 taskset -c 0 python bench/sim_speed.py [--runs 3] [--speeds 1,2,3]
 
 Then where a run's time goes (main thread CPU, per 50 s simulated): the camera's
 render (march and disparity pass), the VCU firmware's inner loop, the simulated
@@ -16,7 +19,7 @@ receiver's NMEA (and the wait for the driver to parse it), the service's step,
 the physics, the rest. Then how far the new renderer's frames are from the old
 ones (frames along each path: pixels valid in both within 1/8 px, mean absolute
 difference, pixels valid in only one), and, with ``--speeds``, each path's
-closed-loop result with both at those speeds.
+closed-loop result with each variant at those speeds.
 """
 
 from __future__ import annotations
@@ -52,10 +55,13 @@ from pipeline.simulation.run import SimRun, world_spec
 
 ROOT = Path(__file__).resolve().parents[1]
 PATHS = {k: ROOT / "config" / "scenarios" / f"path-{k}.yaml" for k in "abcd"}
-OLD, NEW = "column", "wavefront"
+OLD, NEW, ROWS = "old", "new", "new, rows"
+#: name: (sim.renderer, sim.camera_rows)
+VARIANTS = {OLD: ("column", "all"), NEW: ("wavefront", "all"), ROWS: ("wavefront", "perception")}
 SUBPX_TOL_RAW = 1  # 1/8 px in raw OAK-D subpixel units
 FRAMES_PER_PATH = 12  # frames compared per path, evenly along it
 PER_SIM_S = 50.0  # the breakdown is scaled to this many simulated seconds
+WALL_KEYS = {"wall_s", "realtime_factor", "cpu_s", "main_s"}  # differ run to run
 
 #: (label, module or class, attribute) timed for the breakdown
 TIMED: tuple[tuple[str, Any, str], ...] = (
@@ -93,11 +99,13 @@ def timers(acc: dict[str, float]) -> Iterator[None]:
             setattr(owner, name, fn)
 
 
-def one_run(path: Path, renderer: str, overrides: tuple[str, ...] = (),
+def one_run(path: Path, variant: str, overrides: tuple[str, ...] = (),
             acc: dict[str, float] | None = None) -> dict[str, Any]:
-    """One closed-loop run; adds ``cpu_s`` (process, during the service's run) and
-    ``main_s`` (main thread) to ``rowpilot sim``'s result."""
-    scen = load_scenario(path, [f"sim.renderer={renderer}", *overrides])
+    """One closed-loop run of a VARIANTS entry; adds ``cpu_s`` (process, during the
+    service's run) and ``main_s`` (main thread) to ``rowpilot sim``'s result."""
+    renderer, rows = VARIANTS[variant]
+    scen = load_scenario(path, [f"sim.renderer={renderer}", f"sim.camera_rows={rows}",
+                                *overrides])
     if acc is None:
         run = SimRun(scen)
         c0, m0 = time.process_time(), time.thread_time()
@@ -114,55 +122,57 @@ def one_run(path: Path, renderer: str, overrides: tuple[str, ...] = (),
 
 
 def speed_table(runs: int) -> None:
-    print(f"real-time factor, {runs} runs per renderer (medians), "
+    names = list(VARIANTS)
+    print(f"real-time factor, {runs} runs per variant (medians), "
           f"NUMBA_NUM_THREADS={os.environ.get('NUMBA_NUM_THREADS')}, "
           f"cpus {sorted(os.sched_getaffinity(0))}")
-    print(f"{'path':5} {'speed':>6} {'sim s':>6} | {'old x':>7} {'new x':>7} {'gain':>5} | "
-          f"{'old x cpu':>9} {'new x cpu':>9} | {'old ms/frame':>12} {'new ms/frame':>12}")
-    breakdown: dict[str, dict[str, float]] = {OLD: defaultdict(float), NEW: defaultdict(float)}
-    sim_total = {OLD: 0.0, NEW: 0.0}
+    for n, (r, rows) in VARIANTS.items():
+        print(f"  {n:10} sim.renderer={r}, sim.camera_rows={rows}")
+    head = " ".join(f"{n + ' x':>11}" for n in names)
+    print(f"{'path':5} {'m/s':>4} {'sim s':>6} | {head} {'gain':>5} | "
+          f"{'x by CPU time':^35} | {'render ms per frame':^35}")
+    breakdown: dict[str, dict[str, float]] = {n: defaultdict(float) for n in names}
+    sim_total = dict.fromkeys(names, 0.0)
     for key, path in PATHS.items():
-        one_run(path, OLD, ("drive.distance_m=3",))  # compile and warm both
-        one_run(path, NEW, ("drive.distance_m=3",))
-        got: dict[str, list[dict[str, Any]]] = {OLD: [], NEW: []}
-        frame_ms: dict[str, list[float]] = {OLD: [], NEW: []}
+        for n in names:  # compile and warm each
+            one_run(path, n, ("drive.distance_m=3",))
+        got: dict[str, list[dict[str, Any]]] = {n: [] for n in names}
+        frame_ms: dict[str, list[float]] = {n: [] for n in names}
         for _ in range(runs):
-            for r in (OLD, NEW):
+            for n in names:
                 acc: dict[str, float] = defaultdict(float)
-                res = one_run(path, r, acc=acc)
-                got[r].append(res)
+                res = one_run(path, n, acc=acc)
+                got[n].append(res)
                 frames = res["sim_s"] * 5.0  # one frame per 5 Hz tick
-                frame_ms[r].append(1e3 * (acc["render: march"] + acc["render: disparity"])
+                frame_ms[n].append(1e3 * (acc["render: march"] + acc["render: disparity"])
                                    / frames)
                 for k, v in acc.items():
-                    breakdown[r][k] += v
-                breakdown[r]["main thread, all"] += res["main_s"]
-                sim_total[r] += res["sim_s"]
+                    breakdown[n][k] += v
+                breakdown[n]["main thread, all"] += res["main_s"]
+                sim_total[n] += res["sim_s"]
         speed = load_scenario(path).config.drive.speed_mps
-        med = {r: {k: statistics.median(x[k] for x in got[r])
-                   for k in ("realtime_factor", "sim_s", "cpu_s")} for r in got}
-        cpu_x = {r: med[r]["sim_s"] / med[r]["cpu_s"] for r in med}
-        print(f"{key:5} {speed:6.1f} {med[NEW]['sim_s']:6.1f} | "
-              f"{med[OLD]['realtime_factor']:7.1f} {med[NEW]['realtime_factor']:7.1f} "
-              f"{med[NEW]['realtime_factor'] / med[OLD]['realtime_factor']:5.2f} | "
-              f"{cpu_x[OLD]:9.1f} {cpu_x[NEW]:9.1f} | "
-              f"{statistics.median(frame_ms[OLD]):12.2f} "
-              f"{statistics.median(frame_ms[NEW]):12.2f}")
+        med = {n: {k: statistics.median(x[k] for x in got[n])
+                   for k in ("realtime_factor", "sim_s", "cpu_s")} for n in names}
+        rtf = " ".join(f"{med[n]['realtime_factor']:11.1f}" for n in names)
+        cpu = " ".join(f"{med[n]['sim_s'] / med[n]['cpu_s']:11.1f}" for n in names)
+        ms = " ".join(f"{statistics.median(frame_ms[n]):11.2f}" for n in names)
+        gain = med[NEW]["realtime_factor"] / med[OLD]["realtime_factor"]
+        print(f"{key:5} {speed:4.1f} {med[NEW]['sim_s']:6.1f} | {rtf} {gain:5.2f} | {cpu} | "
+              f"{ms}")
     print(f"\nwhere the time goes: main-thread CPU s per {PER_SIM_S:.0f} s simulated "
           "(all paths)")
-    labels = [lab for lab, _, _ in TIMED]
-    labels = list(dict.fromkeys(labels))
-    print(f"  {'':46} {'old':>7} {'new':>7}")
+    labels = list(dict.fromkeys(lab for lab, _, _ in TIMED))
+    print(f"  {'':46} " + " ".join(f"{n:>10}" for n in names))
     for lab in [*labels, "rest (service loop, clock, drivers, camera)", "main thread, all"]:
         vals = []
-        for r in (OLD, NEW):
-            b = breakdown[r]
+        for n in names:
+            b = breakdown[n]
             if lab.startswith("rest"):
                 v = b["main thread, all"] - sum(b[x] for x in labels)
             else:
                 v = b[lab]
-            vals.append(v * PER_SIM_S / sim_total[r])
-        print(f"  {lab:46} {vals[0]:7.3f} {vals[1]:7.3f}")
+            vals.append(v * PER_SIM_S / sim_total[n])
+        print(f"  {lab:46} " + " ".join(f"{v:10.3f}" for v in vals))
 
 
 def frame_diffs() -> None:
@@ -176,7 +186,8 @@ def frame_diffs() -> None:
         cal = calib.resolve(cam.calibration, cam.width_px, cam.height_px)
         rs = {r: StereoRenderer(cal, cam.mount, noise_px=ws.camera_noise_px,
                                 min_disparity_px=cam.min_disparity_px, seed=ws.seed,
-                                render_scale=ws.render_scale, renderer=r) for r in (OLD, NEW)}
+                                render_scale=ws.render_scale, renderer=VARIANTS[r][0])
+              for r in (OLD, NEW)}
         within, mean_abs, one = [], [], []
         for i, s in enumerate(np.linspace(2.0, ws.distance_m - 2.0, FRAMES_PER_PATH)):
             x, y, yaw = fld.path.point(float(s))
@@ -194,16 +205,17 @@ def frame_diffs() -> None:
 
 def closed_loop(speeds: list[float]) -> None:
     print("\nclosed loop, old against new (RMS lateral error m, plants run over, "
-          "max |error| m)")
+          "max |error| m; new, rows: the same result as new?)")
     print(f"{'path':5} {'m/s':>4} | {'old rms':>9} {'new rms':>9} | {'old run over':>12} "
-          f"{'new run over':>12} | {'old max':>8} {'new max':>8}")
+          f"{'new run over':>12} | {'old max':>8} {'new max':>8} | {'rows same':>9}")
     for key, path in PATHS.items():
         for v in speeds:
             o = (f"drive.speed_mps={v}",)
-            a, b = one_run(path, OLD, o), one_run(path, NEW, o)
+            a, b, c = (one_run(path, n, o) for n in (OLD, NEW, ROWS))
+            same = all(b[k] == c[k] for k in b if k not in WALL_KEYS)
             print(f"{key:5} {v:4.1f} | {a['rms_m']:9.5f} {b['rms_m']:9.5f} | "
                   f"{a['plants_run_over']:12d} {b['plants_run_over']:12d} | "
-                  f"{a['max_abs_m']:8.4f} {b['max_abs_m']:8.4f}")
+                  f"{a['max_abs_m']:8.4f} {b['max_abs_m']:8.4f} | {'yes' if same else 'NO':>9}")
 
 
 def main() -> None:

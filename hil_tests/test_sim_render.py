@@ -135,3 +135,30 @@ def test_frames_do_not_depend_on_the_number_of_numba_threads() -> None:
                            text=True, env=env, cwd=ROOT, timeout=300, check=True)
         digests.append(json.loads(p.stdout.strip().splitlines()[-1]))
     assert digests[0] == digests[1]
+
+
+def test_rows_perception_does_not_read_are_left_out_and_the_rest_are_unchanged() -> None:
+    from pipeline.simulation.run import perception_first_row
+
+    m = machine()
+    first = perception_first_row(m, calibration(m))
+    assert 0 < first < calibration(m).height_px // 2
+    fld = field()
+    for scale in (1, 2):
+        r = renderers(scale=scale)["wavefront"]
+        pose = poses(fld, 1)[0]
+        full = r.render(fld, pose, 5)
+        r.first_row_px = first
+        part = r.render(fld, pose, 5)
+        top = first // scale * scale
+        assert np.array_equal(part[top:], full[top:])
+        assert not part[:top].any() and full[:top].any()
+
+
+def test_a_run_on_the_rows_perception_reads_steers_the_same() -> None:
+    path = CONFIG / "scenarios" / "path-b.yaml"
+    wall = {"wall_s", "realtime_factor"}
+    a = run_scenario(path, ["drive.distance_m=20"])
+    b = run_scenario(path, ["drive.distance_m=20", "sim.camera_rows=perception"])
+    assert {k: v for k, v in a.items() if k not in wall} == \
+        {k: v for k, v in b.items() if k not in wall}

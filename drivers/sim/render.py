@@ -342,6 +342,8 @@ class StereoRenderer:
         if renderer not in RENDERERS:
             raise ValueError(f"renderer must be one of {', '.join(RENDERERS)}")
         self.renderer = renderer
+        #: pixel rows above this one are not rendered (0: invalid); see ``sim.camera_rows``
+        self.first_row_px = 0
         self.cal = cal
         self.mount = mount
         self.scale = render_scale
@@ -363,16 +365,19 @@ class StereoRenderer:
         return Rv @ self.R_mount, o
 
     def depth(self, fld: Field, pose: Pose) -> npt.NDArray[np.float32]:
-        """Camera depth z_c per pixel (m), 0 where the ray hits nothing."""
+        """Camera depth z_c per pixel (m), 0 where the ray hits nothing (and in the
+        rows above :attr:`first_row_px`)."""
         R, o = self.camera_pose(pose)
         h, w = self.rays.shape[:2]
         out = np.zeros((h, w), np.float32)
+        # rows are marched bottom up, each from the one below: the rows kept are the
+        # same whether the ones above are marched or not
+        v0 = min(h, self.first_row_px // self.scale)
         # the ray parameter is z_c (rays have z_c = 1); max range along the optical axis
         march = _wavefront if self.renderer == "wavefront" else _raycast
         march(fld.height, fld.block_max, BLOCK_CELLS, fld.x0, fld.y0, fld.cell, fld.z_min,
-                 fld.z_max,
-                 float(o[0]), float(o[1]), float(o[2]), np.ascontiguousarray(R), self.rays,
-                 self.max_range_m, out)
+              fld.z_max, float(o[0]), float(o[1]), float(o[2]), np.ascontiguousarray(R),
+              self.rays[v0:], self.max_range_m, out[v0:])
         return out
 
     def depth_full(self, fld: Field, pose: Pose) -> npt.NDArray[np.float32]:

@@ -152,6 +152,10 @@ class SimConfig:
     renderer: Literal["wavefront", "column"] = param(
         "wavefront", doc="the camera's ray caster: wavefront (default, serial, the same bits "
         "everywhere) or column (the previous one, for comparisons; drivers/sim/render.py)")
+    camera_rows: Literal["all", "perception"] = param(
+        "all", doc="perception: the camera renders only the pixel rows from the first one "
+        "the machine's perception reads (the rows above are invalid in the frames and the "
+        "recording); the steering is the same, the run about 10 % faster")
     camera_noise_px: float = param(0.05, ge=0, le=5)
     camera_latency_s: float = param(0.05, ge=0, le=1)
     camera_rate_hz: float = param(15.0, gt=0, le=60)

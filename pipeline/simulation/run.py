@@ -24,6 +24,7 @@ import numpy as np
 from drivers import calibration as calib
 from drivers.clock import NS_PER_S
 from drivers.registry import DriverContext
+from drivers.samples import CameraCalibration
 from drivers.settings import (
     CanBus,
     CanopenVcuSettings,
@@ -42,6 +43,7 @@ from pipeline.guidance.core import GuidanceEstimate, GuidanceMemory
 from pipeline.guidance.lines import write_path_csv
 from pipeline.guidance.record import PathRecorder
 from pipeline.notify import Notifier
+from pipeline.perception.detector import build_detector
 from pipeline.recording.recorder import Recorder
 from pipeline.safety import SupervisorState
 from pipeline.service import Service
@@ -101,6 +103,13 @@ def sim_machine(m: MachineConfig, world: World, scen: Scenario) -> MachineConfig
     was = VcuWasSettings(driver="vcu", rate_hz=w.rate_hz, max_age_s=w.max_age_s,
                          calibration=w.calibration)
     return dataclasses.replace(m, camera=camera, gnss=gnss, vcu=vcu, wheel_angle=was)
+
+
+def perception_first_row(m: MachineConfig, cal: CameraCalibration) -> int:
+    """The first pixel row (top 0) that the machine's perception can read: its
+    projection's region of interest starts there; 0 when it reads none."""
+    det = build_detector(m, cal, warm=False)
+    return det.proj.v0 if det.proj.v1 > det.proj.v0 else 0
 
 
 def world_spec(scen: Scenario) -> WorldSpec:
@@ -181,6 +190,8 @@ class SimRun:
         self.devices = build_devices(self.machine, self.clock, ctx)
         self.world.attach_gnss_driver(self.devices.gnss)
         guide = build_guide(self.machine, self.cal, kernels)
+        if sc.sim.camera_rows == "perception":
+            self.world.renderer.first_row_px = perception_first_row(self.machine, self.cal)
         self.pipeline = Pipeline(self.machine, _FaultyGuide(guide, self.world))
         self.recorder: Recorder | None = None
         if record is not None:
