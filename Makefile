@@ -70,13 +70,14 @@ mutation: $(VENV)/.test
 	$(PY) bench/mutation.py
 
 ## bench: the timed figures (loop jitter, perception against its baseline, daemon/VCU loss,
-## the shutdown budget)
+## the shutdown budget, the simulator's speed against the previous renderer)
 bench: $(VENV)/.test system-deps
 	$(PY) bench/loop.py
 	$(PY) bench/perception.py
 	$(PY) bench/rowlock.py
 	$(PY) bench/daemon_loss.py --runs 5
 	$(PY) bench/shutdown.py --runs 5
+	NUMBA_NUM_THREADS=1 taskset -c 0 $(PY) bench/sim_speed.py --runs 3
 
 clean:
 	rm -rf $(VENV) .mypy_cache .pytest_cache .ruff_cache
