@@ -149,6 +149,13 @@ class MountErrorConfig:
 @dataclass(frozen=True, kw_only=True)
 class SimConfig:
     render_scale: int = param(2, ge=1, le=2, doc="2: rays at half resolution (4x faster)")
+    renderer: Literal["wavefront", "column"] = param(
+        "wavefront", doc="the camera's ray caster: wavefront (default, serial, the same bits "
+        "everywhere) or column (the previous one, for comparisons; drivers/sim/render.py)")
+    camera_rows: Literal["all", "perception"] = param(
+        "all", doc="perception: the camera renders only the pixel rows from the first one "
+        "the machine's perception reads (the rows above are invalid in the frames and the "
+        "recording); the steering is the same, the run about 10 % faster")
     camera_noise_px: float = param(0.05, ge=0, le=5)
     camera_latency_s: float = param(0.05, ge=0, le=1)
     camera_rate_hz: float = param(15.0, gt=0, le=60)

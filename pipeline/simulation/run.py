@@ -24,6 +24,7 @@ import numpy as np
 from drivers import calibration as calib
 from drivers.clock import NS_PER_S
 from drivers.registry import DriverContext
+from drivers.samples import CameraCalibration
 from drivers.settings import (
     CanBus,
     CanopenVcuSettings,
@@ -42,6 +43,7 @@ from pipeline.guidance.core import GuidanceEstimate, GuidanceMemory
 from pipeline.guidance.lines import write_path_csv
 from pipeline.guidance.record import PathRecorder
 from pipeline.notify import Notifier
+from pipeline.perception.detector import build_detector
 from pipeline.recording.recorder import Recorder
 from pipeline.safety import SupervisorState
 from pipeline.service import Service
@@ -103,6 +105,13 @@ def sim_machine(m: MachineConfig, world: World, scen: Scenario) -> MachineConfig
     return dataclasses.replace(m, camera=camera, gnss=gnss, vcu=vcu, wheel_angle=was)
 
 
+def perception_first_row(m: MachineConfig, cal: CameraCalibration) -> int:
+    """The first pixel row (top 0) that the machine's perception can read: its
+    projection's region of interest starts there; 0 when it reads none."""
+    det = build_detector(m, cal, warm=False)
+    return det.proj.v0 if det.proj.v1 > det.proj.v0 else 0
+
+
 def world_spec(scen: Scenario) -> WorldSpec:
     sc = scen.config
     f = sc.field
@@ -129,6 +138,7 @@ def world_spec(scen: Scenario) -> WorldSpec:
                      camera_noise_px=s.camera_noise_px, gnss_rtk_sigma_m=s.gnss_rtk_sigma_m,
                      gnss_dual_antenna=s.gnss_dual_antenna,
                      gnss_correction_timeout_s=s.gnss_correction_timeout_s,
+                     renderer=s.renderer,
                      slip_per_roll=s.wheel_slip_per_roll,
                      start_ns=int(s.start_s * NS_PER_S),
                      pose_at_s=(sc.operator.engage_at_s or 0.0) if d.pose_at == "engage"
@@ -180,6 +190,8 @@ class SimRun:
         self.devices = build_devices(self.machine, self.clock, ctx)
         self.world.attach_gnss_driver(self.devices.gnss)
         guide = build_guide(self.machine, self.cal, kernels)
+        if sc.sim.camera_rows == "perception":
+            self.world.renderer.first_row_px = perception_first_row(self.machine, self.cal)
         self.pipeline = Pipeline(self.machine, _FaultyGuide(guide, self.world))
         self.recorder: Recorder | None = None
         if record is not None:

@@ -1,0 +1,236 @@
+"""Closed-loop simulator speed: the wavefront renderer against the previous (column)
+renderer, in the same run, on the 001 paths A-D at each scenario's own speed.
+
+Three variants: ``old`` (the column renderer), ``new`` (the wavefront renderer, the
+default), ``new, rows`` (wavefront, and only the pixel rows perception reads:
+``sim.camera_rows: perception``). Everything else is today's in all three (the
+simulated receiver's faster NMEA too). Each path runs ``--runs`` times with each,
+interleaved so all see the same machine load; medians. The real-time factor is
+``rowpilot sim``'s (simulated seconds over the wall clock of the service's run,
+the field built before), and, next to it, over the process's CPU time (all its
+threads: the GNSS driver's reader too), which a shared machine disturbs less.
+Pin it to one core for the issue's figure::
+
+    NUMBA_NUM_THREADS=1 taskset -c 0 python bench/sim_speed.py [--runs 3] [--speeds 1,2,3]
+
+Then where a run's time goes (main thread CPU, per 50 s simulated): the camera's
+render (march and disparity pass), the VCU firmware's inner loop, the simulated
+receiver's NMEA (and the wait for the driver to parse it), the service's step,
+the physics, the rest. Then how far the new renderer's frames are from the old
+ones (frames along each path: pixels valid in both within 1/8 px, mean absolute
+difference, pixels valid in only one), and, with ``--speeds``, each path's
+closed-loop result with each variant at those speeds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+from collections import defaultdict
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np
+
+import drivers.sim.gnss as sim_gnss
+import drivers.sim.render as render
+import drivers.sim.vcu as sim_vcu
+import drivers.sim.world as sim_world
+import pipeline.step as step
+from drivers import calibration as calib
+from drivers.sim.field import Field
+from drivers.sim.render import Pose, StereoRenderer
+from pipeline.config.scenario import load_scenario
+from pipeline.simulation.run import SimRun, world_spec
+
+ROOT = Path(__file__).resolve().parents[1]
+PATHS = {k: ROOT / "config" / "scenarios" / f"path-{k}.yaml" for k in "abcd"}
+OLD, NEW, ROWS = "old", "new", "new, rows"
+#: name: (sim.renderer, sim.camera_rows)
+VARIANTS = {OLD: ("column", "all"), NEW: ("wavefront", "all"), ROWS: ("wavefront", "perception")}
+SUBPX_TOL_RAW = 1  # 1/8 px in raw OAK-D subpixel units
+FRAMES_PER_PATH = 12  # frames compared per path, evenly along it
+PER_SIM_S = 50.0  # the breakdown is scaled to this many simulated seconds
+WALL_KEYS = {"wall_s", "realtime_factor", "cpu_s", "main_s"}  # differ run to run
+
+#: (label, module or class, attribute) timed for the breakdown
+TIMED: tuple[tuple[str, Any, str], ...] = (
+    ("render: march", render, "_raycast"), ("render: march", render, "_wavefront"),
+    ("render: disparity", render, "_disparity"),
+    ("render: disparity", render, "_disparity_rows"),
+    ("VCU firmware (100 Hz)", sim_vcu.SimulatedVcu, "_step"),
+    ("GNSS NMEA + driver wait", sim_gnss.SimGnss, "_emit"),
+    ("service step (perception, guidance, safety)", step.Pipeline, "step"),
+    ("physics (100 Hz)", sim_world.World, "_physics"),
+)
+
+
+@contextmanager
+def timers(acc: dict[str, float]) -> Iterator[None]:
+    """Add each TIMED function's main-thread CPU time (s) into ``acc``."""
+    saved = []
+    for label, owner, name in TIMED:
+        fn = getattr(owner, name)
+        saved.append((owner, name, fn))
+
+        def timed(*a: Any, _fn: Callable[..., Any] = fn, _label: str = label,
+                  **k: Any) -> Any:
+            t0 = time.thread_time()
+            try:
+                return _fn(*a, **k)
+            finally:
+                acc[_label] += time.thread_time() - t0
+
+        setattr(owner, name, timed)
+    try:
+        yield
+    finally:
+        for owner, name, fn in saved:
+            setattr(owner, name, fn)
+
+
+def one_run(path: Path, variant: str, overrides: tuple[str, ...] = (),
+            acc: dict[str, float] | None = None) -> dict[str, Any]:
+    """One closed-loop run of a VARIANTS entry; adds ``cpu_s`` (process, during the
+    service's run) and ``main_s`` (main thread) to ``rowpilot sim``'s result."""
+    renderer, rows = VARIANTS[variant]
+    scen = load_scenario(path, [f"sim.renderer={renderer}", f"sim.camera_rows={rows}",
+                                *overrides])
+    if acc is None:
+        run = SimRun(scen)
+        c0, m0 = time.process_time(), time.thread_time()
+        res = run.run()
+    else:
+        with timers(acc):  # the world's periodic tasks are bound when it is built
+            run = SimRun(scen)
+            acc.clear()
+            c0, m0 = time.process_time(), time.thread_time()
+            res = run.run()
+    res["cpu_s"] = time.process_time() - c0
+    res["main_s"] = time.thread_time() - m0
+    return res
+
+
+def speed_table(runs: int) -> None:
+    names = list(VARIANTS)
+    print(f"real-time factor, {runs} runs per variant (medians), "
+          f"NUMBA_NUM_THREADS={os.environ.get('NUMBA_NUM_THREADS')}, "
+          f"cpus {sorted(os.sched_getaffinity(0))}")
+    for n, (r, rows) in VARIANTS.items():
+        print(f"  {n:10} sim.renderer={r}, sim.camera_rows={rows}")
+    head = " ".join(f"{n + ' x':>11}" for n in names)
+    print(f"{'path':5} {'m/s':>4} {'sim s':>6} | {head} {'gain':>5} | "
+          f"{'x by CPU time':^35} | {'render ms per frame':^35}")
+    breakdown: dict[str, dict[str, float]] = {n: defaultdict(float) for n in names}
+    sim_total = dict.fromkeys(names, 0.0)
+    for key, path in PATHS.items():
+        for n in names:  # compile and warm each
+            one_run(path, n, ("drive.distance_m=3",))
+        got: dict[str, list[dict[str, Any]]] = {n: [] for n in names}
+        frame_ms: dict[str, list[float]] = {n: [] for n in names}
+        for _ in range(runs):
+            for n in names:
+                acc: dict[str, float] = defaultdict(float)
+                res = one_run(path, n, acc=acc)
+                got[n].append(res)
+                frames = res["sim_s"] * 5.0  # one frame per 5 Hz tick
+                frame_ms[n].append(1e3 * (acc["render: march"] + acc["render: disparity"])
+                                   / frames)
+                for k, v in acc.items():
+                    breakdown[n][k] += v
+                breakdown[n]["main thread, all"] += res["main_s"]
+                sim_total[n] += res["sim_s"]
+        speed = load_scenario(path).config.drive.speed_mps
+        med = {n: {k: statistics.median(x[k] for x in got[n])
+                   for k in ("realtime_factor", "sim_s", "cpu_s")} for n in names}
+        rtf = " ".join(f"{med[n]['realtime_factor']:11.1f}" for n in names)
+        cpu = " ".join(f"{med[n]['sim_s'] / med[n]['cpu_s']:11.1f}" for n in names)
+        ms = " ".join(f"{statistics.median(frame_ms[n]):11.2f}" for n in names)
+        gain = med[NEW]["realtime_factor"] / med[OLD]["realtime_factor"]
+        print(f"{key:5} {speed:4.1f} {med[NEW]['sim_s']:6.1f} | {rtf} {gain:5.2f} | {cpu} | "
+              f"{ms}")
+    print(f"\nwhere the time goes: main-thread CPU s per {PER_SIM_S:.0f} s simulated "
+          "(all paths)")
+    labels = list(dict.fromkeys(lab for lab, _, _ in TIMED))
+    print(f"  {'':46} " + " ".join(f"{n:>10}" for n in names))
+    for lab in [*labels, "rest (service loop, clock, drivers, camera)", "main thread, all"]:
+        vals = []
+        for n in names:
+            b = breakdown[n]
+            if lab.startswith("rest"):
+                v = b["main thread, all"] - sum(b[x] for x in labels)
+            else:
+                v = b[lab]
+            vals.append(v * PER_SIM_S / sim_total[n])
+        print(f"  {lab:46} " + " ".join(f"{v:10.3f}" for v in vals))
+
+
+def frame_diffs() -> None:
+    print("\nframes, new against old (noise 0.05 px, render_scale 2, as the scenarios)")
+    print(f"{'path':5} {'within 1/8 px':>14} {'mean |diff| px':>15} {'valid in one':>13}")
+    for key, path in PATHS.items():
+        scen = load_scenario(path)
+        ws = world_spec(scen)
+        fld = Field(ws.field, ws.seed)
+        cam = scen.machine.camera
+        cal = calib.resolve(cam.calibration, cam.width_px, cam.height_px)
+        rs = {r: StereoRenderer(cal, cam.mount, noise_px=ws.camera_noise_px,
+                                min_disparity_px=cam.min_disparity_px, seed=ws.seed,
+                                render_scale=ws.render_scale, renderer=VARIANTS[r][0])
+              for r in (OLD, NEW)}
+        within, mean_abs, one = [], [], []
+        for i, s in enumerate(np.linspace(2.0, ws.distance_m - 2.0, FRAMES_PER_PATH)):
+            x, y, yaw = fld.path.point(float(s))
+            pose = Pose(x, y, fld.ground_at(x, y), yaw)
+            a = rs[OLD].render(fld, pose, i).astype(np.int64)
+            b = rs[NEW].render(fld, pose, i).astype(np.int64)
+            both = (a > 0) & (b > 0)
+            d = np.abs(a - b)[both]
+            within.append(float((d <= SUBPX_TOL_RAW).mean()))
+            mean_abs.append(float(d.mean()) / render.SUBPX)
+            one.append(float(((a > 0) != (b > 0)).mean()))
+        print(f"{key:5} {100 * np.mean(within):13.4f}% {np.mean(mean_abs):15.2e} "
+              f"{100 * np.mean(one):12.4f}%")
+
+
+def closed_loop(speeds: list[float]) -> None:
+    print("\nclosed loop, old against new (RMS lateral error m, plants run over, "
+          "max |error| m; new, rows: the same result as new?)")
+    print(f"{'path':5} {'m/s':>4} | {'old rms':>9} {'new rms':>9} | {'old run over':>12} "
+          f"{'new run over':>12} | {'old max':>8} {'new max':>8} | {'rows same':>9}")
+    for key, path in PATHS.items():
+        for v in speeds:
+            o = (f"drive.speed_mps={v}",)
+            a, b, c = (one_run(path, n, o) for n in (OLD, NEW, ROWS))
+            same = all(b[k] == c[k] for k in b if k not in WALL_KEYS)
+            print(f"{key:5} {v:4.1f} | {a['rms_m']:9.5f} {b['rms_m']:9.5f} | "
+                  f"{a['plants_run_over']:12d} {b['plants_run_over']:12d} | "
+                  f"{a['max_abs_m']:8.4f} {b['max_abs_m']:8.4f} | {'yes' if same else 'NO':>9}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=3, help="runs per path and renderer")
+    ap.add_argument("--speeds", default="", metavar="V,V,...",
+                    help="also compare the closed-loop results at these speeds (m/s)")
+    ap.add_argument("--no-frames", action="store_true", help="skip the frame comparison")
+    args = ap.parse_args()
+    speed_table(args.runs)
+    if not args.no_frames:
+        frame_diffs()
+    if args.speeds:
+        closed_loop([float(v) for v in args.speeds.split(",")])
+
+
+if __name__ == "__main__":
+    main()
