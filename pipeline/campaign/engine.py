@@ -31,6 +31,8 @@ MAX_SHIPPED_FILE_BYTES = 64 << 20
 RUN_RETRIES = 3
 #: a run's result fields that depend on the machine it ran on, not on the run
 TIMING_KEYS = ("wall_s", "realtime_factor")
+#: a cluster's address must accept a connection within this, else the campaign refuses
+RAY_CONNECT_TIMEOUT_S = 5.0
 #: how long the Ray engine waits for a result before it looks at its tasks again
 RAY_WAIT_S = 1.0
 
@@ -218,6 +220,27 @@ class LocalEngine(Engine):
                         self.retried += 1
 
 
+def _probe(address: str) -> None:
+    """Refuse at once a cluster address nothing answers at (Ray itself would retry
+    for minutes).
+
+    :raises ConnectionError: not HOST:PORT, or no connection within
+        :data:`RAY_CONNECT_TIMEOUT_S`.
+    """
+    import socket
+
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ConnectionError(f"--ray {address!r}: expected HOST:PORT or auto")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)),
+                                      timeout=RAY_CONNECT_TIMEOUT_S):
+            pass
+    except OSError as exc:
+        raise ConnectionError(f"--ray {address}: no Ray cluster answers there ({exc}); "
+                              "start one with 'ray start --head'") from None
+
+
 class RayEngine(Engine):
     """A Ray cluster through Ray's task API: one task a run, its inputs shipped with
     it; a task lost with its worker is submitted again (counted in ``retried``)."""
@@ -232,6 +255,8 @@ class RayEngine(Engine):
         self._ray = ray
         self.log = log or (lambda s: None)
         self.retried = 0
+        if address != "auto":
+            _probe(address)
         if not ray.is_initialized():
             ray.init(address=address, log_to_driver=False, configure_logging=False,
                      include_dashboard=False)
