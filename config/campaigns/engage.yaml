@@ -24,6 +24,7 @@ set:
   - drive.distance_m=60
   - guidance.rtk_line=planted
   - guidance.rtk_line_offset_m=0.04
+  - sim.camera_rows=perception   # the rows perception never reads are not rendered
 vary:
   - {key: drive.speed_mps, kind: uniform, low: 1.0, high: 4.0}
   - {key: drive.start_heading_deg, kind: normal, mean: 0, std: 2.5, low: -5, high: 5}
