@@ -85,11 +85,20 @@ worst: {{metric: rms_m, count: 1}}
     ("scenarios: [{b}]\nset: [drive.speed_mps=2]\nvary:\n"
      "  - {{key: drive.speed_mps, kind: uniform, low: 1, high: 2}}\n", 2, "both set and varied"),
     ("scenarios: [{b}]\nvary:\n  - {{key: drive.speed_mps, kind: uniform, low: 1, high: 99}}\n",
-     1, "with the spec's keys"),  # 99 m/s: the scenario's range refuses it, before any run
+     3, "99.0 is above the maximum"),  # the scenario's range refuses it, before any run
     ("scenarios: [{b}]\nvary:\n  - {{key: drive.sped_mps, kind: uniform, low: 1, high: 2}}\n",
-     1, "sped_mps"),
+     3, "unknown key (did you mean 'speed_mps'?)"),
     ("scenarios: [nowhere.yaml]\n", 1, "no such file"),
     ("scenarios: [{b}]\nworst: {{metric: fun}}\n", 2, "'fun' is not a metric"),
+    ("scenarios: [{b}]\nfaults:\n  - {{kind: camera_shift, set: [at_s=1, \"value=0.0}}, "
+     "{{kind: vcu_loss, at_s: 1.5\"]}}\n", 3, "one plain number or word"),
+    ("scenarios: [{b}]\nfaults:\n  - {{kind: camera_loss, set: [at_s=1], vary: [{{key: value, "
+     "kind: choice, values: ['1}}, {{kind: vcu_loss']}}]}}\n", 3, "one plain number or word"),
+    ("scenarios: [{b}]\nvary:\n  - {{key: x, kind: choice, values: [a, b], "
+     "weights: [1.0e+308, 1.0e+308]}}\n", 3, "sum to a finite number"),
+    ("scenarios: [{b}]\nset: [seed=1, seed=2]\n", 2, "seed is set twice"),
+    ("scenarios: [{b}]\nvary:\n  - {{key: drive.speed_mps, kind: normal, mean: 0, std: 0.1, "
+     "low: 5, high: 6}}\n", 3, "more than 4 std from the mean"),
     ("scenarios: [{b}]\npass: [rms_m <= 1]\npass_: []\n", 3, "unknown key"),
 ])
 def test_a_broken_spec_names_file_and_line(tmp_path: Path, body: str, line: int,
@@ -355,7 +364,7 @@ def test_cli_refuses_bad_arguments(tmp_path: Path) -> None:
     (busy / "thesis.tex").write_text("years of work")
     p = subprocess.run([*cli[:5], "--out", str(busy)], capture_output=True, text=True,
                        cwd=ROOT, timeout=120)
-    assert p.returncode == 2 and "not an empty folder" in p.stderr
+    assert p.returncode == 2 and "not a campaign's folder" in p.stderr
     assert (busy / "thesis.tex").read_text() == "years of work"
     bad = _spec(tmp_path, "scenarios: [x.yaml]\n", "bad.yaml")
     p = subprocess.run([*cli[:4], str(bad), "--out", str(tmp_path / "o")], capture_output=True,
@@ -499,3 +508,154 @@ def test_the_report_opens_in_a_browser_on_its_own(tmp_path: Path) -> None:
     failed = [r for r in res.records if not r.passed]  # type: ignore[attr-defined]
     assert f"{len(failed)} failed" in text
     assert {f"runs/{r.draw.index:05d}/run.mcap" for r in failed} <= set(hrefs)
+
+
+def test_a_small_float_is_written_as_a_number(tmp_path: Path) -> None:
+    assert cs.yaml_float(1e-05) == "1.0e-05" and cs.yaml_float(2.5) == "2.5"
+    assert float(cs.yaml_float(1.234e-7)) == 1.234e-7
+    body = SMALL.replace("  - {key: machine.vehicle.tyre_width_m",
+                         "  - {key: sim.wheel_slip_per_roll, kind: log_uniform, low: 0.00001, "
+                         "high: 0.001}\n  - {key: machine.vehicle.tyre_width_m")
+    camp = cs.load_campaign(_spec(tmp_path, body))
+    for i in range(5):
+        load_scenario(BASE, cs.draw(camp, 1, i).overrides())
+
+
+class _Recorder:
+    """An engine that must not be called, or that stops after ``stop_after`` runs."""
+
+    name = "fake"
+    retried = 0
+
+    def __init__(self, stop_after: int | None = None) -> None:
+        self.calls = 0
+        self.stop_after = stop_after
+
+    def run(self, tasks: object) -> object:
+        for t in tasks:  # type: ignore[attr-defined]
+            if self.stop_after is not None and self.calls >= self.stop_after:
+                raise KeyboardInterrupt
+            self.calls += 1
+            yield RunResult(t.index, {"rms_m": 0.001, "plants_run_over_engaged": 0,
+                                      "steered": True, "sim_s": 5.0})
+
+    def close(self) -> None:
+        pass
+
+
+def test_draws_that_do_not_load_stop_the_campaign_before_any_run(tmp_path: Path) -> None:
+    """Each key's extremes load, but a combination does not (fused without a line):
+    every draw is loaded before the first run, and the spec's entry is named."""
+    body = SMALL.replace("  - {key: machine.vehicle.tyre_width_m",
+                         "  - {key: guidance.mode, kind: choice, values: [rows, fused]}\n"
+                         "  - {key: guidance.rtk_line, kind: choice, values: [none, planted]}\n"
+                         "  - {key: machine.vehicle.tyre_width_m")
+    p = _spec(tmp_path, body)
+    camp = cs.load_campaign(p)  # the probes pair (rows, none) and (fused, planted)
+    eng = _Recorder()
+    with pytest.raises(ConfigError) as ei:
+        run_campaign(camp, eng, tmp_path / "o", runs=16)  # type: ignore[arg-type]
+    assert eng.calls == 0 and f"{p}:" in str(ei.value) and "needs an RTK line" in str(ei.value)
+
+
+def test_an_interrupted_campaign_reports_what_finished(tmp_path: Path) -> None:
+    camp = cs.load_campaign(_spec(tmp_path, SMALL))
+    with pytest.raises(KeyboardInterrupt):
+        run_campaign(camp, _Recorder(stop_after=2), tmp_path / "o")  # type: ignore[arg-type]
+    doc = json.loads((tmp_path / "o" / "report.json").read_text())
+    assert doc["summary"]["runs"] == 2 and "interrupted after 2 of 4" in doc["summary"]["notes"][0]
+
+
+def test_a_campaign_where_nothing_steers_fails(tmp_path: Path) -> None:
+    from pipeline.campaign.campaign import CampaignResult
+    from pipeline.campaign.report import campaign_problems
+
+    body = SMALL.replace("pass:\n", "min_steered_share: 0.5\npass:\n").replace(
+        "  - rms_m <= 0.004\n", "  - rms_after_acquisition_m <= 0.03\n")
+    camp = cs.load_campaign(_spec(tmp_path, body))
+    recs = [judge(camp, cs.draw(camp, 1, i), RunResult(i, {
+        "steered": False, "plants_run_over_engaged": 0, "rms_after_acquisition_m": None}))
+        for i in range(4)]
+    assert all(r.passed for r in recs)
+    probs = campaign_problems(CampaignResult(camp, 1, "x", recs))
+    assert any("0 of 4 runs steered" in p for p in probs)
+    assert any("applied to no run" in p for p in probs)
+
+
+def test_reactions_on_the_safe_side_and_faults_after_the_end() -> None:
+    from pipeline.campaign.campaign import _derived
+
+    d = cs.Draw(0, BASE, {}, ({"kind": "rtk_loss", "at_s": "3"},
+                              {"kind": "vcu_loss", "at_s": "500"}))
+    m = {"sim_s": 8.0, "reaction_times_s": [
+        {"kind": "rtk_loss", "at_s": 3.0, "reaction": "not_used_no_effect", "reaction_s": None},
+        {"kind": "vcu_loss", "at_s": 500.0, "reaction": "disengaged", "reaction_s": None}]}
+    assert _derived(m, d) == {"faults_injected": 1, "reactions_failed": 0}
+    m["reaction_times_s"][0]["reaction"] = "engaged_during_fault"
+    assert _derived(m, d)["reactions_failed"] == 1
+
+
+def test_an_address_nothing_answers_at_is_refused_at_once() -> None:
+    from pipeline.campaign.engine import _probe
+
+    t0 = time.monotonic()
+    for bad in ("127.0.0.1:1", "nonsense", "127.0.0.1:99999"):
+        with pytest.raises(ConnectionError):
+            _probe(bad)
+    assert time.monotonic() - t0 < 5
+
+
+def _fake_worker(task: object) -> RunResult:
+    """A worker for the engine test: run 5 kills its process, every time."""
+    idx = task.index  # type: ignore[attr-defined]
+    if idx == 5:
+        time.sleep(0.3)  # the run beside it is under way
+        os._exit(3)
+    time.sleep(1.0)
+    return RunResult(idx, {"ok": idx})
+
+
+def test_a_run_that_kills_its_worker_is_lost_alone(tmp_path: Path) -> None:
+    from pipeline.campaign import engine as ce
+
+    scen = load_scenario(BASE, SHORT)
+    tasks = [ce.RunTask(i, scen) for i in range(8)]
+    notes: list[str] = []
+    eng = LocalEngine(2, notes.append, worker=_fake_worker)
+    res = {r.index: r for r in run_all(eng, tasks)}
+    assert res[5].metrics is None and "lost with its worker" in (res[5].error or "")
+    assert res[5].attempts == ce.RUN_RETRIES + 1
+    assert all(res[i].metrics == {"ok": i} for i in range(8) if i != 5)
+    assert all(res[i].attempts <= 2 for i in range(8) if i != 5)
+    assert notes and all("run again alone" in n for n in notes)
+
+
+def test_the_output_folder_is_the_campaigns_alone(tmp_path: Path) -> None:
+    from pipeline.campaign.report import write_file
+    from pipeline.commands.campaign import MARKER, claim_folder
+
+    ident = {"spec": "/s.yaml", "seed": 1, "runs": 4, "only": None}
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "report.json").write_text("{}")  # someone's coverage report
+    (other / "plots").mkdir()
+    (other / "plots" / "mine.png").write_bytes(b"x")
+    assert "not a campaign's folder" in (claim_folder(other, ident) or "")
+    assert (other / "plots" / "mine.png").exists()
+    out = tmp_path / "out"
+    assert claim_folder(out, ident) is None and (out / MARKER).is_file()
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep me")
+    (out / "report.html").symlink_to(victim)
+    write_file(out / "report.html", "<html>")
+    assert victim.read_text() == "keep me" and not (out / "report.html").is_symlink()
+    (out / "runs").symlink_to(other)
+    assert claim_folder(out, ident) is None  # the same campaign again: its runs cleared
+    assert not (out / "runs").exists() and (other / "plots" / "mine.png").exists()
+    assert "another campaign" in (claim_folder(out, {**ident, "only": [3]}) or "")
+    f = tmp_path / "afile"
+    f.write_text("")
+    assert "cannot be made" in (claim_folder(f / "sub", ident) or "")
+    link = tmp_path / "link"
+    link.symlink_to(out)
+    assert "symbolic link" in (claim_folder(link, ident) or "")

@@ -10,7 +10,7 @@
 # A run passes when it never changes row, never runs over a plant while engaged,
 # follows within 3 cm after the approach and never sends a non-finite command.
 # A refused engage is a pass (the rules said no, with their reason); the report
-# counts how many steered.
+# counts how many steered, and the campaign fails when fewer than a fifth do.
 description: random engage conditions on 001's paths, vision or fused, crops and mount errors
 scenarios:
   - ../scenarios/path-a.yaml
@@ -44,3 +44,6 @@ pass:
   - rms_after_acquisition_m <= 0.03
   - commands_finite == true
 worst: {metric: rms_after_acquisition_m, count: 10}
+# a guidance change that refuses every engage must not pass: at least this share of
+# the runs engages and steers (about a third does with these tyres and headings)
+min_steered_share: 0.2

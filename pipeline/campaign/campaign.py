@@ -15,6 +15,7 @@ The output folder::
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from collections.abc import Callable
@@ -27,9 +28,19 @@ from yaml.nodes import MappingNode, ScalarNode, SequenceNode
 
 from pipeline.campaign.engine import Engine, RunResult, RunTask, make_task, run_all
 from pipeline.campaign.progress import Progress
+from pipeline.campaign.report import rank_worst, write_file, write_report
 from pipeline.campaign.spec import Campaign, Draw, draw
-from pipeline.config.loader import ConfigError, compose_file, mapping_get, set_path
+from pipeline.config.loader import (
+    ConfigError,
+    ConfigProblem,
+    compose_file,
+    mapping_get,
+    set_path,
+)
 from pipeline.config.scenario import FaultConfig, load_scenario
+
+#: a spec whose draws do not load: this many problems are reported, then it stops looking
+MAX_PROBLEMS_SHOWN = 20
 
 
 @dataclass
@@ -84,12 +95,20 @@ def _base_faults(path: Path) -> list[dict[str, str]]:
 
 
 def _derived(metrics: dict[str, Any], draw_: Draw) -> dict[str, Any]:
-    """The campaign's own metrics: faults injected, reactions off the fault table."""
+    """The campaign's own metrics: the drawn faults that started before the run
+    ended, and the reactions (to any fault that started) no row of the fault table
+    accepts."""
     from pipeline.simulation.faulttable import judge_reaction
 
     reactions = metrics.get("reaction_times_s") or []
-    failed = sum(1 for r in reactions if judge_reaction(r) is not None)
-    return {"faults_injected": len(draw_.faults), "reactions_failed": failed}
+    end_s = metrics.get("sim_s")
+    started = [r for r in reactions
+               if end_s is None or float(r.get("at_s") or 0.0) < float(end_s)]
+    failed = sum(1 for r in started if judge_reaction(r) is not None)
+    drawn = reactions[draw_.base_faults:]
+    injected = sum(1 for r in drawn if end_s is None or float(r.get("at_s") or 0.0)
+                   < float(end_s))
+    return {"faults_injected": injected, "reactions_failed": failed}
 
 
 def judge(camp: Campaign, d: Draw, r: RunResult) -> RunRecord:
@@ -147,21 +166,17 @@ def _store(out: Path, rec: RunRecord, r: RunResult, camp: Campaign, seed: int) -
     folder.mkdir(parents=True, exist_ok=True)
     header = (f"# run {rec.draw.index} of campaign {camp.path} (seed {seed}); kept: "
               f"{rec.kept}\n# rowpilot sim --scenario {folder / 'scenario.yaml'}\n")
-    (folder / "scenario.yaml").write_text(resolved_scenario_text(rec.draw, header))
+    write_file(folder / "scenario.yaml", resolved_scenario_text(rec.draw, header))
     if r.recording is not None:
-        tmp = folder / "run.mcap.part"
-        tmp.write_bytes(r.recording)
-        os.replace(tmp, folder / "run.mcap")
+        write_file(folder / "run.mcap", r.recording)
     info = {"index": rec.draw.index, "kept": rec.kept, "scenario": str(rec.draw.scenario),
             "overrides": rec.draw.overrides(), "failed": rec.failed, "error": rec.error,
             "reproduced": rec.reproduced, "metrics": rec.metrics,
             "recording_error": r.error}
-    (folder / "result.json").write_text(json.dumps(info, indent=1, default=str))
+    write_file(folder / "result.json", json.dumps(info, indent=1, default=str))
 
 
 def _worst(camp: Campaign, records: list[RunRecord]) -> list[RunRecord]:
-    from pipeline.campaign.report import rank_worst
-
     w = camp.config.worst
     return rank_worst(records, w.metric, w.largest, w.count)
 
@@ -189,27 +204,39 @@ def run_campaign(camp: Campaign, engine: Engine, out: Path, runs: int | None = N
     indices = list(range(n)) if only is None else only
     draws = {i: draw(camp, s, i, faults_of) for i in indices}
     tasks: list[RunTask] = []
-    bad: dict[int, str] = {}
+    problems: list[ConfigProblem] = []
     for i, d in draws.items():
         try:
             tasks.append(make_task(i, load_scenario(d.scenario, d.overrides())))
-        except (ConfigError, OSError) as exc:  # a drawn value the scenario refuses
-            bad[i] = f"the drawn scenario does not load: {exc}"
+        except ConfigError as exc:  # a combination of drawn values the scenario refuses
+            k = camp.config.scenarios.index(d.scenario)
+            problems += [camp.locate(k, p, f"run {i} ({d.label})") for p in exc.problems]
+        except OSError as exc:
+            problems.append(ConfigProblem(str(d.scenario), 1, "", f"run {i}: {exc}"))
+        if len(problems) >= MAX_PROBLEMS_SHOWN:
+            break
+    if problems:  # the spec is wrong, not the guidance: nothing runs
+        raise ConfigError(problems)
     prog = progress or Progress(len(indices), stream=open(os.devnull, "w"))  # noqa: SIM115
-    records: dict[int, RunRecord] = {i: RunRecord(draws[i], None, e, [], [])
-                                     for i, e in bad.items()}
-    for _ in bad:
-        prog.update(True)
+    records: dict[int, RunRecord] = {}
 
     def on_result(r: RunResult) -> None:
         rec = judge(camp, draws[r.index], r)
         records[r.index] = rec
         prog.update(not rec.passed)
 
-    run_all(engine, tasks, on_result)
+    try:
+        run_all(engine, tasks, on_result)
+    except KeyboardInterrupt:  # what finished is reported; then the interrupt goes on
+        done = [records[i] for i in indices if i in records]
+        part = CampaignResult(camp, s, engine.name, done, engine.retried,
+                              time.monotonic() - t0, out,
+                              [f"interrupted after {len(done)} of {len(indices)} runs"])
+        with contextlib.suppress(Exception):
+            write_report(part, out)
+        raise
     ordered = [records[i] for i in indices]
-    keep: dict[int, str] = {r.draw.index: "failed" for r in ordered
-                            if not r.passed and r.draw.index not in bad}
+    keep: dict[int, str] = {r.draw.index: "failed" for r in ordered if not r.passed}
     for r in _worst(camp, ordered):
         keep.setdefault(r.draw.index, "worst")
     out.mkdir(parents=True, exist_ok=True)
@@ -240,12 +267,7 @@ def run_campaign(camp: Campaign, engine: Engine, out: Path, runs: int | None = N
                 kprog.update(rec.reproduced is False)
 
         run_all(engine, rec_tasks, on_kept)
-    for i, why in bad.items():
-        records[i].kept = "failed"
-        _store(out, records[i], RunResult(i, None, why), camp, s)
     res = CampaignResult(camp, s, engine.name, ordered, engine.retried,
                          time.monotonic() - t0, out)
-    from pipeline.campaign.report import write_report
-
     write_report(res, out)
     return res

@@ -33,6 +33,9 @@ RUN_RETRIES = 3
 TIMING_KEYS = ("wall_s", "realtime_factor")
 #: a cluster's address must accept a connection within this, else the campaign refuses
 RAY_CONNECT_TIMEOUT_S = 5.0
+#: tasks the Ray engine keeps submitted: this many per CPU of the cluster, at least the minimum
+RAY_IN_FLIGHT_PER_CPU = 2.0
+RAY_MIN_IN_FLIGHT = 4
 #: how long the Ray engine waits for a result before it looks at its tasks again
 RAY_WAIT_S = 1.0
 
@@ -171,53 +174,76 @@ def _execute_local(task: RunTask) -> RunResult:
     return execute(task)
 
 
+def _submit(ex: Any, fn: Callable[[RunTask], RunResult], inflight: dict[Any, RunTask],
+            source: Any, n: int, attempts: dict[int, int]) -> None:
+    """Submit from ``source`` until ``n`` runs are in flight, counting attempts."""
+    while len(inflight) < n and source:
+        t = source.popleft()
+        attempts[t.index] = attempts.get(t.index, 0) + 1
+        inflight[ex.submit(fn, t)] = t
+
+
 class LocalEngine(Engine):
-    """Local processes (spawned, so every run starts from the same state)."""
+    """Local processes (spawned, so every run starts from the same state), at most
+    ``jobs`` runs in flight. A worker that dies takes the pool with it: the runs
+    that were in flight are run again each alone, so that a run which kills its
+    worker again is found and counted lost (after :data:`RUN_RETRIES`) without
+    the runs that happened to share the pool with it."""
 
     name = "local"
 
-    def __init__(self, jobs: int | None = None) -> None:
+    def __init__(self, jobs: int | None = None, log: Callable[[str], None] | None = None,
+                 worker: Callable[[RunTask], RunResult] | None = None) -> None:
         self.jobs = max(1, jobs or os.cpu_count() or 1)
         self.retried = 0
+        self.log = log or (lambda s: None)
+        #: what a worker process runs (a module-level function: it is pickled by name)
+        self.worker = worker or _execute_local
 
     def run(self, tasks: Sequence[RunTask]) -> Iterator[RunResult]:
         import multiprocessing as mp
+        from collections import deque
         from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
         from concurrent.futures.process import BrokenProcessPool
 
-        todo = {t.index: t for t in tasks}
-        attempts = dict.fromkeys(todo, 0)
-        while todo:
-            n = min(self.jobs, len(todo))
+        queue = deque(tasks)
+        suspects: deque[RunTask] = deque()  # in flight when a worker died: run alone
+        attempts: dict[int, int] = {}
+        while queue or suspects:
+            alone = bool(suspects)
+            source = suspects if alone else queue
+            n = 1 if alone else min(self.jobs, len(queue))
+            lost: list[RunTask] = []
             with ProcessPoolExecutor(n, mp_context=mp.get_context("spawn")) as ex:
-                futs: dict[Future[RunResult], int] = {}
-                for i, t in todo.items():
-                    attempts[i] += 1
-                    futs[ex.submit(_execute_local, t)] = i
-                broken = False
-                pending = set(futs)
-                while pending:
-                    done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                inflight: dict[Future[RunResult], RunTask] = {}
+                _submit(ex, self.worker, inflight, source, n, attempts)
+                while inflight:
+                    done, _ = wait(inflight, return_when=FIRST_COMPLETED)
+                    broken = False
                     for f in done:
-                        i = futs[f]
+                        t = inflight.pop(f)
                         try:
                             r = f.result()
                         except BrokenProcessPool:
-                            broken = True  # a worker died: the pool is gone, retry what is left
+                            broken = True
+                            lost.append(t)
                             continue
-                        r.attempts = attempts[i]
-                        del todo[i]
+                        r.attempts = attempts[t.index]
                         yield r
-                    if broken:
+                    if broken:  # every run still in flight went down with the pool
+                        lost.extend(inflight.values())
+                        inflight.clear()
                         break
-            if broken:
-                for i in list(todo):
-                    if attempts[i] > RUN_RETRIES:
-                        del todo[i]
-                        yield RunResult(i, None, f"lost with its worker {attempts[i]} times",
-                                        attempts=attempts[i])
-                    else:
-                        self.retried += 1
+                    _submit(ex, self.worker, inflight, source, n, attempts)
+            for t in lost:
+                if attempts[t.index] > RUN_RETRIES:
+                    yield RunResult(t.index, None, f"lost with its worker {attempts[t.index]} "
+                                    "times", attempts=attempts[t.index])
+                    continue
+                self.retried += 1
+                self.log(f"run {t.index} lost with its worker (a process died); run again "
+                         "alone")
+                suspects.append(t)
 
 
 def _probe(address: str) -> None:
@@ -260,6 +286,13 @@ class RayEngine(Engine):
         if not ray.is_initialized():
             ray.init(address=address, log_to_driver=False, configure_logging=False,
                      include_dashboard=False)
+        resources: dict[str, float] = ray.cluster_resources()  # type: ignore[no-untyped-call]
+        cpus = float(resources.get("CPU", 0.0))
+        if cpus < 1:
+            ray.shutdown()
+            raise ConnectionError(f"--ray {address}: the cluster has {cpus:g} CPUs, and a "
+                                  "run needs one: no run could ever start there")
+        self.in_flight = max(RAY_MIN_IN_FLIGHT, int(RAY_IN_FLIGHT_PER_CPU * cpus))
         self._remote = ray.remote(max_retries=0, num_cpus=1)(execute)
 
     def run(self, tasks: Sequence[RunTask]) -> Iterator[RunResult]:
@@ -269,10 +302,19 @@ class RayEngine(Engine):
                        ray.exceptions.ActorDiedError, ray.exceptions.LocalRayletDiedError)
         refs: dict[Any, RunTask] = {}
         attempts: dict[int, int] = {}
-        for t in tasks:
-            refs[self._remote.remote(t)] = t
-            attempts[t.index] = 1
+        todo = iter(tasks)
+
+        def fill() -> None:  # a window of tasks in flight, not every run at once
+            while len(refs) < self.in_flight:
+                t = next(todo, None)
+                if t is None:
+                    return
+                refs[self._remote.remote(t)] = t
+                attempts[t.index] = 1
+
+        fill()
         while refs:
+            fill()
             done, _ = ray.wait(list(refs), num_returns=1, timeout=RAY_WAIT_S)
             for ref in done:
                 t = refs.pop(ref)
@@ -307,7 +349,7 @@ def make_engine(jobs: int | None = None, ray_address: str | None = None,
     if ray_address:
         return RayEngine(ray_address, log)
     n = jobs or os.cpu_count() or 1
-    return InlineEngine() if n <= 1 else LocalEngine(n)
+    return InlineEngine() if n <= 1 else LocalEngine(n, log)
 
 
 def run_all(engine: Engine, tasks: Sequence[RunTask],

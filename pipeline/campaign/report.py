@@ -5,6 +5,7 @@ varied key; as JSON, Markdown, PNG plots and one self-contained HTML page."""
 from __future__ import annotations
 
 import base64
+import contextlib
 import html
 import io
 import itertools
@@ -68,9 +69,9 @@ def _key_values(records: list[RunRecord]) -> dict[str, list[str]]:
     names = sorted({k for r in records for k in r.draw.values if k != "seed"})
     for k in names:
         keys[k] = [r.draw.values.get(k, "") for r in records]
-    kinds = sorted({f["kind"] for r in records for f in r.draw.faults})
+    kinds = sorted({f["kind"] for r in records for f in r.draw.drawn_faults})
     for kind in kinds:
-        keys[f"fault {kind}"] = ["yes" if any(f["kind"] == kind for f in r.draw.faults)
+        keys[f"fault {kind}"] = ["yes" if any(f["kind"] == kind for f in r.draw.drawn_faults)
                                  else "no" for r in records]
     return keys
 
@@ -171,7 +172,9 @@ def summary(res: CampaignResult) -> dict[str, Any]:
     for c in res.campaign.criteria:
         crit[c.text] = {"failed": sum(c.text in r.failed for r in recs),
                         "not_applicable": sum(c.text in r.not_applicable for r in recs)}
+    problems = campaign_problems(res)
     return {"spec": str(res.campaign.path), "seed": res.seed, "engine": res.engine,
+            "campaign_problems": problems,
             "runs": n, "passed": k, "failed": n - k,
             "errors": sum(r.error is not None for r in recs),
             "pass_rate": k / n if n else None, "pass_rate_ci95": [lo, hi],
@@ -179,7 +182,25 @@ def summary(res: CampaignResult) -> dict[str, Any]:
             "steered": sum(bool((r.metrics or {}).get("steered")) for r in recs),
             "kept": sum(r.kept is not None for r in recs),
             "irreproducible": [r.draw.index for r in res.irreproducible],
-            "wall_s": round(res.wall_s, 1)}
+            "wall_s": round(res.wall_s, 1), "notes": list(res.notes)}
+
+
+def campaign_problems(res: CampaignResult) -> list[str]:
+    """Why the campaign fails as a whole though its runs may pass: too few runs
+    steered, or a criterion no run could be judged by."""
+    recs = res.records
+    out = []
+    n = len(recs)
+    steered = sum(bool((r.metrics or {}).get("steered")) for r in recs)
+    need = res.campaign.config.min_steered_share
+    if n and steered / n < need:
+        out.append(f"{steered} of {n} runs steered ({100 * steered / n:.1f} %), "
+                   f"min_steered_share is {100 * need:.0f} %")
+    for c in res.campaign.criteria:
+        if n and all(c.text in r.not_applicable for r in recs if r.error is None) and any(
+                r.error is None for r in recs):
+            out.append(f"'{c.text}' applied to no run (no run measured {c.metric})")
+    return out
 
 
 def _run_json(r: RunRecord) -> dict[str, Any]:
@@ -221,7 +242,8 @@ def _settings(r: RunRecord) -> str:
         x = _parse_float(v)
         shown = _fmt(x) if x is not None and "." in v else v
         parts.append(f"{name if last.count(name) == 1 else k}={shown}")
-    parts += [f"{f['kind']}@{_fmt(_parse_float(f.get('at_s', '')))}s" for f in r.draw.faults]
+    parts += [f"{f['kind']}@{_fmt(_parse_float(f.get('at_s', '')))}s"
+              for f in r.draw.drawn_faults]
     return ", ".join(parts)
 
 
@@ -243,7 +265,9 @@ def markdown(res: CampaignResult) -> str:
              f"(95 % interval {100 * lo:.1f}-{100 * hi:.1f} %). Runs lost with their worker "
              f"and retried: {s['retried']}. Kept recordings: {s['kept']}. "
              f"Irreproducible kept runs: {len(s['irreproducible'])}.", "",
-             "| criterion | failed | not applicable |", "|---|---|---|"]
+             *(f"**The campaign fails:** {p}." for p in s["campaign_problems"]),
+             *(f"**Note:** {n}." for n in res.notes),
+             "", "| criterion | failed | not applicable |", "|---|---|---|"]
     for text, c in s["criteria"].items():
         lines.append(f"| `{text}` | {c['failed']} | {c['not_applicable']} |")
     lines += ["", "| metric | runs | min | p5 | median | p95 | max | mean |",
@@ -298,6 +322,9 @@ def page(res: CampaignResult, images: dict[str, bytes]) -> str:
              f"Pass rate <b>{100 * rate:.1f} %</b> (95 % interval {100 * lo:.1f}-"
              f"{100 * hi:.1f} %). Retried after a lost worker: {s['retried']}. "
              f"Irreproducible kept runs: {len(s['irreproducible'])}.</p>",
+             *(f"<p class='fail'>The campaign fails: {e(p)}.</p>"
+               for p in s["campaign_problems"]),
+             *(f"<p class='fail'>{e(n)}.</p>" for n in res.notes),
              "<h2>Criteria</h2><table><tr><th>criterion</th><th>failed</th>"
              "<th>not applicable</th></tr>"]
     for text, c in s["criteria"].items():
@@ -347,16 +374,34 @@ def page(res: CampaignResult, images: dict[str, bytes]) -> str:
     return "\n".join(parts)
 
 
+def write_file(path: Path, data: bytes | str) -> None:
+    """Write through a new file renamed over ``path``: a symlink planted at
+    ``path`` is replaced, never followed, and a reader never sees half a file."""
+    import os
+    import tempfile
+
+    raw = data.encode() if isinstance(data, str) else data
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(raw)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
 def write_report(res: CampaignResult, out: Path) -> None:
     """``report.json``, ``report.md``, ``report.html`` and ``plots/`` in ``out``."""
     out.mkdir(parents=True, exist_ok=True)
     images = plots(res.records)
     (out / "plots").mkdir(exist_ok=True)
     for name, data in images.items():
-        (out / "plots" / name).write_bytes(data)
+        write_file(out / "plots" / name, data)
     doc = {"summary": summary(res), "distributions": distributions(res.records),
            "failure_by_key": failure_by_key(res.records),
            "runs": [_run_json(r) for r in res.records]}
-    (out / "report.json").write_text(json.dumps(doc, indent=1, default=str))
-    (out / "report.md").write_text(markdown(res))
-    (out / "report.html").write_text(page(res, images))
+    write_file(out / "report.json", json.dumps(doc, indent=1, default=str))
+    write_file(out / "report.md", markdown(res))
+    write_file(out / "report.html", page(res, images))

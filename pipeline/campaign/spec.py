@@ -31,6 +31,7 @@ spec lists its keys: the same run is the same draw wherever it runs.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import operator
 import re
@@ -53,6 +54,16 @@ from pipeline.config.scenario import FAULT_KINDS, FaultConfig
 
 #: the scenario's own noise seed, drawn per run unless the spec sets or varies ``seed``
 SCENARIO_SEED_MAX = 2**31 - 1
+def yaml_float(x: float) -> str:
+    """A float as text every YAML loader reads as that float: ``repr`` (which round
+    trips), with a point in the mantissa (``1e-05`` is a string to YAML 1.1)."""
+    r = repr(float(x))
+    if "e" in r and "." not in r.split("e")[0]:
+        m, _, e = r.partition("e")
+        r = f"{m}.0e{e}"
+    return r
+
+
 class Stream:
     """Random numbers for one run, from PCG64's raw outputs alone."""
 
@@ -85,7 +96,10 @@ class Stream:
 
 #: a normal draw outside [low, high] is drawn again, at most this often, then clipped
 NORMAL_REDRAWS = 64
-MAX_RUNS = 1_000_000
+#: a truncated normal's [low, high] must reach within this many std of its mean
+NORMAL_BOUND_SD = 4.0
+#: every draw is loaded and checked before the first run (about 20 ms and 15 kB each)
+MAX_RUNS = 20_000
 #: faults a campaign refuses: a kept run must replay bit for bit, and these are
 #: injected between the step and the VCU
 NOT_REPLAYABLE_FAULTS = ("bad_command",)
@@ -102,7 +116,7 @@ class Uniform:
         return [] if self.low < self.high else [("high", "must be above low")]
 
     def draw(self, rng: Stream) -> str:
-        return repr(rng.uniform(self.low, self.high))
+        return yaml_float(rng.uniform(self.low, self.high))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -117,7 +131,7 @@ class LogUniform:
 
     def draw(self, rng: Stream) -> str:
         lo, hi = math.log(self.low), math.log(self.high)
-        return repr(min(self.high, max(self.low, math.exp(rng.uniform(lo, hi)))))
+        return yaml_float(min(self.high, max(self.low, math.exp(rng.uniform(lo, hi)))))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -132,7 +146,13 @@ class Normal:
     high: float = param(math.inf)
 
     def check(self) -> list[tuple[str, str]]:
-        return [] if self.low < self.high else [("high", "must be above low")]
+        if not self.low < self.high:
+            return [("high", "must be above low")]
+        if (self.high < self.mean - NORMAL_BOUND_SD * self.std
+                or self.low > self.mean + NORMAL_BOUND_SD * self.std):
+            return [("low", f"[low, high] lies more than {NORMAL_BOUND_SD:g} std from the "
+                            "mean: almost every draw would be a bound")]
+        return []
 
     def draw(self, rng: Stream) -> str:
         v = self.mean
@@ -140,7 +160,7 @@ class Normal:
             v = rng.normal(self.mean, self.std)
             if self.low <= v <= self.high:
                 break
-        return repr(min(self.high, max(self.low, v)))
+        return yaml_float(min(self.high, max(self.low, v)))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -175,9 +195,15 @@ class Choice:
             out.append(("values", "at least one value"))
         if self.weights and len(self.weights) != len(self.values):
             out.append(("weights", f"{len(self.weights)} weights for {len(self.values)} values"))
-        if self.weights and (min(self.weights) < 0 or not sum(self.weights) > 0
-                             or not all(math.isfinite(w) for w in self.weights)):
-            out.append(("weights", "must be finite, not negative, and not all zero"))
+        if self.weights:
+            try:
+                total = math.fsum(self.weights)
+            except (OverflowError, ValueError):
+                total = math.inf
+            if (min(self.weights) < 0 or not total > 0 or not math.isfinite(total)
+                    or not all(math.isfinite(w) for w in self.weights)):
+                out.append(("weights", "must be finite, not negative, not all zero, and "
+                                       "sum to a finite number"))
         return out
 
     def draw(self, rng: Stream) -> str:
@@ -216,12 +242,36 @@ def _check_keys(vary: tuple[Dist, ...], set_: tuple[str, ...], where: str
         if d.key in seen:
             out.append((f"vary[{i}].key", f"{d.key} is varied twice"))
         seen.add(d.key)
+    set_keys: set[str] = set()
     for i, item in enumerate(set_):
         key, sep, _ = item.partition("=")
         if not sep or not _KEY.match(key):
             out.append((f"{where}[{i}]", f"{item!r}: expected KEY=VALUE"))
         elif key in seen:
             out.append((f"{where}[{i}]", f"{key} is both set and varied"))
+        elif key in set_keys:
+            out.append((f"{where}[{i}]", f"{key} is set twice"))
+        set_keys.add(key)
+    return out
+
+
+#: a value written into a fault entry: one plain YAML scalar (a number, a word, a
+#: boolean), so that no value can close the entry and open another
+_FAULT_VALUE = re.compile(r"[A-Za-z0-9_.+-]+\Z")
+
+
+def _fault_values(f: FaultSpec) -> list[tuple[str, str]]:
+    out = []
+    for i, item in enumerate(f.set):
+        v = item.partition("=")[2]
+        if not _FAULT_VALUE.match(v):
+            out.append((f"set[{i}]", f"{v!r}: a fault's value is one plain number or word"))
+    for i, d in enumerate(f.vary):
+        vals = d.values if isinstance(d, Choice) else (d.value,) if isinstance(d, Fixed) else ()
+        for v in vals:
+            if not _FAULT_VALUE.match(v):
+                out.append((f"vary[{i}]", f"{v!r}: a fault's value is one plain number or "
+                                          "word"))
     return out
 
 
@@ -242,7 +292,7 @@ class FaultSpec:
             return [("kind", f"{self.kind}: a run with it does not replay (the fault is "
                              "injected outside the step); the fault table covers it")]
         fields = {f for f in FaultConfig.__dataclass_fields__ if f != "kind"}
-        out = _check_keys(self.vary, self.set, "set")
+        out = _check_keys(self.vary, self.set, "set") + _fault_values(self)
         keys = [d.key for d in self.vary] + [s.partition("=")[0] for s in self.set]
         out += [("vary" if k in {d.key for d in self.vary} else "set",
                  f"{k!r} is not a fault key ({', '.join(sorted(fields))})")
@@ -352,6 +402,9 @@ class CampaignConfig:
     faults: tuple[FaultSpec, ...] = param(())
     pass_: tuple[str, ...] = param(())
     worst: WorstSpec = param(WorstSpec())
+    min_steered_share: float = param(
+        0.0, ge=0, le=1, doc="the campaign fails when fewer of its runs engage and steer "
+        "(criteria that need an engagement are not applicable to the others)")
 
     def check(self) -> list[tuple[str, str]]:
         out: list[tuple[str, str]] = []
@@ -374,6 +427,33 @@ class Campaign:
     config: CampaignConfig
     criteria: tuple[Criterion, ...]
     path: Path
+    source: Source = dataclasses.field(default_factory=lambda: Source(""), compare=False)
+
+    def locate(self, scenario_index: int, p: ConfigProblem, what: str) -> ConfigProblem:
+        """A scenario's problem with a drawn or set key, placed at the spec's entry for
+        that key (its ``vary`` or ``set`` item, its ``faults``), else at the scenario."""
+        cfg = self.config
+        key = p.key
+        at = f"scenarios[{scenario_index}]"
+
+        def names(k: str) -> bool:
+            bare = k.removeprefix("machine.")
+            return key in (k, bare) or key.startswith((k + ".", k + "[", bare + "."))
+
+        for i, d in enumerate(cfg.vary):
+            if names(d.key):
+                at = f"vary[{i}]"
+                break
+        else:
+            for i, item in enumerate(cfg.set):
+                if names(item.partition("=")[0]):
+                    at = f"set[{i}]"
+                    break
+            else:
+                if key.startswith("faults") and cfg.faults:
+                    at = "faults"
+        file, line = self.source.where(at)
+        return ConfigProblem(file, line, at, f"{what}: {p}")
 
 
 def load_campaign(path: Path) -> Campaign:
@@ -400,7 +480,7 @@ def load_campaign(path: Path) -> Campaign:
     except ConfigError as exc:
         raise ConfigError([_unmangle(p) for p in exc.problems]) from None
     crit = tuple(c for c in map(parse_criterion, cfg.pass_) if isinstance(c, Criterion))
-    camp = Campaign(cfg, crit, path)
+    camp = Campaign(cfg, crit, path, src)
     problems: list[ConfigProblem] = []
     for i, sc in enumerate(cfg.scenarios):
         file, line = src.where(f"scenarios[{i}]")
@@ -412,9 +492,8 @@ def load_campaign(path: Path) -> Campaign:
             try:
                 load_scenario(sc, probe.overrides(sc))
             except ConfigError as exc:
-                for p in exc.problems:
-                    problems.append(ConfigProblem(file, line, f"scenarios[{i}]",
-                                                  f"with the spec's keys ({probe.label}): {p}"))
+                problems += [camp.locate(i, p, f"{sc.name} with {probe.label}")
+                             for p in exc.problems]
                 break
     if problems:
         raise ConfigError(problems)
@@ -436,6 +515,12 @@ class Draw:
     faults: tuple[dict[str, str], ...]
     fixed: tuple[str, ...] = ()
     label: str = ""
+    #: how many of ``faults`` (the first) are the base scenario's own
+    base_faults: int = 0
+
+    @property
+    def drawn_faults(self) -> tuple[dict[str, str], ...]:
+        return self.faults[self.base_faults:]
 
     def overrides(self, scenario: Path | None = None) -> list[str]:
         """``--set`` items for the scenario: the spec's fixed keys, the drawn keys,
@@ -465,6 +550,7 @@ def draw(camp: Campaign, seed: int, index: int,
     if "seed" not in keys:
         values["seed"] = scenario_seed
     faults: list[dict[str, str]] = list(base_faults(sc) if base_faults else [])
+    n_base = len(faults)
     for f in cfg.faults:
         # every fault draws the same numbers whether it happens or not, so one fault's
         # probability never moves another's draw
@@ -476,7 +562,7 @@ def draw(camp: Campaign, seed: int, index: int,
         if happens:
             faults.append(entry)
     label = ", ".join(f"{k}={_short(v)}" for k, v in values.items() if k != "seed")
-    return Draw(index, sc, values, tuple(faults), cfg.set, label)
+    return Draw(index, sc, values, tuple(faults), cfg.set, label, n_base)
 
 
 def _short(v: str) -> str:
@@ -508,10 +594,10 @@ def _extremes(d: Dist) -> list[str]:
     if isinstance(d, Normal):
         lo = d.low if math.isfinite(d.low) else d.mean - 4 * d.std
         hi = d.high if math.isfinite(d.high) else d.mean + 4 * d.std
-        return [repr(float(lo)), repr(float(hi))]
+        return [yaml_float(lo), yaml_float(hi)]
     if isinstance(d, Integer):
         return [str(d.low), str(d.high)]
-    return [repr(float(d.low)), repr(float(d.high))]
+    return [yaml_float(d.low), yaml_float(d.high)]
 
 
 def _probes(camp: Campaign) -> list[_Probe]:

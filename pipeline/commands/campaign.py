@@ -67,15 +67,14 @@ def run(args: argparse.Namespace) -> int:
         print(f"--only: a run index is 0..{runs - 1}", file=sys.stderr)
         return EXIT_USAGE
     out = Path(args.out)
-    if out.exists() and (not out.is_dir() or (any(out.iterdir())
-                                              and not (out / "report.json").is_file())):
-        print(f"--out {out}: not an empty folder nor a campaign's (no report.json): "
-              "refused, so that nothing else is overwritten", file=sys.stderr)
+    only = sorted(set(args.only)) if args.only else None
+    seed = args.seed if args.seed is not None else camp.config.seed
+    why = claim_folder(out, {"spec": str(Path(args.spec).resolve()), "seed": seed,
+                             "runs": runs, "only": only})
+    if why:
+        print(f"--out {out}: {why}", file=sys.stderr)
         return EXIT_USAGE
-    for old in ("runs", "plots"):  # a previous campaign's kept runs would be mixed in
-        if (out / old).is_dir():
-            shutil.rmtree(out / old)
-    total = len(set(args.only)) if args.only else runs
+    total = len(only) if only else runs
     prog = Progress(total)
     try:
         engine = make_engine(args.jobs, args.ray, prog.note)
@@ -83,8 +82,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"rowpilot campaign: {exc}", file=sys.stderr)
         return EXIT_USAGE
     try:
-        res = run_campaign(camp, engine, out, runs, args.seed, prog, prog.note,
-                           sorted(set(args.only)) if args.only else None)
+        res = run_campaign(camp, engine, out, runs, args.seed, prog, prog.note, only)
+    except ConfigError as exc:  # drawn values a scenario refuses: the spec is wrong
+        for p in exc.problems:
+            print(p, file=sys.stderr)
+        return EXIT_USAGE
     finally:
         engine.close()
     s = summary(res)
@@ -95,8 +97,55 @@ def run(args: argparse.Namespace) -> int:
         print(f"{s['runs']} runs: {s['passed']} passed, {s['failed']} failed; pass rate "
               f"{100 * (s['pass_rate'] or 0):.1f} % (95 % interval {100 * lo:.1f}-"
               f"{100 * hi:.1f} %); {s['kept']} kept; report {out / 'report.html'}")
+    for p in s["campaign_problems"]:
+        print(f"the campaign fails: {p}", file=sys.stderr)
     if s["irreproducible"]:
         print(f"runs {s['irreproducible']} measured differently when recorded",
               file=sys.stderr)
         return EXIT_IRREPRODUCIBLE
-    return EXIT_FAILED if s["failed"] else 0
+    return EXIT_FAILED if s["failed"] or s["campaign_problems"] else 0
+
+
+#: the file that marks a folder as a campaign's (and which campaign's)
+MARKER = ".rowpilot-campaign"
+
+
+def claim_folder(out: Path, ident: dict[str, Any]) -> str | None:
+    """Make ``out`` this campaign's folder, or say why not: it is created when
+    absent; an existing one must be empty or marked as the same campaign's (spec,
+    seed, runs, --only), whose kept runs and plots are then cleared. Nothing in a
+    folder the campaign did not make is deleted or written through a link."""
+    if out.is_symlink():
+        return "a symbolic link: refused (give the folder itself)"
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        return f"cannot be made: {exc}"
+    if not out.is_dir():
+        return "not a folder"
+    marker = out / MARKER
+    entries = [p for p in out.iterdir()]
+    if entries:
+        if not marker.is_file() or marker.is_symlink():
+            return ("not empty, and not a campaign's folder: refused, so that nothing "
+                    "else is overwritten")
+        try:
+            old = json.loads(marker.read_text())
+        except (OSError, ValueError):
+            return f"its {MARKER} is unreadable: refused"
+        if old != ident:
+            return (f"holds another campaign ({old.get('spec')}, seed {old.get('seed')}, "
+                    f"runs {old.get('runs')}, only {old.get('only')}): give a new folder")
+        for name in ("runs", "plots"):
+            p = out / name
+            if p.is_symlink():
+                p.unlink()
+            elif p.is_dir():
+                shutil.rmtree(p)
+    try:
+        from pipeline.campaign.report import write_file
+
+        write_file(marker, json.dumps(ident))
+    except OSError as exc:
+        return f"cannot be written: {exc}"
+    return None

@@ -41,7 +41,11 @@ def run(args: argparse.Namespace) -> int:
         print("no case matches", file=sys.stderr)
         return 2
     t0 = time.monotonic()
-    outs = ft.sweep(range(1, args.seeds + 1), idx, args.jobs, args.ray)
+    try:
+        outs = ft.sweep(range(1, args.seeds + 1), idx, args.jobs, args.ray)
+    except (RuntimeError, ConnectionError) as exc:  # --ray: no cluster, or none usable
+        print(f"rowpilot fault-table: {exc}", file=sys.stderr)
+        return 2
     bad = [o for o in outs if o.problem is not None]
     if args.json:
         for o in outs:

@@ -219,8 +219,9 @@ def judge(case: Case, r: dict[str, Any]) -> str | None:
 
 
 #: reactions that keep the machine on the safe side whatever the fault: it was not
-#: engaged and did not engage while the fault lasted, or stayed in FAULT
-SAFE_REACTIONS = ("engage_refused", "stays_fault")
+#: engaged and did not engage while the fault lasted, stayed in FAULT, or the fault
+#: hit a source the guidance was not using and nothing changed
+SAFE_REACTIONS = ("engage_refused", "stays_fault", "not_used_no_effect")
 
 
 def judge_reaction(r: dict[str, Any]) -> str | None:
