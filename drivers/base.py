@@ -257,6 +257,15 @@ class SteeringVCU(Device):
         """Tell the VCU the host is alive (called from the loop, every tick)."""
         self._guard("heartbeat", self._send_heartbeat)
 
+    def command_period_s(self) -> float | None:
+        """How often the steering controller wants the command (s), when more often
+        than the loop ticks: the loop then calls :meth:`repeat_command` between its
+        ticks. None: once per tick is enough (the CANopen VCU)."""
+        return None
+
+    def repeat_command(self) -> None:
+        """Send the last command again (called from the loop between ticks)."""
+
     def status(self) -> VcuStatus | None:
         """The newest status with its heartbeat age, or None before the first."""
         st = self._guard("status", self._status)

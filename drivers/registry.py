@@ -26,6 +26,7 @@ BACKENDS: dict[tuple[str, str], str] = {
     ("gnss", "nmea_serial"): "drivers.gnss_serial:NmeaSerialGnss",
     ("vcu", "mock"): "drivers.mock:MockVcu",
     ("vcu", "canopen"): "drivers.canopen_vcu:CanopenVcu",
+    ("vcu", "isobus"): "drivers.isobus_vcu:IsobusVcu",
     ("was", "mock"): "drivers.mock:MockWheelAngle",
     ("was", "vcu"): "drivers.was:VcuWheelAngle",
     ("was", "canopen_ai"): "drivers.was:CanopenAiWheelAngle",

@@ -199,6 +199,7 @@ class VcuState(enum.IntEnum):
     ENGAGED = 2
     FAULT = 3
     OFFLINE = 4  # host-side: no heartbeat
+    NOT_READY = 5  # alive, but its steering is not armed or is locked out (ISOBUS)
 
 
 class Direction(enum.IntEnum):
@@ -226,6 +227,11 @@ class VcuStatus:
     :ivar direction: the direction selector the VCU reads.
     :ivar foreign_commands: command frames from another node heard on the bus since
         the last status.
+    :ivar exit_code: an ISOBUS steering controller's exit reason code (0: none; the
+        table is ``firmware_bridge/isobus.py``).
+    :ivar limit_status: an ISOBUS steering controller's guidance limit status (0: none).
+    :ivar machine_speed_mps: the tractor's own speed (machine selected or wheel-based),
+        negative reversing; None: not reported (GNSS speed is used).
     """
 
     t_rx_ns: int
@@ -244,6 +250,9 @@ class VcuStatus:
     host_alive: bool = False
     direction: Direction = Direction.UNKNOWN
     foreign_commands: int = 0
+    exit_code: int = 0
+    limit_status: int = 0
+    machine_speed_mps: float | None = None
 
 
 @dataclass(frozen=True)

@@ -264,12 +264,13 @@ class VcuCommon:
     max_age_s: float = param(gt=0, le=5, doc="a status older than this is stale")
     heartbeat_timeout_s: float = param(0.08, gt=0, le=5, doc="no VCU heartbeat for this long: lost")
     limits: VcuLimits
-    gains: VcuGains
 
 
 @dataclass(frozen=True, kw_only=True)
 class MockVcuSettings(VcuCommon):
     driver: Literal["mock"]
+    gains: VcuGains | None = param(None, doc="unused by the mock (the simulator's VCU "
+                                             "takes them, when given)")
     angle_time_constant_s: float = param(0.2, gt=0, le=10, doc="first-order wheel response")
 
 
@@ -283,6 +284,7 @@ class CanBus:
 @dataclass(frozen=True, kw_only=True)
 class CanopenVcuSettings(VcuCommon):
     driver: Literal["canopen"]
+    gains: VcuGains
     bus: CanBus
     node_id: int = param(0x20, ge=1, le=127)
     host_timeout_ms: int = param(300, ge=HOST_TIMEOUT_MIN_MS, le=HOST_TIMEOUT_MAX_MS,
@@ -291,7 +293,40 @@ class CanopenVcuSettings(VcuCommon):
     sdo_timeout_s: float = param(0.5, gt=0, le=10)
 
 
-VcuSettings = MockVcuSettings | CanopenVcuSettings
+@dataclass(frozen=True, kw_only=True)
+class IsobusName:
+    """The ISO 11783-5 NAME this host claims its address with (the lower NAME wins)."""
+
+    identity_number: int = param(ge=0, le=0x1FFFFF, doc="21 bits, unique per unit")
+    manufacturer_code: int = param(ge=0, le=0x7FF, doc="11 bits, SAE/AEF assigned")
+    function: int = param(ge=0, le=255, doc="ISO 11783-1 function (e.g. 0x81 guidance)")
+    device_class: int = param(0, ge=0, le=127, doc="0 non-specific system")
+    industry_group: int = param(2, ge=0, le=7, doc="2 agriculture")
+    function_instance: int = param(0, ge=0, le=31)
+    ecu_instance: int = param(0, ge=0, le=7)
+    device_class_instance: int = param(0, ge=0, le=15)
+
+
+@dataclass(frozen=True, kw_only=True)
+class IsobusVcuSettings(VcuCommon):
+    """A steer-ready tractor's own steering controller (TECU class 3) over ISOBUS:
+    this host sends it a curvature (``docs/isobus.md``)."""
+
+    driver: Literal["isobus"]
+    bus: CanBus
+    address: int = param(0x1C, ge=0, le=0xFD, doc="this host's source address (claimed)")
+    tecu_address: int = param(0x13, ge=0, le=0xFD, doc="the steering controller's address")
+    tractor_address: int = param(0xF0, ge=0, le=0xFD,
+                                 doc="the tractor ECU sending wheel-based and machine "
+                                     "selected speed")
+    name: IsobusName
+    speed_source: Literal["machine", "gnss"] = param(
+        "machine", doc="machine: machine selected speed, else wheel-based speed, when "
+        "fresh; GNSS otherwise")
+    speed_max_age_s: float = param(0.3, gt=0, le=2, doc="an older speed message is not used")
+
+
+VcuSettings = MockVcuSettings | CanopenVcuSettings | IsobusVcuSettings
 
 # --------------------------------------------------------------------------- wheel angle
 

@@ -14,6 +14,7 @@ from drivers.base import WheelAngleSensor
 from drivers.canopen_vcu import CanopenVcu
 from drivers.clock import Clock
 from drivers.errors import DriverConnectError, DriverProtocolError
+from drivers.isobus_vcu import IsobusVcu
 from drivers.samples import WheelAngle
 from drivers.settings import CanopenAiWasSettings, VcuWasSettings, WasCalibration
 from firmware_bridge.transport import open_bus, threaded_network
@@ -28,22 +29,27 @@ def counts_to_angle(counts: float, cal: WasCalibration) -> float:
 
 
 class VcuWheelAngle(WheelAngleSensor):
-    """The angle the VCU reports in TPDO1 (its own calibration and checks)."""
+    """The angle the VCU reports in TPDO1 (its own calibration and checks), or the
+    estimated curvature an ISOBUS steering controller reports, as a wheel angle."""
 
     settings: VcuWasSettings
 
     def _open(self) -> None:
         vcu = getattr(self.context, "vcu", None)
-        if not isinstance(vcu, CanopenVcu):
-            raise DriverConnectError("wheel_angle driver 'vcu' needs vcu driver 'canopen'")
-        self._vcu = vcu
+        if not isinstance(vcu, CanopenVcu | IsobusVcu):
+            raise DriverConnectError("wheel_angle driver 'vcu' needs vcu driver 'canopen' "
+                                     "or 'isobus'")
+        self._vcu: CanopenVcu | IsobusVcu = vcu
 
     def _latest(self) -> WheelAngle | None:
         st = self._vcu.status()
         if st is None or st.seq == 0:
             return None
         c = self.settings.calibration
-        valid = self._vcu.was_valid() and c.min_counts <= st.was_raw_counts <= c.max_counts
+        # (an ISOBUS controller has no counts: its estimated curvature is the reading)
+        in_range = isinstance(self._vcu, IsobusVcu) or \
+            c.min_counts <= st.was_raw_counts <= c.max_counts
+        valid = self._vcu.was_valid() and in_range
         return WheelAngle(t_rx_ns=st.t_rx_ns, seq=st.seq, angle_deg=st.actual_angle_deg,
                           raw_counts=st.was_raw_counts, valid=valid)
 

@@ -17,7 +17,8 @@ from __future__ import annotations
 import itertools
 import logging
 import threading
-from typing import Any
+from collections.abc import Callable
+from typing import Any, Protocol
 
 import can
 import canopen
@@ -28,6 +29,17 @@ SLCAN_TTY_BAUD = 115200  # a pty ignores it; a real USB-serial adapter may not
 NOTIFIER_TIMEOUT_S = 0.05  # the Notifier thread wakes this often to notice a shutdown
 
 _channel_ids = itertools.count()
+
+#: a raw frame's receiver: (29- or 11-bit identifier, data, extended identifier)
+FrameHandler = Callable[[int, bytes, bool], None]
+
+
+class FramePort(Protocol):
+    """Raw CAN frames, for protocols without canopen's dictionary (J1939/ISOBUS)."""
+
+    def send_frame(self, can_id: int, data: bytes) -> None: ...
+
+    def close(self) -> None: ...
 
 
 def open_bus(interface: str, channel: str, bitrate: int = 250000) -> can.BusABC:
@@ -66,6 +78,13 @@ class SyncHub:
         net = SyncNetwork(bus, self)
         self.networks.append(net)
         return net
+
+    def port(self, handler: FrameHandler) -> SyncPort:
+        """A raw frame port on this hub (J1939): every frame goes to ``handler``."""
+        bus = can.Bus(interface="virtual", channel=self.channel, receive_own_messages=False)
+        port = SyncPort(bus, self, handler)
+        self.networks.append(port)
+        return port
 
     def pump(self) -> None:
         """Deliver every queued frame (and what their handlers send in turn)."""
@@ -146,3 +165,47 @@ class SyncNetwork(canopen.Network):
         if self.bus is not None:
             self.bus.shutdown()
             self.bus = None
+
+
+class SyncPort(SyncNetwork):
+    """A raw frame port on a :class:`SyncHub`: every frame heard goes to one handler
+    (29-bit identifiers are the norm; the hub does not carry the IDE bit, so an
+    identifier above 0x7FF is taken as extended)."""
+
+    def __init__(self, bus: can.BusABC, hub: SyncHub, handler: FrameHandler) -> None:
+        super().__init__(bus, hub)
+        self.handler = handler
+
+    def notify(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        self.handler(can_id, bytes(data), can_id > 0x7FF)
+
+    def send_frame(self, can_id: int, data: bytes) -> None:
+        self.send_message(can_id, data)
+
+
+class BusPort:
+    """A raw frame port on a real python-can bus: frames are delivered by python-can's
+    Notifier thread (the handler must lock what it shares with the loop)."""
+
+    def __init__(self, bus: can.BusABC, handler: FrameHandler) -> None:
+        self.bus = bus
+        self.handler = handler
+        self._lock = threading.Lock()
+        self.notifier = can.Notifier(bus, [self._on_message], timeout=NOTIFIER_TIMEOUT_S)
+
+    def _on_message(self, msg: can.Message) -> None:
+        if msg.is_error_frame or msg.is_remote_frame:
+            return
+        try:
+            self.handler(msg.arbitration_id, bytes(msg.data), bool(msg.is_extended_id))
+        except Exception:  # a bad frame must not stop the bus
+            log.warning("frame 0x%X: handler failed", msg.arbitration_id, exc_info=True)
+
+    def send_frame(self, can_id: int, data: bytes) -> None:
+        msg = can.Message(arbitration_id=can_id, is_extended_id=True, data=data)
+        with self._lock:
+            self.bus.send(msg)
+
+    def close(self) -> None:
+        self.notifier.stop()
+        self.bus.shutdown()

@@ -20,6 +20,8 @@ def build_devices(machine: MachineConfig, clock: Clock,
     ctx = context or DriverContext()
     # the VCU converts the sensor's counts itself: it is given the machine's calibration
     ctx.extras.setdefault("was_calibration", machine.wheel_angle.calibration)
+    # an ISOBUS controller takes a curvature: the driver converts with the geometry
+    ctx.extras.setdefault("vehicle", machine.vehicle)
     vcu = cast(SteeringVCU, registry.create("vcu", machine.vcu, clock, ctx))
     ctx.vcu = vcu
     was = cast(WheelAngleSensor, registry.create("was", machine.wheel_angle, clock, ctx))

@@ -100,8 +100,8 @@ def _command_modules() -> list[Any]:
 
 
 #: subcommands that live in pipeline/commands/ (imported when the parser is built)
-COMMAND_MODULES = ("perceive", "gnss", "vcu-sim", "calibrate-was", "sim", "sim-table",
-                   "fault-table", "replay", "evaluate", "measure-track")
+COMMAND_MODULES = ("perceive", "gnss", "vcu-sim", "tecu-sim", "calibrate-was", "sim",
+                   "sim-table", "fault-table", "replay", "evaluate", "measure-track")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

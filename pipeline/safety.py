@@ -26,6 +26,7 @@ import math
 from dataclasses import dataclass, field, replace
 
 from drivers.samples import Direction, VcuState
+from firmware_bridge import isobus
 
 #: guidance reasons that are faults of their own name (not "no_guidance")
 GUIDANCE_FAULTS = frozenset({"row_lock_lost"})
@@ -100,6 +101,10 @@ class Conditions:
     foreign_command: bool  # another node's command frame heard on the bus
     #: the guidance source's reasons not to engage now (code, message): entry only
     guidance_entry: tuple[tuple[str, str], ...]
+    #: an ISOBUS steering controller's exit reason code and guidance limit status (0:
+    #: none; always 0 for the CANopen VCU)
+    vcu_exit_code: int
+    vcu_limit_status: int
 
 
 @dataclass(frozen=True)
@@ -199,9 +204,22 @@ def _disable_events(c: Conditions, mem: SupervisorMemory, t_ns: int) -> list[Eve
         ev.append(Event(t_ns, "vcu_fault", imm, f"VCU fault 0x{c.vcu_fault_code:04X}"))
     elif c.vcu_state is VcuState.BOOT:
         ev.append(Event(t_ns, "vcu_reboot", imm, "VCU rebooted"))
+    elif c.vcu_state is VcuState.NOT_READY:
+        ev.append(Event(t_ns, "vcu_not_ready", imm, "the tractor's steering is not armed "
+                                                    "or is locked out"))
     elif c.vcu_override:
         ev.append(Event(t_ns, "operator_override", Severity.SOFT_DISABLE,
                         "operator steered; disengaged"))
+    elif (row := isobus.exit_reason(c.vcu_exit_code)) is not None:
+        sev = Severity.SOFT_DISABLE if row.reaction is isobus.Reaction.SOFT else imm
+        ev.append(Event(t_ns, row.event, sev, f"steering controller exit {c.vcu_exit_code}: "
+                                              f"{row.text}"))
+    elif c.vcu_limit_status == isobus.LimitStatus.OPERATOR_LIMITED:
+        ev.append(Event(t_ns, "tecu_operator_limited", Severity.SOFT_DISABLE,
+                        "the operator limits the steering controller"))
+    elif c.vcu_limit_status == isobus.LimitStatus.NON_RECOVERABLE_FAULT:
+        ev.append(Event(t_ns, "tecu_limit_fault", imm,
+                        "the steering controller reports a non-recoverable fault"))
     elif mem.vcu_was_engaged and c.vcu_state is VcuState.READY:
         ev.append(Event(t_ns, "vcu_disengaged", imm, "VCU left ENGAGED on its own"))
     elif mem.unconfirmed_ticks >= c.confirm_ticks:

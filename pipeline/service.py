@@ -312,6 +312,7 @@ class Service:
                     self._publish_status()
                 if self._stop.is_set():
                     break
+                self._repeat_commands(deadline)
                 overran = self.rate.keep_time()
                 if out is not None and not overran:
                     self._guarded("watchdog_error", self.notifier.watchdog)
@@ -322,6 +323,22 @@ class Service:
         finally:
             self._shutdown()
         return code
+
+    def _repeat_commands(self, tick_ns: int) -> None:
+        """Between two ticks, the last command again every ``vcu.command_period_s()``
+        (an ISOBUS controller wants one every 100 ms; the loop ticks every 200 ms), on
+        the loop's own clock: a hung loop sends nothing, and the controller times out."""
+        assert self.rate is not None
+        period = self.devices.vcu.command_period_s()
+        if period is None:
+            return
+        step_ns = int(round(period * 1e9))
+        due = tick_ns + step_ns
+        while due < tick_ns + self.rate.period_ns and not self._stop.is_set():
+            if self.clock.monotonic_ns() < due:
+                self.clock.sleep_until(due)
+            self._guarded("command_error", self.devices.vcu.repeat_command)
+            due += step_ns
 
     def _guarded(self, code: str, fn: Callable[[], Any]) -> None:
         try:

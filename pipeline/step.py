@@ -196,6 +196,11 @@ class Pipeline:
             speed = None
         if speed is not None and not math.isfinite(speed):
             speed = None
+        # the tractor's own speed (ISOBUS machine selected or wheel-based), when it
+        # reports one: no receiver latency, and its sign is the machine's direction
+        machine_v = vcu.machine_speed_mps if (vcu_alive and vcu is not None) else None
+        if machine_v is not None and math.isfinite(machine_v):
+            speed = machine_v
 
         engaged_before = state.supervisor.state is SupervisorState.ENGAGED
         gmem, est = self.guide.update(state.guidance, inp, health, speed, now_ns,
@@ -269,6 +274,8 @@ class Pipeline:
             confirm_ticks=ENGAGE_CONFIRM_TICKS,
             foreign_command=vcu is not None and vcu.foreign_commands > 0,
             guidance_entry=est.entry_blockers,
+            vcu_exit_code=vcu.exit_code if vcu is not None else 0,
+            vcu_limit_status=vcu.limit_status if vcu is not None else 0,
         )
         smem, decision = supervise(state.supervisor, cond, now_ns)
 

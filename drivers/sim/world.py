@@ -19,12 +19,13 @@ import numpy as np
 
 from drivers.geodesy import TangentPlane
 from drivers.samples import CameraCalibration
-from drivers.settings import Antenna, CanopenVcuSettings, Mount, WasCalibration
+from drivers.settings import Antenna, CanopenVcuSettings, IsobusVcuSettings, Mount, WasCalibration
 from drivers.sim.clock import SimClock
 from drivers.sim.field import Field, FieldSpec
 from drivers.sim.gnss import SimGnss
 from drivers.sim.plant import SteeringPlant
 from drivers.sim.render import Pose, StereoRenderer
+from drivers.sim.tecu import SimulatedTecu, tecu_params
 from drivers.sim.vcu import SimulatedVcu, plant_for
 from drivers.sim.vehicle import Vehicle, VehicleGeometry
 
@@ -100,7 +101,8 @@ def true_mount(mount: Mount, error_deg: tuple[float, float, float]) -> Mount:
 
 class World:
     def __init__(self, spec: WorldSpec, clock: SimClock, vehicle_cfg: Any,
-                 vcu_settings: CanopenVcuSettings, cal: CameraCalibration, mount: Mount,
+                 vcu_settings: CanopenVcuSettings | IsobusVcuSettings,
+                 cal: CameraCalibration, mount: Mount,
                  antenna: Antenna, min_disparity_px: float,
                  was_calibration: WasCalibration | None = None) -> None:
         self.spec = spec
@@ -126,7 +128,18 @@ class World:
         self.vehicle.speed_mps = spec.speed_mps  # already rolling at the start
         self.plant: SteeringPlant = plant_for(v.max_wheel_angle_deg, v.max_wheel_rate_deg_s,
                                               spec.seed, was_calibration)
-        self.vcu = SimulatedVcu(clock, vcu_settings, self.plant)
+        # the steering: our VCU firmware on the valve model, or a steer-ready tractor's
+        # own controller (ISOBUS); the physics reads the wheel angle from ``steering``
+        self.vcu: SimulatedVcu | SimulatedTecu
+        self.tecu: SimulatedTecu | None = None
+        if isinstance(vcu_settings, IsobusVcuSettings):
+            self.tecu = SimulatedTecu(clock, vcu_settings, tecu_params(v))
+            self.tecu.set_speed(spec.speed_mps)
+            self.vcu = self.tecu
+            self.steering: SteeringPlant | SimulatedTecu = self.tecu
+        else:
+            self.vcu = SimulatedVcu(clock, vcu_settings, self.plant)
+            self.steering = self.plant
         self.camera_mount = true_mount(mount, spec.camera_mount_error_deg)
         self.renderer = StereoRenderer(cal, self.camera_mount, noise_px=spec.camera_noise_px,
                                        min_disparity_px=min_disparity_px, seed=spec.seed,
@@ -185,7 +198,9 @@ class World:
         v = self.vehicle
         dv = self.spec.accel_mps2 * self.dt_s
         speed = v.speed_mps + max(-dv, min(dv, target - v.speed_mps))
-        v.step(self.dt_s, self.plant.angle_deg, speed, self.field)
+        v.step(self.dt_s, self.steering.angle_deg, speed, self.field)
+        if self.tecu is not None:
+            self.tecu.set_speed(speed)
         self._record(now_ns)
         if v.odometer_m >= self.spec.distance_m:
             self.finished = True
@@ -204,7 +219,7 @@ class World:
         t.y.append(pose.y)
         t.yaw.append(pose.yaw)
         t.odo.append(v.odometer_m)
-        t.wheel_deg.append(self.plant.angle_deg)
+        t.wheel_deg.append(self.steering.angle_deg)
 
     def pose_speed_at(self, t_ns: int) -> tuple[Pose, float]:
         """The vehicle's pose (interpolated) and speed at ``t_ns``."""
@@ -234,6 +249,8 @@ class World:
         self.faults.log.append(((self.clock.now_ns - self.t0_ns) / 1e9, kind,
                                 "on" if on else "off"))
         g = self.gnss.fault
+        if self.tecu is not None and self._apply_tecu_fault(kind, on, f):
+            return
         if kind == "camera_loss":
             self.faults.camera_lost = on
         elif kind == "camera_freeze":
@@ -296,3 +313,28 @@ class World:
         elif kind == "clock_jump" and on:
             # the wall clock and the receiver's UTC jump; nothing may use them to steer
             self.gnss.t0_ns -= int((f.value or 3600.0) * 1e9)
+
+    def _apply_tecu_fault(self, kind: str, on: bool, f: Any) -> bool:
+        """The faults that reach a steer-ready tractor's controller differently from
+        the VCU's; False: not one of them (the common handling applies)."""
+        tecu = self.tecu
+        assert tecu is not None
+        t = tecu.tecu
+        if kind == "tecu_exit":  # the controller exits with this reason code
+            t.forced_exit = int(f.value) if on else None
+        elif kind == "tecu_disarm":  # the operator switches the tractor's auto-steer off
+            t.armed = not on
+        elif kind == "operator_override":
+            t.override = on
+        elif kind == "switch_held":
+            t.switch_pressed = on
+        elif kind == "reverse":
+            self.faults.speed_override_mps = -(f.value or 0.5) if on else None
+        elif kind == "second_claimant" and on:
+            tecu.stranger_claim()
+        elif kind == "stranger_engage" and on:
+            tecu.stranger_frame(engage=True, target_deg=f.value or 20.0)
+        else:
+            # no wheel-angle sensor of ours to break (the tractor's own): was_* do nothing
+            return kind in ("was_stuck", "was_open")
+        return True

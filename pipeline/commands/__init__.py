@@ -18,3 +18,45 @@ def load_machine_or_report(path: str | Path) -> Any:
         for p in exc.problems:
             print(p, file=sys.stderr)
         return None
+
+
+def add_bus_arguments(p: Any) -> None:
+    """The CAN bus of a simulated controller's process (``vcu-sim``, ``tecu-sim``)."""
+    p.add_argument("--interface", default="slcan", choices=("slcan", "virtual", "socketcan"))
+    p.add_argument("--channel", required=True, help="pty for slcan, can0, or a virtual name")
+    p.add_argument("--bitrate", type=int, default=250000)
+
+
+def add_run_arguments(p: Any, fault_help: str, fault_metavar: str = "KIND@SECONDS") -> None:
+    """Events, faults on a timeline, duration and stdin of a simulated controller."""
+    p.add_argument("--events", action="store_true", help="JSON event lines on stdout")
+    p.add_argument("--fault", action="append", default=[], metavar=fault_metavar,
+                   help=fault_help)
+    p.add_argument("--duration", type=float, help="stop after this many seconds")
+    p.add_argument("--stdin", action="store_true",
+                   help="read the same kinds, one per line, from stdin and apply them at once "
+                        "(a test driving the operator's switch)")
+
+
+def stop_on_signals() -> dict[str, bool]:
+    """``{"now": False}``, set True by SIGTERM or SIGINT (a process's loop polls it)."""
+    import signal
+
+    stop = {"now": False}
+    signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
+    signal.signal(signal.SIGINT, lambda *_: stop.update(now=True))
+    return stop
+
+
+def read_stdin_into(pending: list[str], keep: Any = None) -> None:
+    """A thread appending each stripped stdin line to ``pending`` (those ``keep``
+    accepts, when given)."""
+    import threading
+
+    def read() -> None:
+        for line in sys.stdin:
+            kind = line.strip()
+            if keep is None or keep(kind):
+                pending.append(kind)
+
+    threading.Thread(target=read, daemon=True).start()

@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import bisect
 import json
-import signal
 import sys
 import time
 from typing import Any
@@ -30,22 +29,16 @@ HELP = "run the simulated steering VCU firmware on a CAN bus (real time)"
 
 
 def add_parser(sub: Any) -> None:
+    from pipeline.commands import add_bus_arguments, add_run_arguments
+
     p = sub.add_parser(NAME, help=HELP)
-    p.add_argument("--interface", default="slcan", choices=("slcan", "virtual", "socketcan"))
-    p.add_argument("--channel", required=True, help="pty for slcan, can0, or a virtual name")
-    p.add_argument("--bitrate", type=int, default=250000)
+    add_bus_arguments(p)
     p.add_argument("--node-id", type=lambda s: int(s, 0), default=0x20)
     p.add_argument("--config", help="machine YAML: end stops and steering speed of the plant")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--events", action="store_true", help="JSON event lines on stdout")
-    p.add_argument("--fault", action="append", default=[], metavar="KIND@SECONDS",
-                   help="inject was_open, was_stuck or torque at a time after start, "
-                        "press the operator's engage switch (switch, held 0.5 s), or move "
-                        "the direction selector (reverse, forward)")
-    p.add_argument("--duration", type=float, help="stop after this many seconds")
-    p.add_argument("--stdin", action="store_true",
-                   help="read the same kinds, one per line, from stdin and apply them at once "
-                        "(a test driving the operator's switch)")
+    add_run_arguments(p, "inject was_open, was_stuck or torque at a time after start, "
+                         "press the operator's engage switch (switch, held 0.5 s), or move "
+                         "the direction selector (reverse, forward)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -54,6 +47,7 @@ def run(args: argparse.Namespace) -> int:
     from firmware_bridge import contract as C
     from firmware_bridge.firmware import INNER_LOOP_HZ, VcuFirmware
     from firmware_bridge.transport import open_bus, threaded_network
+    from pipeline.commands import read_stdin_into, stop_on_signals
     from pipeline.ratekeeper import RateKeeper
 
     max_angle, max_rate = 35.0, 30.0
@@ -99,20 +93,10 @@ def run(args: argparse.Namespace) -> int:
                               **kw}), flush=True)
 
     fw.on_emcy = lambda code: event("emcy", code=code, name=C.fault_name(code))
-    stop = {"now": False}
-    signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
-    signal.signal(signal.SIGINT, lambda *_: stop.update(now=True))
+    stop = stop_on_signals()
     pending: list[str] = []
     if args.stdin:
-        import threading
-
-        def read_stdin() -> None:
-            for line in sys.stdin:
-                kind = line.strip()
-                if kind in KINDS:
-                    pending.append(kind)
-
-        threading.Thread(target=read_stdin, daemon=True).start()
+        read_stdin_into(pending, lambda kind: kind in KINDS)
     rk = RateKeeper(INNER_LOOP_HZ, clock)
     t0 = time.monotonic()
     last_ns = clock.monotonic_ns()

@@ -21,6 +21,7 @@ from drivers.settings import (
     CanopenVcuSettings,
     GnssCommon,
     GnssSettings,
+    IsobusVcuSettings,
     VcuCommon,
     VcuSettings,
     WasCommon,
@@ -425,6 +426,17 @@ class MachineConfig:
                         f"{VCU_HEARTBEAT_MIN_PERIODS:g} VCU heartbeats "
                         f"({VCU_HEARTBEAT_PERIOD_S * 1000:g} ms each): one late heartbeat "
                         "would be a lost VCU"))
+        if isinstance(v, IsobusVcuSettings):
+            from firmware_bridge.isobus import GUIDANCE_MACHINE_INFO_STALE_S, GUIDANCE_PERIOD_S
+
+            if not GUIDANCE_PERIOD_S < v.heartbeat_timeout_s <= GUIDANCE_MACHINE_INFO_STALE_S:
+                out.append(("vcu.heartbeat_timeout_s",
+                            f"{v.heartbeat_timeout_s:g} s: the Guidance Machine Info comes "
+                            f"every {GUIDANCE_PERIOD_S:g} s and is stale after "
+                            f"{GUIDANCE_MACHINE_INFO_STALE_S:g} s; use a time between"))
+            if v.address == v.tecu_address:
+                out.append(("vcu.address", "this host and the steering controller need "
+                                           "different addresses"))
         if isinstance(v, CanopenVcuSettings):
             if v.host_timeout_ms < VCU_HOST_TIMEOUT_MIN_TICKS * tick_ms:
                 out.append(("vcu.host_timeout_ms",

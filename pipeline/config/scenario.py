@@ -27,6 +27,10 @@ FAULT_KINDS = (
     "gnss_silence", "position_jump", "vcu_loss", "vcu_reboot", "loop_overrun", "was_stuck",
     "was_open", "operator_override", "overspeed", "reverse", "bad_command", "clock_jump",
     "stranger_engage", "switch_held", "camera_shift", "ntrip_outage",
+    # a steer-ready tractor's controller (vcu.driver: isobus): an exit with the reason
+    # code in value, the operator's auto-steer switch off, a second claimant of this
+    # host's address
+    "tecu_exit", "tecu_disarm", "second_claimant",
 )
 
 

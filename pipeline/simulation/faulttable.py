@@ -10,6 +10,7 @@ deadline. The runs are independent, so they spread over processes.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 from collections.abc import Sequence
@@ -82,6 +83,28 @@ NTRIP_AFTER_S = 4.5
 #: fused again at most this long after the hold: the next correction (1 s), the next
 #: tick (0.2 s)
 NTRIP_REFIX_SLACK_S = 1.2
+
+#: the ISOBUS rows: the steer-ready tractor's machine file on the same base run
+ISOBUS = ("machine=config/machines/steer-ready-isobus.yaml",)
+#: an ISOBUS fault seen in the machine info: its next frame (100 ms), or its staleness
+#: (150 ms after the last frame), then the host's next tick (200 ms)
+ISOBUS_DEADLINE_S = 0.35
+
+
+def _isobus_exit_cases() -> tuple[Case, ...]:
+    """One row per exit reason code of the table (and an unknown one): the controller
+    exits with it, the host reports its event and reacts (soft: DISENGAGED, else
+    FAULT)."""
+    from firmware_bridge import isobus as J
+
+    rows = [*J.EXIT_REASONS, dataclasses.replace(J.EXIT_UNKNOWN, code=40)]
+    return tuple(
+        Case("ISOBUS steering controller exits", f"exit reason {r.code} ({r.text})", "fused",
+             (_f("tecu_exit", value=r.code, duration_s=1.0),),
+             (f"{r.event}/{'DISENGAGED' if r.reaction is J.Reaction.SOFT else 'FAULT'}",),
+             ISOBUS_DEADLINE_S, extra=ISOBUS)
+        for r in rows)
+
 
 CASES: tuple[Case, ...] = (
     Case("VCU heartbeat lost or rebooted", "vcu_loss", "fused", (_f("vcu_loss"),),
@@ -179,6 +202,30 @@ CASES: tuple[Case, ...] = (
          0.4),
     Case("two faults at once", "WAS open and VCU reboot", "fused",
          (_f("was_open"), _f("vcu_reboot")), ("disengaged",), 0.3),
+    # the steer-ready tractor (vcu.driver: isobus): its controller's own faults
+    Case("ISOBUS steering controller silent (machine info stale > 150 ms)", "controller lost",
+         "fused", (_f("vcu_loss"),), ("vcu_lost/FAULT",), ISOBUS_DEADLINE_S, extra=ISOBUS),
+    Case("ISOBUS steering controller silent (machine info stale > 150 ms)",
+         "controller reboots", "fused", (_f("vcu_reboot"),),
+         ("vcu_lost/FAULT", "vcu_disengaged/FAULT"), ISOBUS_DEADLINE_S, extra=ISOBUS),
+    Case("ISOBUS address claim lost", "a second claimant with a lower NAME", "fused",
+         (_f("second_claimant"),), ("vcu_lost/FAULT",), TICK_S, extra=ISOBUS),
+    Case("ISOBUS second guidance system", "another sender commands the controller", "fused",
+         (_f("stranger_engage", value=20.0),),
+         ("vcu_foreign_command/FAULT", "tecu_alternate_guidance/FAULT"), TICK_S,
+         extra=ISOBUS),
+    Case("ISOBUS operator switches the tractor's auto-steer off", "tecu_disarm", "fused",
+         (_f("tecu_disarm", duration_s=1.0),), ("vcu_not_ready/FAULT",), ISOBUS_DEADLINE_S,
+         extra=ISOBUS),
+    Case("ISOBUS operator turns the wheel", "operator_override", "fused",
+         (_f("operator_override", duration_s=0.5),), ("vcu_ready",), 0.05, extra=ISOBUS),
+    Case("ISOBUS speed out of range or reversing", "overspeed", "fused",
+         (_f("overspeed", value=6.0),), ("disengaged",), 0.2, until_s=FAULT_AT_S + 5,
+         extra=ISOBUS),
+    Case("ISOBUS speed out of range or reversing", "reverse", "fused",
+         (_f("reverse", value=0.5),), ("disengaged",), ISOBUS_DEADLINE_S,
+         until_s=FAULT_AT_S + 8, extra=ISOBUS),
+    *_isobus_exit_cases(),
 )
 
 

@@ -27,13 +27,16 @@ from drivers.registry import DriverContext
 from drivers.settings import (
     CanBus,
     CanopenVcuSettings,
+    IsobusVcuSettings,
     NmeaSerialGnssSettings,
     SimCameraSettings,
+    VcuGains,
     VcuWasSettings,
 )
 from drivers.sim.clock import SimClock
 from drivers.sim.field import FieldSpec, PathSpec, Plants
 from drivers.sim.gnss import CORRECTION_AGE_BASE_S
+from drivers.sim.vcu import SimulatedVcu
 from drivers.sim.world import World, WorldSpec
 from pipeline.app import build_devices, build_guide
 from pipeline.config.machine import GeoPoint, LineConfig, MachineConfig, RecordingConfig
@@ -54,6 +57,10 @@ TRUTH_SAMPLE_HZ = 10  # lateral error sampled like an RTK logger (001)
 STEM_RADIUS_M = 0.01
 END_MARGIN_S = 5.0
 PLANTED_SPACING_M = 0.5  # the planter's recorded track: a point every this many metres
+#: the simulated VCU's gains for a machine file without a VCU of its own (a mock VCU
+#: without gains): jd7700-soybean.yaml's
+SIM_VCU_GAINS = VcuGains(kp_pct_per_deg=15.0, ki_pct_per_deg_s=3.0, min_pwm_pct=12.0,
+                         max_pwm_pct=85.0, deadband_deg=0.2)
 
 
 class _FaultyGuide:
@@ -92,11 +99,11 @@ def sim_machine(m: MachineConfig, world: World, scen: Scenario) -> MachineConfig
                                   antenna=m.gnss.antenna)
     vcu = m.vcu
     bus = CanBus(interface="virtual", channel=world.vcu.hub.channel)
-    if isinstance(vcu, CanopenVcuSettings):
+    if isinstance(vcu, CanopenVcuSettings | IsobusVcuSettings):
         vcu = dataclasses.replace(vcu, bus=bus)
     else:
         vcu = CanopenVcuSettings(driver="canopen", bus=bus, rate_hz=50.0, max_age_s=0.1,
-                                 limits=vcu.limits, gains=vcu.gains)
+                                 limits=vcu.limits, gains=vcu.gains or SIM_VCU_GAINS)
     w = m.wheel_angle
     was = VcuWasSettings(driver="vcu", rate_hz=w.rate_hz, max_age_s=w.max_age_s,
                          calibration=w.calibration)
@@ -164,9 +171,13 @@ class SimRun:
         self.clock = SimClock(start_ns=int(sc.sim.start_s * NS_PER_S), realtime=realtime)
         cam = m.camera
         self.cal = calib.resolve(cam.calibration, cam.width_px, cam.height_px)
-        vcu_settings = m.vcu if isinstance(m.vcu, CanopenVcuSettings) else CanopenVcuSettings(
-            driver="canopen", bus=CanBus(interface="virtual", channel="x"), rate_hz=50,
-            max_age_s=0.1, limits=m.vcu.limits, gains=m.vcu.gains)
+        vcu_settings: CanopenVcuSettings | IsobusVcuSettings
+        if isinstance(m.vcu, CanopenVcuSettings | IsobusVcuSettings):
+            vcu_settings = m.vcu
+        else:
+            vcu_settings = CanopenVcuSettings(
+                driver="canopen", bus=CanBus(interface="virtual", channel="x"), rate_hz=50,
+                max_age_s=0.1, limits=m.vcu.limits, gains=m.vcu.gains or SIM_VCU_GAINS)
         self.world = World(world_spec(scen), self.clock, m.vehicle, vcu_settings, self.cal,
                            cam.mount, m.gnss.antenna, cam.min_disparity_px,
                            m.wheel_angle.calibration)
@@ -175,8 +186,14 @@ class SimRun:
             m = dataclasses.replace(m, guidance=dataclasses.replace(
                 m.guidance, rtk=dataclasses.replace(m.guidance.rtk, line=line)))
         self.machine = sim_machine(m, self.world, scen)
-        ctx = DriverContext(world=self.world, network_factory=self.world.vcu.network_factory,
-                            extras={"field_plane": self.world.plane})
+        extras: dict[str, Any] = {"field_plane": self.world.plane}
+        if self.world.tecu is not None:
+            extras["isobus_port"] = self.world.tecu.port_factory
+            network_factory = None
+        else:
+            assert isinstance(self.world.vcu, SimulatedVcu)
+            network_factory = self.world.vcu.network_factory
+        ctx = DriverContext(world=self.world, network_factory=network_factory, extras=extras)
         self.devices = build_devices(self.machine, self.clock, ctx)
         self.world.attach_gnss_driver(self.devices.gnss)
         guide = build_guide(self.machine, self.cal, kernels)
@@ -394,7 +411,12 @@ REACTIONS: dict[str, tuple[str, float | None]] = {
     "stranger_engage": ("uncommanded", STRANGER_DEADLINE_S), "switch_held": ("held", None),
     "camera_shift": ("camera", CAMERA_SHIFT_DEADLINE_S),
     "ntrip_outage": ("rtk", 1.0),
+    # a steer-ready tractor's controller: the event and the state it led to
+    "tecu_exit": ("event", 0.35), "tecu_disarm": ("event", 0.35),
+    "second_claimant": ("event", 0.2),
 }
+#: faults whose reaction, with an ISOBUS controller, is read as its event and state
+ISOBUS_EVENT_KINDS = ("vcu_loss", "vcu_reboot", "stranger_engage")
 STILL_S = 2.0  # "no effect": nothing changes for this long
 OVERRUN_LATE_NS = 1_000_000  # a tick this soon after a hang started late
 WAS_WRONG_DEG = 0.1  # two counts: a frozen sensor is wrong once the wheel moved this far
@@ -409,6 +431,8 @@ def _reaction(run: SimRun, f: Any) -> dict[str, Any]:
     onset = t0 + int(f.at_s * NS_PER_S)
     kind = f.kind
     expect, deadline = REACTIONS[kind]
+    if w.tecu is not None and kind in ISOBUS_EVENT_KINDS:
+        expect = "event"
     out: dict[str, Any] = {"kind": kind, "at_s": f.at_s, "deadline_s": deadline,
                            "reaction": None, "reaction_s": None}
     if kind == "rtk_age":
@@ -486,6 +510,14 @@ def _reaction(run: SimRun, f: Any) -> dict[str, Any]:
         eng = [tn for tn in (vcu_engaged_after, host_engaged_after) if tn is not None]
         return done("stays_fault" if not eng else "engaged_after_fault",
                     min(eng) if eng else None)
+    if expect == "event":
+        # the first tick that is not ENGAGED: the disable event it reports, and the state
+        if disengaged is None:
+            return done("not_disengaged", None)
+        st = next(st for tn, st, _ in ticks if tn == disengaged)
+        codes = [code for tn, code, sev in t.events if tn == disengaged
+                 and sev in ("immediate_disable", "soft_disable")]
+        return done(f"{codes[0] if codes else 'no_event'}/{st}", disengaged)
     if expect in ("vcu_fault", "vcu_override"):
         want = "FAULT" if expect == "vcu_fault" else "READY"
         vt = next((tn for tn, st, _ in w.vcu.state_log if tn >= onset and st == want), None)
@@ -539,7 +571,14 @@ def _reaction(run: SimRun, f: Any) -> dict[str, Any]:
         lim = run.machine.vehicle
         crossing = next((tn for tn, sp in zip(tr.t_ns, _speeds(w), strict=True)
                          if tn >= onset and (sp > lim.max_engage_speed_mps or sp < 0)), None)
-        if crossing is not None and kind != "reverse":
+        if kind == "reverse" and w.tecu is not None:
+            # an ISOBUS tractor reports its direction with its speed: it reverses only
+            # after it has stopped, and the host disengages as it stops. The clock
+            # starts when the speed falls below safety.stop_speed_mps
+            stop = run.machine.safety.stop_speed_mps
+            crossing = next((tn for tn, sp in zip(tr.t_ns, _speeds(w), strict=True)
+                             if tn >= onset and sp < stop), None)
+        if crossing is not None and (kind != "reverse" or w.tecu is not None):
             # the clock starts when the speed leaves the window (the direction selector
             # moves at the onset itself: reversing is seen from there)
             onset = crossing
