@@ -434,3 +434,21 @@ def test_guidance_command_every_100_ms_from_the_loop(tmp_path: Path) -> None:
     gaps = [(b - a) / NS for a, b in itertools.pairwise(heard[:-1])]
     assert len(gaps) > 40
     assert max(gaps) <= J.GUIDANCE_PERIOD_S + 0.002 and min(gaps) >= J.GUIDANCE_PERIOD_S - 0.002
+
+
+def test_machine_file_isobus_keys_are_checked(tmp_path: Path) -> None:
+    """New keys load strictly: the machine info's staleness against the timeout, the
+    two addresses, a NAME field out of range; errors name the file and the key."""
+    from pipeline.config.loader import ConfigError
+
+    for body, key in (("  heartbeat_timeout_s: 0.2\n", "vcu.heartbeat_timeout_s"),
+                      ("  address: 0x13\n", "vcu.address"),
+                      ("  name: {identity_number: 0x200000, manufacturer_code: 1, "
+                       "function: 0x81}\n", "identity_number"),
+                      ("  speed_source: radar\n", "speed_source")):
+        f = tmp_path / "m.yaml"
+        f.write_text(f"extends: {MACHINE}\nvcu:\n{body}")
+        with pytest.raises(ConfigError) as exc:
+            load_machine(f)
+        text = "\n".join(str(p) for p in exc.value.problems)
+        assert key in text and str(f) in text, text
