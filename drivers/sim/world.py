@@ -249,7 +249,8 @@ class World:
         self.faults.log.append(((self.clock.now_ns - self.t0_ns) / 1e9, kind,
                                 "on" if on else "off"))
         g = self.gnss.fault
-        if self.tecu is not None and self._apply_tecu_fault(kind, on, f):
+        # (getattr: tests apply faults to a stand-in world that has no steering of its own)
+        if getattr(self, "tecu", None) is not None and self._apply_tecu_fault(kind, on, f):
             return
         if kind == "camera_loss":
             self.faults.camera_lost = on
