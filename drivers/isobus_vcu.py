@@ -37,6 +37,10 @@ from firmware_bridge.transport import BusPort, FramePort, open_bus
 
 log = logging.getLogger("rowpilot.isobus")
 
+#: the tractor's speed is extrapolated from its last message to the read with the
+#: acceleration between its last two, at most this (a message is up to 100 ms old: an
+#: overspeed must not wait for the next one)
+MACHINE_SPEED_MAX_ACCEL_MPS2 = 3.0
 #: a second command sender for the controller, heard since the last read: foreign
 FOREIGN_PGNS = frozenset({J.PGN_GUIDANCE_SYSTEM_COMMAND})
 SPEED_PGNS = frozenset({J.PGN_WHEEL_BASED_SPEED, J.PGN_MACHINE_SELECTED_SPEED})
@@ -70,6 +74,7 @@ class IsobusVcu(SteeringVCU):
         self._mi_ns: int | None = None
         self._mi_seq = 0
         self._speeds: dict[int, tuple[int, J.Speed]] = {}  # pgn -> (t_ns, speed)
+        self._prev_speeds: dict[int, tuple[int, J.Speed]] = {}  # the one before
         self._foreign = 0
         self._last_cmd: bytes | None = None
         self._last_seq = 0
@@ -148,6 +153,8 @@ class IsobusVcu(SteeringVCU):
                     return
                 sp = J.decode_speed(data)
                 with self._lock:
+                    if fid.pgn in self._speeds:
+                        self._prev_speeds[fid.pgn] = self._speeds[fid.pgn]
                     self._speeds[fid.pgn] = (now, sp)
             elif fid.pgn in FOREIGN_PGNS and fid.destination in (J.GLOBAL_ADDRESS,
                                                                  s.tecu_address):
@@ -209,19 +216,25 @@ class IsobusVcu(SteeringVCU):
         if self.settings.speed_source != "machine":
             return None, Direction.UNKNOWN
         with self._lock:
-            speeds = dict(self._speeds)
+            speeds, prevs = dict(self._speeds), dict(self._prev_speeds)
         for pgn in (J.PGN_MACHINE_SELECTED_SPEED, J.PGN_WHEEL_BASED_SPEED):
             got = speeds.get(pgn)
             if got is None or now - got[0] > self.settings.speed_max_age_s * NS_PER_S:
                 continue
-            sp = got[1]
-            if sp.speed_mps is None or not math.isfinite(sp.speed_mps):
+            v = _signed(got[1])
+            if v is None:
+                if got[1].speed_mps is not None and math.isfinite(got[1].speed_mps):
+                    return None, Direction.UNKNOWN  # a speed without a direction: not used
                 continue
-            if sp.direction is J.Direction.FORWARD:
-                return sp.speed_mps, Direction.FORWARD
-            if sp.direction is J.Direction.REVERSE:
-                return -sp.speed_mps, Direction.REVERSE
-            return None, Direction.UNKNOWN  # a speed without a direction: not used
+            prev = prevs.get(pgn)
+            v_prev = None if prev is None else _signed(prev[1])
+            if prev is not None and v_prev is not None and got[0] > prev[0]:
+                a = (v - v_prev) / ((got[0] - prev[0]) / NS_PER_S)
+                a = max(-MACHINE_SPEED_MAX_ACCEL_MPS2, min(MACHINE_SPEED_MAX_ACCEL_MPS2, a))
+                ahead = v + a * (now - got[0]) / NS_PER_S
+                v = ahead if (ahead < 0) == (v < 0) else 0.0  # never reversed by it
+            return v, Direction.REVERSE if got[1].direction is J.Direction.REVERSE \
+                else Direction.FORWARD
         return None, Direction.UNKNOWN
 
     def _status(self) -> VcuStatus | None:
@@ -260,3 +273,14 @@ class IsobusVcu(SteeringVCU):
             engage_switch=switch, echo_seq=echo,
             host_alive=mi.exit_code != 5, direction=direction, foreign_commands=foreign,
             exit_code=mi.exit_code, limit_status=mi.limit, machine_speed_mps=speed)
+
+
+def _signed(sp: J.Speed) -> float | None:
+    """A speed message's speed, negative reversing; None without speed or direction."""
+    if sp.speed_mps is None or not math.isfinite(sp.speed_mps):
+        return None
+    if sp.direction is J.Direction.FORWARD:
+        return sp.speed_mps
+    if sp.direction is J.Direction.REVERSE:
+        return -sp.speed_mps
+    return None

@@ -452,3 +452,18 @@ def test_machine_file_isobus_keys_are_checked(tmp_path: Path) -> None:
             load_machine(f)
         text = "\n".join(str(p) for p in exc.value.problems)
         assert key in text and str(f) in text, text
+
+
+def test_tractor_speed_is_extrapolated_to_the_read(rig: Rig) -> None:
+    """A speed message is up to 100 ms old at a read: the speed is carried to the read
+    with the acceleration between the last two (an overspeed does not wait)."""
+    rig.run(0.5, engage=False)
+    for _ in range(6):  # 1 m/s^2, a new speed every 100 ms
+        rig.tecu.speed_mps += 0.1
+        rig.run(0.1, engage=False)
+    last_t, data = rig.sent_by(J.DEFAULT_TRACTOR_ADDRESS, J.PGN_MACHINE_SELECTED_SPEED)[-1]
+    sent = J.decode_speed(data).speed_mps
+    assert sent is not None
+    rig.clock.advance_to(last_t + NS // 20)  # 50 ms after the last message
+    st = rig.host.status()
+    assert st is not None and st.machine_speed_mps == pytest.approx(sent + 0.05, abs=0.005)
