@@ -4,18 +4,10 @@ controller is the tractor's own box)."""
 
 from __future__ import annotations
 
-import contextlib
-import json
-import os
 import shutil
-import signal
-import subprocess
-import sys
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import pytest
 
@@ -28,7 +20,7 @@ from firmware_bridge import isobus as J
 from pipeline.config.machine import load_machine
 
 from .conftest import ROOT
-from .test_vcu_slcan import Link
+from .test_vcu_slcan import Link, SimProcess
 
 pytestmark = pytest.mark.skipif(shutil.which("socat") is None,
                                 reason="socat is not installed (make test installs it)")
@@ -43,47 +35,10 @@ def link(tmp_path: Path) -> Iterator[Link]:
     lk.close()
 
 
-class TecuProcess:
+class TecuProcess(SimProcess):
     def __init__(self, channel: Path, *extra: str) -> None:
-        self.events: list[dict[str, Any]] = []
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "pipeline.cli", "tecu-sim", "--interface", "slcan",
-             "--channel", str(channel), "--config", str(MACHINE), "--events", "--stdin",
-             *extra],
-            cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-            text=True, env={**os.environ, "DEPTHAI_LEVEL": "error"})
-        self._t = threading.Thread(target=self._read, daemon=True)
-        self._t.start()
-        self.wait_for(lambda e: e["event"] == "started", 20)
-
-    def _read(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            with contextlib.suppress(ValueError):
-                self.events.append(json.loads(line))
-
-    def tell(self, kind: str) -> None:
-        assert self.proc.stdin is not None
-        self.proc.stdin.write(kind + "\n")
-        self.proc.stdin.flush()
-
-    def wait_for(self, pred: Any, timeout: float = 3.0) -> dict[str, Any]:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            for e in list(self.events):
-                if pred(e):
-                    return e
-            time.sleep(0.01)
-        raise AssertionError(f"no such event; have {self.events[-5:]}")
-
-    def kill(self) -> None:
-        self.proc.send_signal(signal.SIGKILL)
-        self.proc.wait(5)
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            self.proc.wait(5)
+        super().__init__("tecu-sim", "--interface", "slcan", "--channel", str(channel),
+                         "--config", str(MACHINE), "--stdin", *extra)
 
 
 def host(link: Link) -> IsobusVcu:

@@ -50,17 +50,24 @@ class Link:
         self.proc.wait(5)
 
 
-class VcuProcess:
-    def __init__(self, channel: Path, *extra: str) -> None:
+class SimProcess:
+    """A ``rowpilot`` simulated controller in its own process (``vcu-sim``,
+    ``tecu-sim``) printing JSON event lines; ``tell`` writes one line to its stdin."""
+
+    def __init__(self, *argv: str) -> None:
         self.events: list[dict[str, Any]] = []
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "pipeline.cli", "vcu-sim", "--interface", "slcan",
-             "--channel", str(channel), "--config", str(TRACTOR), "--events", *extra],
+            [sys.executable, "-m", "pipeline.cli", *argv, "--events"],
             cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
             text=True, env={**os.environ, "DEPTHAI_LEVEL": "error"})
         self._t = threading.Thread(target=self._read, daemon=True)
         self._t.start()
         self.wait_for(lambda e: e["event"] == "started", 20)
+
+    def tell(self, line: str) -> None:
+        assert self.proc.stdin is not None
+        self.proc.stdin.write(line + "\n")
+        self.proc.stdin.flush()
 
     def _read(self) -> None:
         assert self.proc.stdout is not None
@@ -87,6 +94,12 @@ class VcuProcess:
         if self.proc.poll() is None:
             self.proc.terminate()
             self.proc.wait(5)
+
+
+class VcuProcess(SimProcess):
+    def __init__(self, channel: Path, *extra: str) -> None:
+        super().__init__("vcu-sim", "--interface", "slcan", "--channel", str(channel),
+                         "--config", str(TRACTOR), *extra)
 
 
 @pytest.fixture
