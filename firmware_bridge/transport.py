@@ -10,13 +10,19 @@
   one process whose frames are delivered *before* ``send`` returns, on the
   sending thread. The simulator uses them so that a run is a deterministic
   function of its seed, at any speed: no thread decides when a frame arrives.
+  Between the hub's own networks a frame goes straight into each receiver's
+  queue (the virtual bus's copies and locked queues cost more than the rest of
+  the simulated VCU); python-can carries it only when a bus outside the hub
+  listens on the channel too.
 """
 
 from __future__ import annotations
 
+import collections
 import itertools
 import logging
 import threading
+import time
 from typing import Any
 
 import can
@@ -68,7 +74,8 @@ class SyncHub:
         return net
 
     def pump(self) -> None:
-        """Deliver every queued frame (and what their handlers send in turn)."""
+        """Deliver every queued frame (and what their handlers send in turn): network
+        by network in the hub's order, each one's frames in the order they came."""
         with self._lock:
             if self._pumping:
                 return  # the outer pump will pick up frames sent by handlers
@@ -78,26 +85,53 @@ class SyncHub:
                 while busy:
                     busy = False
                     for net in self.networks:
-                        if net.bus is None:
+                        bus = net.bus
+                        if bus is None:
                             continue
+                        rx = net.rx
                         while True:
-                            msg = net.bus.recv(timeout=0)
-                            if msg is None:
+                            if rx:
+                                can_id, data, timestamp, remote = rx.popleft()
+                            elif _pending(bus):  # a frame from a bus outside the hub
+                                msg = bus.recv(timeout=0)
+                                if msg is None:
+                                    break
+                                if msg.is_error_frame:
+                                    self.delivered += 1
+                                    busy = True
+                                    continue
+                                can_id, data, timestamp, remote = (
+                                    msg.arbitration_id, msg.data, msg.timestamp,
+                                    msg.is_remote_frame)
+                            else:
                                 break
                             busy = True
                             self.delivered += 1
-                            if msg.is_error_frame or msg.is_remote_frame:
+                            if remote:
                                 continue
                             try:
-                                net.notify(msg.arbitration_id, msg.data, msg.timestamp)
+                                net.notify(can_id, data, timestamp)
                             except Exception:
                                 # as canopen's own listener: a bad frame must not stop
                                 # the bus (it is counted and logged)
                                 self.handler_errors += 1
-                                log.warning("frame 0x%X: handler failed", msg.arbitration_id,
+                                log.warning("frame 0x%X: handler failed", can_id,
                                             exc_info=True)
             finally:
                 self._pumping = False
+
+    def _post(self, sender: SyncNetwork, frame: _Queued) -> bool:
+        """Queue ``frame`` for every other open network of the hub, as python-can's
+        virtual bus would; False (nothing queued) when a bus outside the hub listens
+        on the channel too: then python-can must carry the frame to it."""
+        open_nets = [n for n in self.networks if n.bus is not None]
+        channel = getattr(sender.bus, "channel", None)
+        if not isinstance(channel, list) or len(channel) != len(open_nets):
+            return False
+        for n in open_nets:
+            if n is not sender:
+                n.rx.append(frame)
+        return True
 
     def close(self) -> None:
         for net in self.networks:
@@ -118,6 +152,15 @@ class _Frame(can.Message):
 
 _FRAME_SLOTS = tuple(k for k in can.Message.__slots__ if k != "__weakref__")
 
+#: a frame queued in the hub: (CAN id, data, wall-clock send time in s, remote)
+_Queued = tuple[int, bytearray, float, bool]
+
+
+def _pending(bus: can.BusABC) -> bool:
+    """Whether python-can's virtual bus holds a frame (one sent from outside the hub)."""
+    q = getattr(bus, "queue", None)
+    return q is None or not q.empty()
+
 
 class SyncNetwork(canopen.Network):
     """A canopen network whose sends are delivered synchronously by its hub."""
@@ -126,16 +169,21 @@ class SyncNetwork(canopen.Network):
         super().__init__(bus)
         self.hub = hub
         self.alive = True
+        #: frames sent by the hub's other networks, not yet delivered (see SyncHub.pump)
+        self.rx: collections.deque[_Queued] = collections.deque()
 
     def send_message(self, can_id: int, data: Any, remote: bool = False) -> None:
         if not self.alive:
             return  # a powered-off node sends nothing
         if self.bus is None:
             raise RuntimeError("Not connected to CAN bus")
-        msg = _Frame(is_extended_id=can_id > 0x7FF, arbitration_id=can_id, data=bytes(data),
-                     is_remote_frame=remote)
         with self.send_lock:
-            self.bus.send(msg)
+            # what the virtual bus hands each receiver: the data as a bytearray, the
+            # wall-clock time of the send (nothing here steers by it)
+            frame = (can_id, bytearray(data), time.time(), remote)
+            if not self.hub._post(self, frame):
+                self.bus.send(_Frame(is_extended_id=can_id > 0x7FF, arbitration_id=can_id,
+                                     data=bytes(data), is_remote_frame=remote))
         self.hub.pump()
 
     def connect(self, *args: Any, **kwargs: Any) -> canopen.Network:

@@ -1,0 +1,61 @@
+"""The simulator's synchronous CAN hub: who gets a frame, in which order, and a bus
+outside the hub on the same channel (python-can's virtual bus carries it then)."""
+
+from __future__ import annotations
+
+import can
+
+from firmware_bridge.transport import SyncHub, SyncNetwork
+
+
+def _log(net: SyncNetwork, name: str, seen: list[tuple[str, int, bytes]],
+         ids: tuple[int, ...]) -> None:
+    for i in ids:
+        net.subscribe(i, lambda can_id, data, ts, _n=name: seen.append((_n, can_id,
+                                                                        bytes(data))))
+
+
+def test_frames_reach_every_other_network_in_the_hubs_order() -> None:
+    hub = SyncHub()
+    a, b, c = hub.network(), hub.network(), hub.network()
+    seen: list[tuple[str, int, bytes]] = []
+    for net, name in ((a, "a"), (b, "b"), (c, "c")):
+        _log(net, name, seen, (0x100, 0x200, 0x300))
+
+    # b answers 0x100 with 0x200 from its handler: queued, delivered by the outer pump,
+    # which goes on with c's queue (0x100, then 0x200) and comes round to a's
+    b.subscribe(0x100, lambda can_id, data, ts: b.send_message(0x200, b"\x02"))
+    a.send_message(0x100, b"\x01")
+    assert seen == [("b", 0x100, b"\x01"), ("c", 0x100, b"\x01"),
+                    ("c", 0x200, b"\x02"), ("a", 0x200, b"\x02")]
+    assert hub.delivered == 4
+    seen.clear()
+    a.send_message(0x300, b"", remote=True)  # counted, not handed to handlers
+    assert seen == [] and hub.delivered == 6
+    b.alive = False  # a powered-off node sends nothing, but still hears
+    b.send_message(0x300, b"\x03")
+    c.send_message(0x300, b"\x04")
+    assert seen == [("a", 0x300, b"\x04"), ("b", 0x300, b"\x04")]
+    hub.close()
+
+
+def test_a_bus_outside_the_hub_hears_and_is_heard() -> None:
+    hub = SyncHub()
+    a, b = hub.network(), hub.network()
+    seen: list[tuple[str, int, bytes]] = []
+    _log(b, "b", seen, (0x181, 0x201))
+    outside = can.Bus(interface="virtual", channel=hub.channel, receive_own_messages=False)
+    try:
+        a.send_message(0x181, b"\x11\x22")
+        assert seen == [("b", 0x181, b"\x11\x22")]
+        msg = outside.recv(timeout=0)
+        assert msg is not None and msg.arbitration_id == 0x181
+        assert bytes(msg.data) == b"\x11\x22"
+        outside.send(can.Message(arbitration_id=0x201, data=b"\x33", is_extended_id=False))
+        hub.pump()
+        assert seen[-1] == ("b", 0x201, b"\x33")
+    finally:
+        outside.shutdown()
+    a.send_message(0x181, b"\x44")  # the outsider gone: the hub's own queues again
+    assert seen[-1] == ("b", 0x181, b"\x44")
+    hub.close()
