@@ -10,8 +10,10 @@ import sys
 import textwrap
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from drivers.sim.field import FIELD_CACHE_SIZE, Field, FieldSpec, field_for
 from pipeline.config.loader import ConfigError
 from pipeline.config.scenario import load_scenario
 from pipeline.simulation.run import run_scenario
@@ -33,6 +35,22 @@ def test_same_scenario_and_seed_give_the_same_result() -> None:
         {k: v for k, v in b.items() if k not in WALL_KEYS}
     c = short(SCEN / "path-b.yaml", 30.0, "seed=2")
     assert c["rms_m"] != a["rms_m"]
+
+
+def test_a_field_is_built_once_per_spec_and_seed_and_cannot_be_changed() -> None:
+    spec = FieldSpec(length_m=30.0, weeds_per_m2=1.0)
+    a = field_for(spec, 4)
+    assert field_for(FieldSpec(length_m=30.0, weeds_per_m2=1.0), 4) is a
+    b = field_for(spec, 5)
+    assert b is not a and not np.array_equal(a.plants.y, b.plants.y)
+    fresh = Field(spec, 4)
+    assert np.array_equal(fresh.height, a.height) and np.array_equal(fresh.ground, a.ground)
+    for arr in (a.height, a.ground, a.block_max, a.path.x, a.plants.x, a.plants.row):
+        with pytest.raises(ValueError, match="read-only"):
+            arr[0] = 0
+    for s in range(FIELD_CACHE_SIZE):  # pushed out by newer ones: built again
+        field_for(spec, 100 + s)
+    assert field_for(spec, 4) is not a
 
 
 @pytest.mark.parametrize("name", sorted(p.name for p in SCEN.glob("*.yaml")))

@@ -14,7 +14,9 @@ a height grid that the camera renders by ray casting.
 
 from __future__ import annotations
 
+import collections
 import math
+import threading
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -375,3 +377,32 @@ def _bilinear(g: F32, x0: float, y0: float, cell: float, x: float, y: float) -> 
     v = ((1 - a) * (1 - b) * g[j, i] + a * (1 - b) * g[j, i + 1]
          + (1 - a) * b * g[j + 1, i] + a * b * g[j + 1, i + 1])
     return float(v)
+
+
+#: fields kept built per process (about 100 MB each at the 001 paths' size): runs of one
+#: campaign or table on the same field and seed build it once
+FIELD_CACHE_SIZE = 2
+_built: collections.OrderedDict[tuple[FieldSpec, int], Field] = collections.OrderedDict()
+_built_lock = threading.Lock()
+
+
+def field_for(spec: FieldSpec, seed: int) -> Field:
+    """``Field(spec, seed)``, built once per process for the last FIELD_CACHE_SIZE
+    (spec, seed): a field is a function of them, and its arrays are made read-only so
+    that no run can change the one the next run gets."""
+    key = (spec, seed)
+    with _built_lock:
+        fld = _built.get(key)
+        if fld is not None:
+            _built.move_to_end(key)
+            return fld
+    fld = Field(spec, seed)
+    for arr in (fld.height, fld.ground, fld.block_max, fld.path.x, fld.path.y, fld.path.s,
+                fld.path.tx, fld.path.ty, fld.path.nx, fld.path.ny,
+                *vars(fld.plants).values()):
+        arr.flags.writeable = False
+    with _built_lock:
+        _built[key] = fld
+        while len(_built) > FIELD_CACHE_SIZE:
+            _built.popitem(last=False)
+    return fld

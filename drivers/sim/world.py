@@ -21,7 +21,7 @@ from drivers.geodesy import TangentPlane
 from drivers.samples import CameraCalibration
 from drivers.settings import Antenna, CanopenVcuSettings, Mount, WasCalibration
 from drivers.sim.clock import SimClock
-from drivers.sim.field import Field, FieldSpec
+from drivers.sim.field import FieldSpec, field_for
 from drivers.sim.gnss import SimGnss
 from drivers.sim.plant import SteeringPlant
 from drivers.sim.render import Pose, StereoRenderer
@@ -107,7 +107,7 @@ class World:
         self.spec = spec
         self.clock = clock
         self.t0_ns = clock.now_ns
-        self.field = Field(spec.field, spec.seed)
+        self.field = field_for(spec.field, spec.seed)
         v = vehicle_cfg
         self.geometry = VehicleGeometry(
             wheelbase_m=v.wheelbase_m, fixed_axle_x_m=v.fixed_axle_x_m,
