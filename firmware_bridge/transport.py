@@ -66,6 +66,7 @@ class SyncHub:
         self._lock = threading.RLock()
         self.delivered = 0
         self.handler_errors = 0
+        self._mixed = False  # see _outside
 
     def network(self) -> SyncNetwork:
         bus = can.Bus(interface="virtual", channel=self.channel, receive_own_messages=False)
@@ -81,6 +82,7 @@ class SyncHub:
                 return  # the outer pump will pick up frames sent by handlers
             self._pumping = True
             try:
+                outside = self._outside()
                 busy = True
                 while busy:
                     busy = False
@@ -92,7 +94,7 @@ class SyncHub:
                         while True:
                             if rx:
                                 can_id, data, timestamp, remote = rx.popleft()
-                            elif _pending(bus):  # a frame from a bus outside the hub
+                            elif outside and _pending(bus):  # from a bus outside the hub
                                 msg = bus.recv(timeout=0)
                                 if msg is None:
                                     break
@@ -124,14 +126,21 @@ class SyncHub:
         """Queue ``frame`` for every other open network of the hub, as python-can's
         virtual bus would; False (nothing queued) when a bus outside the hub listens
         on the channel too: then python-can must carry the frame to it."""
-        open_nets = [n for n in self.networks if n.bus is not None]
-        channel = getattr(sender.bus, "channel", None)
-        if not isinstance(channel, list) or len(channel) != len(open_nets):
+        if self._outside():
             return False
-        for n in open_nets:
-            if n is not sender:
+        for n in self.networks:
+            if n is not sender and n.bus is not None:
                 n.rx.append(frame)
         return True
+
+    def _outside(self) -> bool:
+        """Whether a bus outside the hub is (or was) on the channel: from then on the
+        virtual bus carries the frames, and every network's bus is read too."""
+        if not self._mixed:
+            open_buses = [n.bus for n in self.networks if n.bus is not None]
+            channel = getattr(open_buses[0], "channel", None) if open_buses else []
+            self._mixed = not isinstance(channel, list) or len(channel) != len(open_buses)
+        return self._mixed
 
     def close(self) -> None:
         for net in self.networks:

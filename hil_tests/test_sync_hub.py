@@ -56,6 +56,6 @@ def test_a_bus_outside_the_hub_hears_and_is_heard() -> None:
         assert seen[-1] == ("b", 0x201, b"\x33")
     finally:
         outside.shutdown()
-    a.send_message(0x181, b"\x44")  # the outsider gone: the hub's own queues again
+    a.send_message(0x181, b"\x44")  # the outsider gone: still delivered (by python-can)
     assert seen[-1] == ("b", 0x181, b"\x44")
     hub.close()
