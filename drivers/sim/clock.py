@@ -38,7 +38,8 @@ class SimClock:
     def __init__(self, start_ns: int = 10 * NS_PER_S, realtime: bool = False) -> None:
         self.now_ns = start_ns
         self.realtime = realtime
-        self._heap: list[_Task] = []
+        #: (due, order, task): tuples compare faster than the dataclass (same order)
+        self._heap: list[tuple[int, int, _Task]] = []
         self._order = itertools.count()
         self._woken = threading.Event()
         self._wall0 = time.monotonic_ns()
@@ -53,19 +54,20 @@ class SimClock:
         """Run ``fn(now_ns)`` every ``period_s``, first at now + ``phase_s``."""
         t = _Task(self.now_ns + int(round(phase_s * NS_PER_S)), next(self._order),
                   int(round(period_s * NS_PER_S)), fn, name or getattr(fn, "__name__", "task"))
-        heapq.heappush(self._heap, t)
+        heapq.heappush(self._heap, (t.due_ns, t.order, t))
         return t
 
     def at(self, t_ns: int, fn: Callable[[int], None], name: str = "") -> _Task:
         """Run ``fn(now_ns)`` once at ``t_ns``."""
         t = _Task(t_ns, next(self._order), 0, fn, name or "once")
-        heapq.heappush(self._heap, t)
+        heapq.heappush(self._heap, (t.due_ns, t.order, t))
         return t
 
     def advance_to(self, deadline_ns: int) -> None:
         """Run every task due up to ``deadline_ns``; now becomes ``deadline_ns``."""
-        while self._heap and self._heap[0].due_ns <= deadline_ns:
-            task = heapq.heappop(self._heap)
+        heap = self._heap
+        while heap and heap[0][0] <= deadline_ns:
+            task = heapq.heappop(heap)[2]
             if not task.active:
                 continue
             self.now_ns = max(self.now_ns, task.due_ns)
@@ -75,7 +77,7 @@ class SimClock:
             if task.period_ns > 0 and task.active:
                 task.due_ns += task.period_ns
                 task.order = next(self._order)
-                heapq.heappush(self._heap, task)
+                heapq.heappush(heap, (task.due_ns, task.order, task))
         self.now_ns = max(self.now_ns, deadline_ns)
         if self.realtime:
             wall_target = self._wall0 + (self.now_ns - self._sim0)
