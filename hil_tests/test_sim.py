@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from drivers.sim.clock import SimClock
 from drivers.sim.field import FIELD_CACHE_SIZE, Field, FieldSpec, field_for
 from pipeline.config.loader import ConfigError
 from pipeline.config.scenario import load_scenario
@@ -145,3 +146,19 @@ def test_sim_command_json_and_png(tmp_path: Path) -> None:
                         str(SCEN / "path-d.yaml"), "--set", "drive.nope=1"], cwd=ROOT,
                        capture_output=True, text=True)
     assert r.returncode == 1 and "drive.nope: unknown key" in r.stderr
+
+
+def test_the_sim_clock_runs_tasks_in_time_order_ties_in_queueing_order() -> None:
+    clock = SimClock(start_ns=0)
+    seen: list[tuple[str, int]] = []
+    clock.every(0.01, lambda t: seen.append(("fast", t)), phase_s=0.005)
+    clock.every(0.02, lambda t: seen.append(("slow", t)), phase_s=0.005)
+    clock.at(15_000_000, lambda t: seen.append(("once", t)))
+    gone = clock.at(16_000_000, lambda t: seen.append(("cancelled", t)))
+    gone.active = False
+    clock.advance_to(30_000_000)
+    # a periodic task takes its place again after it ran: the one-off registered
+    # before that goes first at 15 ms, and at 25 ms slow (re-queued at 5 ms after fast)
+    assert seen == [("fast", 5_000_000), ("slow", 5_000_000), ("once", 15_000_000),
+                    ("fast", 15_000_000), ("slow", 25_000_000), ("fast", 25_000_000)]
+    assert clock.now_ns == 30_000_000
