@@ -4,22 +4,25 @@ renderer, in the same run, on the 001 paths A-D at each scenario's own speed.
 Three variants: ``old`` (the column renderer), ``new`` (the wavefront renderer, the
 default), ``new, rows`` (wavefront, and only the pixel rows perception reads:
 ``sim.camera_rows: perception``). Everything else is today's in all three (the
-simulated receiver's faster NMEA too). Each path runs ``--runs`` times with each,
-interleaved so all see the same machine load; medians. The real-time factor is
-``rowpilot sim``'s (simulated seconds over the wall clock of the service's run,
-the field built before), and, next to it, over the process's CPU time (all its
-threads: the GNSS driver's reader too), which a shared machine disturbs less.
-Pin it to one core for the issue's figure::
+simulated receiver's faster NMEA, the CAN hub's own queues, the field built once per
+spec and seed). Each path runs ``--runs`` times with each, interleaved so all
+see the same machine load; medians. The real-time factor is ``rowpilot sim``'s
+(simulated seconds over the wall clock of the service's run, the field built before),
+and, next to it, over the process's CPU time (all its threads: the GNSS driver's
+reader too), which a shared machine disturbs less. Pin it to one core for the
+issue's figure::
 
     NUMBA_NUM_THREADS=1 taskset -c 0 python bench/sim_speed.py [--runs 3] [--speeds 1,2,3]
 
 Then where a run's time goes (main thread CPU, per 50 s simulated): the camera's
 render (march and disparity pass), the VCU firmware's inner loop, the simulated
 receiver's NMEA (and the wait for the driver to parse it), the service's step,
-the physics, the rest. Then how far the new renderer's frames are from the old
-ones (frames along each path: pixels valid in both within 1/8 px, mean absolute
-difference, pixels valid in only one), and, with ``--speeds``, each path's
-closed-loop result with each variant at those speeds.
+the physics, the rest; and what a run costs around it (CPU s): its setup with the
+field built and with the field already built in the process, and its metrics. Then
+how far the new renderer's frames are from the old ones (frames along each path:
+pixels valid in both within 1/8 px, mean absolute difference, pixels valid in only
+one), and, with ``--speeds``, each path's closed-loop result with each variant at
+those speeds.
 """
 
 from __future__ import annotations
@@ -42,10 +45,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np
 
+import drivers.sim.field as sim_field
 import drivers.sim.gnss as sim_gnss
 import drivers.sim.render as render
 import drivers.sim.vcu as sim_vcu
 import drivers.sim.world as sim_world
+import pipeline.simulation.run as sim_run
 import pipeline.step as step
 from drivers import calibration as calib
 from drivers.sim.field import Field
@@ -121,6 +126,43 @@ def one_run(path: Path, variant: str, overrides: tuple[str, ...] = (),
     return res
 
 
+def run_costs(runs: int) -> None:
+    """CPU s of a run's setup (field built; field already built in the process) and of
+    its metrics, per path (the new variant; medians of ``runs``)."""
+    print(f"\nwhat a run costs around it (CPU s, new variant, medians of {runs})")
+    print(f"{'path':5} {'setup, field built':>19} {'setup, cached':>14} {'metrics':>8}")
+    for key, path in PATHS.items():
+        built, cached, metr = [], [], []
+        for _ in range(runs):
+            scen = load_scenario(path)
+            sim_field._built.clear()
+            c0 = time.process_time()
+            SimRun(scen).world.close()
+            built.append(time.process_time() - c0)
+            c0 = time.process_time()
+            run = SimRun(scen)
+            cached.append(time.process_time() - c0)
+            t: dict[str, float] = {}
+            real = sim_run.metrics
+
+            def timed(r: SimRun, _real: Callable[[SimRun], dict[str, Any]] = real,
+                      _t: dict[str, float] = t) -> dict[str, Any]:
+                c = time.process_time()
+                try:
+                    return _real(r)
+                finally:
+                    _t["metrics"] = time.process_time() - c
+
+            sim_run.metrics = timed
+            try:
+                run.run()
+            finally:
+                sim_run.metrics = real
+            metr.append(t["metrics"])
+        print(f"{key:5} {statistics.median(built):19.3f} {statistics.median(cached):14.3f} "
+              f"{statistics.median(metr):8.3f}")
+
+
 def speed_table(runs: int) -> None:
     names = list(VARIANTS)
     print(f"real-time factor, {runs} runs per variant (medians), "
@@ -129,8 +171,9 @@ def speed_table(runs: int) -> None:
     for n, (r, rows) in VARIANTS.items():
         print(f"  {n:10} sim.renderer={r}, sim.camera_rows={rows}")
     head = " ".join(f"{n + ' x':>11}" for n in names)
+    w = 12 * len(names) - 1
     print(f"{'path':5} {'m/s':>4} {'sim s':>6} | {head} {'gain':>5} | "
-          f"{'x by CPU time':^35} | {'render ms per frame':^35}")
+          f"{'x by CPU time':^{w}} | {'render ms per frame':^{w}}")
     breakdown: dict[str, dict[str, float]] = {n: defaultdict(float) for n in names}
     sim_total = dict.fromkeys(names, 0.0)
     for key, path in PATHS.items():
@@ -226,6 +269,7 @@ def main() -> None:
     ap.add_argument("--no-frames", action="store_true", help="skip the frame comparison")
     args = ap.parse_args()
     speed_table(args.runs)
+    run_costs(args.runs)
     if not args.no_frames:
         frame_diffs()
     if args.speeds:
