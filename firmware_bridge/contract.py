@@ -464,7 +464,7 @@ def load_od(node_id: int = DEFAULT_NODE_ID) -> canopen.ObjectDictionary:
     return canopen.import_od(str(EDS_PATH), node_id)
 
 
-def status_word(state: State, bits: StatusBit, seq: int) -> int:
+def status_word(state: State, bits: StatusBit | int, seq: int) -> int:
     return (int(state) & 0x3) | (int(bits) & 0xFC) | ((seq & 0xFF) << 8)
 
 

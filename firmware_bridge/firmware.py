@@ -72,6 +72,17 @@ class SteeringIO(Protocol):
         ...
 
 
+#: the contract's bits as ints, once (the inner loop builds its words from them)
+_VALVE_READY = int(C.StatusBit.VALVE_READY)
+_OVERRIDE = int(C.StatusBit.OVERRIDE)
+_ENGAGE_SWITCH = int(C.StatusBit.ENGAGE_SWITCH)
+_HOST_ALIVE = int(C.StatusBit.HOST_ALIVE)
+_WAS_VALID = int(C.StatusBit.WAS_VALID)
+_CONFIGURED = int(C.StatusBit.CONFIGURED)
+_FORWARD = int(C.Input.FORWARD)
+_DIRECTION_MASK = int(C.Input.FORWARD | C.Input.REVERSE)
+_HEARTBEAT_CODES = {"OPERATIONAL": C.NMT_OPERATIONAL, "STOPPED": C.NMT_STOPPED}
+
 #: objects no SDO may change while ENGAGED (supervision and communication)
 GUARDED_WHILE_ENGAGED = (frozenset({0x1016, 0x1017, 0x2200, 0x2300, 0x2400, 0x2500})
                          | frozenset(range(0x1400, 0x1A02)))
@@ -400,26 +411,30 @@ class VcuFirmware:
     # ----------------------------------------------------------------- status out
 
     def _status_bits(self) -> C.StatusBit:
-        b = C.StatusBit.VALVE_READY
+        return C.StatusBit(self._status_bits_int())
+
+    def _status_bits_int(self) -> int:
+        """:meth:`_status_bits` as an int (built without the flag's per-bit objects)."""
+        b = _VALVE_READY
         # the operator is steering: after an override, and whenever the wheel is held
         # (in READY too, so that the host refuses an engage the VCU would refuse)
         if self.override or abs(self.torque_nm) >= self.p.override_torque_nm:
-            b |= C.StatusBit.OVERRIDE
+            b |= _OVERRIDE
         if self.io.engage_switch():
-            b |= C.StatusBit.ENGAGE_SWITCH
+            b |= _ENGAGE_SWITCH
         if self._host_alive(self.clock.monotonic_ns()):
-            b |= C.StatusBit.HOST_ALIVE
+            b |= _HOST_ALIVE
         if self.was_valid:
-            b |= C.StatusBit.WAS_VALID
+            b |= _WAS_VALID
         if self.is_configured:
-            b |= C.StatusBit.CONFIGURED
+            b |= _CONFIGURED
         return b
 
     def _status_word(self) -> int:
-        return C.status_word(self.state, self._status_bits(), self.accepted_seq or 0)
+        return C.status_word(self.state, self._status_bits_int(), self.accepted_seq or 0)
 
     def _digital_inputs(self) -> int:
-        return int(self.io.direction_input()) & int(C.Input.FORWARD | C.Input.REVERSE)
+        return int(self.io.direction_input()) & _DIRECTION_MASK
 
     def _error_register(self) -> int:
         if self.state is not C.State.FAULT:
@@ -586,7 +601,7 @@ class VcuFirmware:
             self.override = False
         # the direction selector the VCU reads itself: it steers only going forward,
         # whatever the host (or a forged status frame) says
-        forward = (int(self.io.direction_input()) & 0x3) == int(C.Input.FORWARD)
+        forward = (int(self.io.direction_input()) & 0x3) == _FORWARD
         if self.state is C.State.ENGAGED:
             if hb_lost:
                 self._enter_fault(C.Fault.HOST_HEARTBEAT_LOST)
@@ -641,8 +656,7 @@ class VcuFirmware:
     def _transmit(self, now: int) -> None:
         nmt = self.node.nmt
         if now >= self.next_hb_ns and self.p.heartbeat_period_s > 0:
-            code = {"OPERATIONAL": C.NMT_OPERATIONAL, "STOPPED": C.NMT_STOPPED}.get(
-                nmt.state, C.NMT_PREOPERATIONAL)
+            code = _HEARTBEAT_CODES.get(nmt.state, C.NMT_PREOPERATIONAL)
             self.network.send_message(C.HEARTBEAT_BASE + self.node_id, bytes([code]))
             self.next_hb_ns = max(self.next_hb_ns + int(self.p.heartbeat_period_s * NS_PER_S),
                                   now - int(self.p.heartbeat_period_s * NS_PER_S))

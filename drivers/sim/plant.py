@@ -21,6 +21,7 @@ from firmware_bridge.contract import Input
 ADC_MAX_COUNTS = 4095
 DIRECTION_INPUTS = {"forward": Input.FORWARD, "reverse": Input.REVERSE,
                     "unknown": Input(0)}  # unknown: neither contact (a broken wire)
+_DIRECTION_BITS = {k: int(v) for k, v in DIRECTION_INPUTS.items()}  # the same, as ints
 
 
 @dataclass(frozen=True)
@@ -81,7 +82,7 @@ class SteeringPlant:
         return self.switch_pressed
 
     def direction_input(self) -> int:
-        return int(DIRECTION_INPUTS.get(self.direction, Input(0)))
+        return _DIRECTION_BITS.get(self.direction, 0)
 
     # physics
     def flow_rate_deg_s(self, duty: float) -> float:
