@@ -67,11 +67,15 @@ class SyncHub:
         self.delivered = 0
         self.handler_errors = 0
         self._mixed = False  # see _outside
+        self._open: list[SyncNetwork] = []  # the networks whose bus is open, in order
+        self._channel: object = None  # python-can's list of the channel's receive queues
 
     def network(self) -> SyncNetwork:
         bus = can.Bus(interface="virtual", channel=self.channel, receive_own_messages=False)
         net = SyncNetwork(bus, self)
         self.networks.append(net)
+        self._open.append(net)
+        self._channel = getattr(bus, "channel", None)
         return net
 
     def pump(self) -> None:
@@ -128,8 +132,8 @@ class SyncHub:
         on the channel too: then python-can must carry the frame to it."""
         if self._outside():
             return False
-        for n in self.networks:
-            if n is not sender and n.bus is not None:
+        for n in self._open:
+            if n is not sender:
                 n.rx.append(frame)
         return True
 
@@ -137,9 +141,8 @@ class SyncHub:
         """Whether a bus outside the hub is (or was) on the channel: from then on the
         virtual bus carries the frames, and every network's bus is read too."""
         if not self._mixed:
-            open_buses = [n.bus for n in self.networks if n.bus is not None]
-            channel = getattr(open_buses[0], "channel", None) if open_buses else []
-            self._mixed = not isinstance(channel, list) or len(channel) != len(open_buses)
+            channel = self._channel
+            self._mixed = not isinstance(channel, list) or len(channel) != len(self._open)
         return self._mixed
 
     def close(self) -> None:
@@ -201,5 +204,7 @@ class SyncNetwork(canopen.Network):
     def close(self) -> None:
         self.alive = False
         if self.bus is not None:
+            # by identity: a canopen network is a mapping, equal to any with the same nodes
+            self.hub._open = [n for n in self.hub._open if n is not self]
             self.bus.shutdown()
             self.bus = None

@@ -36,6 +36,13 @@ def test_frames_reach_every_other_network_in_the_hubs_order() -> None:
     b.send_message(0x300, b"\x03")
     c.send_message(0x300, b"\x04")
     assert seen == [("a", 0x300, b"\x04"), ("b", 0x300, b"\x04")]
+    seen.clear()
+    c.close()  # closed: it hears nothing more, the others still hear each other
+    a.send_message(0x300, b"\x05")
+    d = hub.network()  # equal to c as a mapping (no nodes either): not mistaken for it
+    _log(d, "d", seen, (0x300,))
+    a.send_message(0x300, b"\x06")
+    assert seen == [("b", 0x300, b"\x05"), ("b", 0x300, b"\x06"), ("d", 0x300, b"\x06")]
     hub.close()
 
 
