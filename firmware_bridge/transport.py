@@ -10,13 +10,19 @@
   one process whose frames are delivered *before* ``send`` returns, on the
   sending thread. The simulator uses them so that a run is a deterministic
   function of its seed, at any speed: no thread decides when a frame arrives.
+  Between the hub's own networks a frame goes straight into each receiver's
+  queue (the virtual bus's copies and locked queues cost more than the rest of
+  the simulated VCU); python-can carries it only when a bus outside the hub
+  listens on the channel too.
 """
 
 from __future__ import annotations
 
+import collections
 import itertools
 import logging
 import threading
+import time
 from collections.abc import Callable
 from typing import Any, Protocol
 
@@ -72,11 +78,16 @@ class SyncHub:
         self._lock = threading.RLock()
         self.delivered = 0
         self.handler_errors = 0
+        self._mixed = False  # see _outside
+        self._open: list[SyncNetwork] = []  # the networks whose bus is open, in order
+        self._channel: object = None  # python-can's list of the channel's receive queues
 
     def network(self) -> SyncNetwork:
         bus = can.Bus(interface="virtual", channel=self.channel, receive_own_messages=False)
         net = SyncNetwork(bus, self)
         self.networks.append(net)
+        self._open.append(net)
+        self._channel = getattr(bus, "channel", None)
         return net
 
     def port(self, handler: FrameHandler) -> SyncPort:
@@ -84,39 +95,76 @@ class SyncHub:
         bus = can.Bus(interface="virtual", channel=self.channel, receive_own_messages=False)
         port = SyncPort(bus, self, handler)
         self.networks.append(port)
+        self._open.append(port)
+        self._channel = getattr(bus, "channel", None)
         return port
 
     def pump(self) -> None:
-        """Deliver every queued frame (and what their handlers send in turn)."""
+        """Deliver every queued frame (and what their handlers send in turn): network
+        by network in the hub's order, each one's frames in the order they came."""
         with self._lock:
             if self._pumping:
                 return  # the outer pump will pick up frames sent by handlers
             self._pumping = True
             try:
+                outside = self._outside()
                 busy = True
                 while busy:
                     busy = False
                     for net in self.networks:
-                        if net.bus is None:
+                        bus = net.bus
+                        if bus is None:
                             continue
+                        rx = net.rx
                         while True:
-                            msg = net.bus.recv(timeout=0)
-                            if msg is None:
+                            if rx:
+                                can_id, data, timestamp, remote = rx.popleft()
+                            elif outside and _pending(bus):  # from a bus outside the hub
+                                msg = bus.recv(timeout=0)
+                                if msg is None:
+                                    break
+                                if msg.is_error_frame:
+                                    self.delivered += 1
+                                    busy = True
+                                    continue
+                                can_id, data, timestamp, remote = (
+                                    msg.arbitration_id, msg.data, msg.timestamp,
+                                    msg.is_remote_frame)
+                            else:
                                 break
                             busy = True
                             self.delivered += 1
-                            if msg.is_error_frame or msg.is_remote_frame:
+                            if remote:
                                 continue
                             try:
-                                net.notify(msg.arbitration_id, msg.data, msg.timestamp)
+                                net.notify(can_id, data, timestamp)
                             except Exception:
                                 # as canopen's own listener: a bad frame must not stop
                                 # the bus (it is counted and logged)
                                 self.handler_errors += 1
-                                log.warning("frame 0x%X: handler failed", msg.arbitration_id,
+                                log.warning("frame 0x%X: handler failed", can_id,
                                             exc_info=True)
             finally:
                 self._pumping = False
+
+    def _post(self, sender: SyncNetwork, frame: _Queued) -> bool:
+        """Queue ``frame`` for every other open network of the hub, as python-can's
+        virtual bus would; False (nothing queued) when a bus outside the hub listens
+        on the channel too: then python-can must carry the frame to it."""
+        if self._outside():
+            return False
+        for n in self._open:
+            if n is not sender:
+                n.rx.append(frame)
+        return True
+
+    def _outside(self) -> bool:
+        """Whether a bus outside the hub is (or was) on the channel: from then on the
+        virtual bus carries the frames, and every network's bus is read too."""
+        if not self._mixed:
+            channel = self._channel
+            self._mixed = not isinstance(channel, list) or len(channel) != len(self._open)
+        return self._mixed
 
     def close(self) -> None:
         for net in self.networks:
@@ -137,6 +185,15 @@ class _Frame(can.Message):
 
 _FRAME_SLOTS = tuple(k for k in can.Message.__slots__ if k != "__weakref__")
 
+#: a frame queued in the hub: (CAN id, data, wall-clock send time in s, remote)
+_Queued = tuple[int, bytearray, float, bool]
+
+
+def _pending(bus: can.BusABC) -> bool:
+    """Whether python-can's virtual bus holds a frame (one sent from outside the hub)."""
+    q = getattr(bus, "queue", None)
+    return q is None or not q.empty()
+
 
 class SyncNetwork(canopen.Network):
     """A canopen network whose sends are delivered synchronously by its hub."""
@@ -145,16 +202,21 @@ class SyncNetwork(canopen.Network):
         super().__init__(bus)
         self.hub = hub
         self.alive = True
+        #: frames sent by the hub's other networks, not yet delivered (see SyncHub.pump)
+        self.rx: collections.deque[_Queued] = collections.deque()
 
     def send_message(self, can_id: int, data: Any, remote: bool = False) -> None:
         if not self.alive:
             return  # a powered-off node sends nothing
         if self.bus is None:
             raise RuntimeError("Not connected to CAN bus")
-        msg = _Frame(is_extended_id=can_id > 0x7FF, arbitration_id=can_id, data=bytes(data),
-                     is_remote_frame=remote)
         with self.send_lock:
-            self.bus.send(msg)
+            # what the virtual bus hands each receiver: the data as a bytearray, the
+            # wall-clock time of the send (nothing here steers by it)
+            frame = (can_id, bytearray(data), time.time(), remote)
+            if not self.hub._post(self, frame):
+                self.bus.send(_Frame(is_extended_id=can_id > 0x7FF, arbitration_id=can_id,
+                                     data=bytes(data), is_remote_frame=remote))
         self.hub.pump()
 
     def connect(self, *args: Any, **kwargs: Any) -> canopen.Network:
@@ -163,6 +225,8 @@ class SyncNetwork(canopen.Network):
     def close(self) -> None:
         self.alive = False
         if self.bus is not None:
+            # by identity: a canopen network is a mapping, equal to any with the same nodes
+            self.hub._open = [n for n in self.hub._open if n is not self]
             self.bus.shutdown()
             self.bus = None
 
