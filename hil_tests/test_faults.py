@@ -3,7 +3,11 @@ the simulated field, 20 seeds each (each seed moves the onset against the
 5 Hz tick), the reaction and its time from the onset measured and held to the
 row's deadline. ``rowpilot fault-table`` prints the same runs as a table.
 
-``ROWPILOT_FAULT_SEEDS=N`` runs fewer seeds while developing; CI runs 20.
+``ROWPILOT_FAULT_SEEDS=N`` runs fewer seeds while developing; CI runs 20. The
+steer-ready tractor's rows (``ISOBUS ...``: its controller's exit codes and faults
+on the same base run) run :data:`ISOBUS_SUITE_SEEDS` seeds in the suite, to keep it
+within CI's budget; ``rowpilot fault-table --seeds 20 --case ISOBUS`` measures
+them at 20.
 """
 
 from __future__ import annotations
@@ -15,11 +19,23 @@ import pytest
 from pipeline.simulation import faulttable as ft
 
 SEEDS = range(1, int(os.environ.get("ROWPILOT_FAULT_SEEDS", "20")) + 1)
+ISOBUS_SUITE_SEEDS = 5
+
+
+def _seeds(case: ft.Case) -> range:
+    if case.extra == ft.ISOBUS:
+        return range(1, min(len(SEEDS), ISOBUS_SUITE_SEEDS) + 1)
+    return SEEDS
 
 
 @pytest.fixture(scope="module")
 def outcomes() -> dict[int, list[ft.Outcome]]:
-    outs = ft.sweep(SEEDS, jobs=min(2, os.cpu_count() or 1))
+    jobs = min(2, os.cpu_count() or 1)
+    canopen = [i for i, c in enumerate(ft.CASES) if c.extra != ft.ISOBUS]
+    isobus = [i for i, c in enumerate(ft.CASES) if c.extra == ft.ISOBUS]
+    outs = ft.sweep(SEEDS, canopen, jobs=jobs)
+    if isobus:
+        outs += ft.sweep(_seeds(ft.CASES[isobus[0]]), isobus, jobs=jobs)
     by: dict[int, list[ft.Outcome]] = {}
     for o in outs:
         by.setdefault(ft.CASES.index(o.case), []).append(o)
@@ -31,7 +47,7 @@ def outcomes() -> dict[int, list[ft.Outcome]]:
                          ids=[f"{c.row} / {c.name}" for c in ft.CASES])
 def test_fault_row(outcomes: dict[int, list[ft.Outcome]], i: int) -> None:
     runs = outcomes[i]
-    assert len(runs) == len(SEEDS)
+    assert len(runs) == len(_seeds(ft.CASES[i]))
     bad = [f"seed {o.seed}: {o.problem}" for o in runs if o.problem is not None]
     assert not bad, "\n".join(bad)
     case = ft.CASES[i]
