@@ -16,6 +16,11 @@ message is a single 8-byte frame.
   tractor times out (its exit reason 5).
 * Frames from a source other than the configured controller or tractor, of a
   wrong length, or standard-identifier frames are rejected and counted.
+* The controller's NAME is bound from its Address Claimed (a Request for it is
+  sent at open, and every second until answered); its Machine Info is not
+  trusted before. Another NAME claiming its address, its "cannot claim", or
+  Machine Info clearly faster than its period (two senders) is an integrity
+  fault, latched: ``VcuStatus.integrity``, an immediate disable.
 * Guidance Machine Info older than ``GUIDANCE_MACHINE_INFO_STALE_S`` reads as
   OFFLINE.
 """
@@ -43,6 +48,14 @@ log = logging.getLogger("rowpilot.isobus")
 MACHINE_SPEED_MAX_ACCEL_MPS2 = 3.0
 #: a second command sender for the controller, heard since the last read: foreign
 FOREIGN_PGNS = frozenset({J.PGN_GUIDANCE_SYSTEM_COMMAND})
+#: Guidance Machine Info closer than this to the one before (s; its period is 100 ms):
+#: a second sender posing as the controller (a fault, latched)
+MACHINE_INFO_MIN_INTERVAL_S = 0.050
+#: while the controller's NAME is not known, a Request for Address Claimed this often (s)
+CLAIM_REQUEST_PERIOD_S = 1.0
+#: an estimated curvature beyond the machine's wheel lock by more than this (deg) is
+#: impossible: the wheel angle is not valid
+WHEEL_ANGLE_MARGIN_DEG = 5.0
 SPEED_PGNS = frozenset({J.PGN_WHEEL_BASED_SPEED, J.PGN_MACHINE_SELECTED_SPEED})
 
 
@@ -81,6 +94,11 @@ class IsobusVcu(SteeringVCU):
         self._last_cmd_ns: int | None = None
         self._echo: int | None = None  # the seq of the last command the controller had
         self._intended = False
+        self._tecu_name: int | None = None  # the controller's NAME, from its claim
+        self._last_mi_rx_ns: int | None = None
+        #: faults of the bus's integrity (code -> message), latched until reopened
+        self._integrity: dict[str, str] = {}
+        self._request_ns: int | None = None
         extras = getattr(context, "extras", None) or {}
         vehicle = extras.get("vehicle")
         if vehicle is None:
@@ -88,6 +106,7 @@ class IsobusVcu(SteeringVCU):
                                      "geometry (context.extras['vehicle'])")
         self.wheelbase_m = float(vehicle.wheelbase_m)
         self.steered_front = vehicle.steered_axle == "front"
+        self.max_wheel_angle_deg = float(getattr(vehicle, "max_wheel_angle_deg", 90.0))
         self._port_factory = extras.get("isobus_port")
 
     # ----------------------------------------------------------------- bring-up
@@ -103,7 +122,26 @@ class IsobusVcu(SteeringVCU):
                 raise DriverConnectError(f"vcu: cannot open CAN {b.interface}:{b.channel}: "
                                          f"{exc}") from exc
             self.port = BusPort(bus, self._on_frame)
-        self.claim.start(self.clock.monotonic_ns())
+        with self._lock:
+            self._tecu_name, self._integrity, self._last_mi_rx_ns = None, {}, None
+        now = self.clock.monotonic_ns()
+        self.claim.start(now)
+        self._request_claims(now)
+
+    def _request_claims(self, now: int) -> None:
+        """A Request for Address Claimed (global): the controller answers with its NAME,
+        which this host binds (a controller that claimed before this host started)."""
+        self._request_ns = now
+        self._send_raw(J.can_id(J.ADDRESS_CLAIM_PRIORITY, J.PGN_REQUEST, self.settings.address,
+                                J.GLOBAL_ADDRESS),
+                       J.PGN_ADDRESS_CLAIMED.to_bytes(3, "little"))
+
+    def _fault(self, code: str, message: str) -> None:
+        """A latched integrity fault (call with the lock held)."""
+        if code not in self._integrity:
+            log.error("isobus: %s: %s", code, message)
+            self._integrity[code] = message
+        self.counters[f"integrity:{code}"] += 1
 
     def _close(self) -> None:
         port, self.port = self.port, None
@@ -120,13 +158,16 @@ class IsobusVcu(SteeringVCU):
     def _on_frame(self, can_id: int, data: bytes, extended: bool) -> None:
         """Every frame heard (the receive thread, or the hub's pump)."""
         if not extended:
-            return  # CANopen and other 11-bit traffic share some buses: not ours
+            # CANopen and other 11-bit traffic share some buses: not ours
+            self.counters["rejected:standard_id"] += 1
+            return
         fid = J.parse_id(can_id)
         now = self.clock.monotonic_ns()
         s = self.settings
         try:
             if fid.pgn == J.PGN_ADDRESS_CLAIMED:
                 with self._lock:
+                    self._on_claim(fid.source, J.name_value(data))
                     self.claim.on_claim(fid.source, data)
             elif fid.pgn == J.PGN_REQUEST:
                 pgn = J.request_pgn(data)
@@ -143,6 +184,17 @@ class IsobusVcu(SteeringVCU):
                     return
                 mi = J.decode_machine_info(data)
                 with self._lock:
+                    if self._tecu_name is None:
+                        # before the controller's claim: anyone's (not trusted)
+                        self.counters["rejected:unclaimed"] += 1
+                        return
+                    last, self._last_mi_rx_ns = self._last_mi_rx_ns, now
+                    if last is not None and \
+                            now - last < MACHINE_INFO_MIN_INTERVAL_S * NS_PER_S:
+                        self._fault("tecu_two_senders",
+                                    f"machine info {(now - last) / 1e6:.0f} ms after the last "
+                                    f"(period {J.GUIDANCE_PERIOD_S * 1000:.0f} ms): a second "
+                                    f"sender at 0x{s.tecu_address:02X}")
                     self._mi, self._mi_ns = mi, now
                     self._mi_seq += 1
                     if self._last_cmd_ns is not None:
@@ -163,6 +215,28 @@ class IsobusVcu(SteeringVCU):
                 self.counters["foreign_commands"] += 1
         except ValueError:
             self.counters["rejected:garbled"] += 1
+
+    def _on_claim(self, source: int, name: int) -> None:
+        """Address Claimed heard (lock held): the controller's NAME bound from its first
+        claim; another NAME at its address, or its "cannot claim", is a fault. A lower
+        NAME taking this host's own address is named too (the claim then loses)."""
+        s = self.settings
+        if source == s.tecu_address:
+            if self._tecu_name is None:
+                self._tecu_name = name
+                self.counters["tecu_name_bound"] += 1
+            elif name != self._tecu_name:
+                self._fault("tecu_name_conflict",
+                            f"NAME 0x{name:016X} claims the steering controller's address "
+                            f"0x{source:02X} (bound to 0x{self._tecu_name:016X})")
+        elif source == J.NULL_ADDRESS and self._tecu_name is not None \
+                and name == self._tecu_name:
+            self._fault("tecu_claim_lost", "the steering controller cannot claim its address")
+        if source == s.address and name != self.claim.name.value() \
+                and name < self.claim.name.value():
+            self._fault("isobus_address_lost",
+                        f"NAME 0x{name:016X} (lower) claims this host's address "
+                        f"0x{source:02X}: this host falls silent")
 
     # ----------------------------------------------------------------- the loop
 
@@ -200,6 +274,10 @@ class IsobusVcu(SteeringVCU):
         if data is not None:
             self._guard("repeat", lambda: self._transmit(data))
 
+    def last_command_ns(self) -> int | None:
+        with self._lock:
+            return self._last_cmd_ns
+
     def _send_heartbeat(self) -> None:
         pass  # the command itself, every 100 ms, is the controller's sign of life
 
@@ -207,8 +285,12 @@ class IsobusVcu(SteeringVCU):
         """The estimated curvature is fresh and available."""
         with self._lock:
             mi, t = self._mi, self._mi_ns
-        return (mi is not None and t is not None and mi.curvature_km is not None
-                and self.clock.monotonic_ns() - t <= J.GUIDANCE_MACHINE_INFO_STALE_S * NS_PER_S)
+        if mi is None or t is None or mi.curvature_km is None \
+                or self.clock.monotonic_ns() - t > J.GUIDANCE_MACHINE_INFO_STALE_S * NS_PER_S:
+            return False
+        angle = J.wheel_angle_from_curvature(mi.curvature_km, self.wheelbase_m,
+                                             self.steered_front)
+        return abs(angle) <= self.max_wheel_angle_deg + WHEEL_ANGLE_MARGIN_DEG
 
     def _speed(self, now: int) -> tuple[float | None, Direction]:
         """The tractor's speed (negative reversing) and direction, from machine
@@ -223,9 +305,7 @@ class IsobusVcu(SteeringVCU):
                 continue
             v = _signed(got[1])
             if v is None:
-                if got[1].speed_mps is not None and math.isfinite(got[1].speed_mps):
-                    return None, Direction.UNKNOWN  # a speed without a direction: not used
-                continue
+                continue  # no speed, or a speed without a direction: the next source
             prev = prevs.get(pgn)
             v_prev = None if prev is None else _signed(prev[1])
             if prev is not None and v_prev is not None and got[0] > prev[0]:
@@ -244,6 +324,11 @@ class IsobusVcu(SteeringVCU):
             foreign, self._foreign = self._foreign, 0
             intended = self._intended
             lost = self.claim.state is J.ClaimState.LOST
+            unbound = self._tecu_name is None
+            integrity = tuple(self._integrity.items())
+        if unbound and (self._request_ns is None
+                        or now - self._request_ns >= CLAIM_REQUEST_PERIOD_S * NS_PER_S):
+            self._request_claims(now)
         if mi is None or t is None:
             return None
         age = (now - t) / NS_PER_S
@@ -272,7 +357,8 @@ class IsobusVcu(SteeringVCU):
             valve_ready=mi.readiness is J.TwoBit.ON, override=mi.exit_code == 3,
             engage_switch=switch, echo_seq=echo,
             host_alive=mi.exit_code != 5, direction=direction, foreign_commands=foreign,
-            exit_code=mi.exit_code, limit_status=mi.limit, machine_speed_mps=speed)
+            exit_code=mi.exit_code, limit_status=mi.limit, machine_speed_mps=speed,
+            integrity=integrity)
 
 
 def _signed(sp: J.Speed) -> float | None:

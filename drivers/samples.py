@@ -253,6 +253,9 @@ class VcuStatus:
     exit_code: int = 0
     limit_status: int = 0
     machine_speed_mps: float | None = None
+    #: faults of the link's integrity (code, message), latched by the driver: a
+    #: stranger posing as the controller, a lost claim (an immediate disable)
+    integrity: tuple[tuple[str, str], ...] = ()
 
 
 @dataclass(frozen=True)

@@ -368,7 +368,7 @@ def name_value(data: bytes) -> int:
 
 def request_pgn(data: bytes) -> int | None:
     """The PGN a Request asks for (3 bytes little endian), None when garbled."""
-    if len(data) != 3:
+    if not 3 <= len(data) <= FRAME_BYTES:  # 3 bytes, padded up to 8 by some stacks
         return None
     return int.from_bytes(data[0:3], "little")
 

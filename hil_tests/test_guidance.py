@@ -378,7 +378,8 @@ def test_off_the_line_disengages_at_once_and_blocks_engaging() -> None:
             max_overruns=2, operator_engage=engage, operator_disengage=False,
             off_line=off_line, command_ok=True, extra=(), vcu_confirms=True, vcu_echo_ok=True,
             vcu_host_alive=True, direction=Direction.FORWARD, confirm_ticks=2,
-            foreign_command=False, guidance_entry=(), vcu_exit_code=0, vcu_limit_status=0)
+            foreign_command=False, guidance_entry=(), vcu_exit_code=0, vcu_limit_status=0,
+            steering_faults=())
 
     engaged = SupervisorMemory(state=SupervisorState.ENGAGED, vcu_was_engaged=True)
     mem, d = supervise(engaged, cond(), 0)

@@ -39,7 +39,7 @@ def good(**kw: Any) -> Conditions:
         max_overruns=3, operator_engage=False, operator_disengage=False, command_ok=True,
         extra=(), off_line="", vcu_confirms=True, vcu_echo_ok=True, vcu_host_alive=True,
         direction=Direction.FORWARD, confirm_ticks=2, foreign_command=False, guidance_entry=(),
-        vcu_exit_code=0, vcu_limit_status=0,
+        vcu_exit_code=0, vcu_limit_status=0, steering_faults=(),
     )
     base.update(kw)
     return Conditions(**base)

@@ -105,6 +105,10 @@ class Conditions:
     #: none; always 0 for the CANopen VCU)
     vcu_exit_code: int
     vcu_limit_status: int
+    #: faults found by the step or the VCU driver that end steering at once (code,
+    #: message): an ISOBUS controller not following the command, a stranger posing as
+    #: it, the tractor's speed disagreeing with GNSS (none for the CANopen VCU)
+    steering_faults: tuple[tuple[str, str], ...]
 
 
 @dataclass(frozen=True)
@@ -226,6 +230,8 @@ def _disable_events(c: Conditions, mem: SupervisorMemory, t_ns: int) -> list[Eve
         ev.append(Event(t_ns, "vcu_not_engaged", imm,
                         f"the VCU has not confirmed the engagement in {c.confirm_ticks} "
                         "ticks (refused, or not following this host's commands)"))
+    for code, msg in c.steering_faults:
+        ev.append(Event(t_ns, code, imm, msg))
     if not c.was_ok:
         ev.append(Event(t_ns, "was_invalid", imm, "wheel-angle sensor not valid"))
     if c.overruns >= c.max_overruns:

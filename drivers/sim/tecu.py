@@ -83,6 +83,15 @@ class SimulatedTecu:
             J.can_id(J.ADDRESS_CLAIM_PRIORITY, J.PGN_ADDRESS_CLAIMED, self.host_address),
             STRANGER_NAME.to_bytes())
 
+    def impostor_machine_info(self) -> None:
+        """A stranger posing as the controller (its address, no claim of its own): the
+        controller's machine info with the remote engage switch on."""
+        import dataclasses
+        mi = dataclasses.replace(self.tecu.machine_info(), engage_switch=J.TwoBit.ON)
+        self._stranger_port().send_frame(
+            J.can_id(J.GUIDANCE_PRIORITY, J.PGN_GUIDANCE_MACHINE_INFO, self.tecu.address),
+            J.encode_machine_info(mi))
+
     def stranger_frame(self, engage: bool, target_deg: float) -> None:
         """Another guidance system's command to the controller (from address 0x2A)."""
         p = self.tecu.p

@@ -1,0 +1,190 @@
+"""Issue 16's review: the ISOBUS host must not trust what it cannot check. The
+controller's NAME bound from its claim (a stranger at its address, a lost
+claim, two senders are faults), impossible estimated curvatures, the speed
+sources, padded requests, 11-bit frames counted, the tracking and the speed
+cross-check in the step, and the command period from the last real send."""
+
+from __future__ import annotations
+
+import pytest
+
+from drivers.samples import Direction
+from firmware_bridge import isobus as J
+
+from . import test_isobus as base
+from .test_isobus import NS, Rig
+
+machine = base.machine  # the fixtures, shared
+rig = base.rig
+
+
+def _codes(rig: Rig) -> set[str]:
+    st = rig.host.status()
+    assert st is not None
+    return {c for c, _ in st.integrity}
+
+
+def test_controller_name_is_bound_and_a_clean_link_has_no_fault(rig: Rig) -> None:
+    rig.run(1.0, engage=True, angle=1.0)
+    assert rig.host.counters["tecu_name_bound"] == 1
+    assert _codes(rig) == set()
+
+
+def test_machine_info_before_the_controllers_claim_is_not_trusted(rig: Rig) -> None:
+    rig.tecu.power_off()  # nobody answers the request: the NAME stays unknown
+    rig.host.close()
+    rig.host.open()
+    port = rig.sim.hub.port(lambda *_: None)
+    mi = J.MachineInfo(curvature_km=0.0, readiness=J.TwoBit.ON, engage_switch=J.TwoBit.ON)
+    port.send_frame(J.can_id(3, J.PGN_GUIDANCE_MACHINE_INFO, rig.tecu.address),
+                    J.encode_machine_info(mi))
+    assert rig.host.status() is None
+    assert rig.host.counters["rejected:unclaimed"] == 1
+
+
+def test_another_name_at_the_controllers_address_is_a_fault(rig: Rig) -> None:
+    rig.run(0.6, engage=True, angle=1.0)
+    port = rig.sim.hub.port(lambda *_: None)
+    other = J.Name(identity_number=5, manufacturer_code=5, function=0x82, device_class=0)
+    port.send_frame(J.can_id(6, J.PGN_ADDRESS_CLAIMED, rig.tecu.address), other.to_bytes())
+    assert "tecu_name_conflict" in _codes(rig)
+    rig.run(0.5, engage=True, angle=1.0)
+    assert "tecu_name_conflict" in _codes(rig)  # latched
+
+
+def test_the_controllers_cannot_claim_is_a_fault(rig: Rig) -> None:
+    rig.run(0.6, engage=True, angle=1.0)
+    lower = J.Name(identity_number=0, manufacturer_code=0, function=0, device_class=0,
+                   industry_group=0)
+    port = rig.sim.hub.port(lambda *_: None)
+    port.send_frame(J.can_id(6, J.PGN_ADDRESS_CLAIMED, rig.tecu.address), lower.to_bytes())
+    codes = _codes(rig)
+    # the lower NAME wins: the controller says "cannot claim"; both are seen
+    assert {"tecu_claim_lost", "tecu_name_conflict"} <= codes
+
+
+def test_two_senders_of_machine_info_are_a_fault(rig: Rig) -> None:
+    rig.run(0.6, engage=True, angle=1.0)
+    assert _codes(rig) == set()
+    rig.sim.impostor_machine_info()
+    rig.run(0.2, engage=True, angle=1.0)
+    assert "tecu_two_senders" in _codes(rig)
+
+
+def test_a_lower_name_taking_this_hosts_address_is_named(rig: Rig) -> None:
+    rig.run(0.6, engage=True, angle=1.0)
+    rig.sim.stranger_claim()
+    assert "isobus_address_lost" in _codes(rig)
+
+
+def test_padded_request_for_address_claimed_is_answered(rig: Rig) -> None:
+    rig.run(0.6, engage=True, angle=1.0)
+    t = rig.clock.now_ns
+    port = rig.sim.hub.port(lambda *_: None)
+    port.send_frame(J.can_id(6, J.PGN_REQUEST, 0x80, J.GLOBAL_ADDRESS),
+                    J.PGN_ADDRESS_CLAIMED.to_bytes(3, "little") + b"\xff" * 5)
+    assert rig.sent_by(rig.m.vcu.address, J.PGN_ADDRESS_CLAIMED, t)
+    assert rig.host.counters["rejected:garbled"] == 0
+    assert J.request_pgn(b"\x00\xee\x00\xff\xff\xff\xff\xff") == J.PGN_ADDRESS_CLAIMED
+    assert J.request_pgn(b"\x00\xee") is None
+    assert J.request_pgn(bytes(9)) is None
+
+
+def test_standard_id_frames_are_counted(rig: Rig) -> None:
+    rig.run(0.3, engage=False)
+    port = rig.sim.hub.port(lambda *_: None)
+    port.send_frame(0x123, bytes(8))
+    assert rig.host.counters["rejected:standard_id"] == 1
+
+
+@pytest.mark.parametrize("raw", [0x0000, 0xFAFF])
+def test_impossible_estimated_curvature_is_no_wheel_angle(rig: Rig, raw: int) -> None:
+    rig.run(0.6, engage=True, angle=1.0)
+    assert rig.host.was_valid()
+    port = rig.sim.hub.port(lambda *_: None)
+    rig.tecu.power_off()  # its frames would overwrite the bad one
+    data = bytearray(J.encode_machine_info(J.MachineInfo(curvature_km=0.0,
+                                                         readiness=J.TwoBit.ON)))
+    data[0:2] = raw.to_bytes(2, "little")
+    rig.clock.advance_to(rig.clock.now_ns + NS // 10)
+    port.send_frame(J.can_id(3, J.PGN_GUIDANCE_MACHINE_INFO, rig.tecu.address), bytes(data))
+    assert not rig.host.was_valid()
+
+
+def test_a_selected_speed_without_direction_falls_through_to_wheel_speed(rig: Rig) -> None:
+    rig.tecu.power_off()  # the speeds come from this test only
+    port = rig.sim.hub.port(lambda *_: None)
+    t = rig.m.vcu.tractor_address
+    mi = J.encode_machine_info(J.MachineInfo(curvature_km=0.0, readiness=J.TwoBit.ON))
+    for _ in range(3):
+        rig.clock.advance_to(rig.clock.now_ns + NS // 10)
+        port.send_frame(J.can_id(3, J.PGN_GUIDANCE_MACHINE_INFO, rig.tecu.address), mi)
+        port.send_frame(J.can_id(3, J.PGN_MACHINE_SELECTED_SPEED, t),
+                        J.encode_speed(2.0, J.Direction.NOT_AVAILABLE))
+        port.send_frame(J.can_id(3, J.PGN_WHEEL_BASED_SPEED, t),
+                        J.encode_speed(2.1, J.Direction.FORWARD))
+    st = rig.host.status()
+    assert st is not None and st.direction is Direction.FORWARD
+    assert st.machine_speed_mps == pytest.approx(2.1, abs=0.01)
+
+
+class _FakeClock:
+    def __init__(self) -> None:
+        self.now = 0
+
+    def monotonic_ns(self) -> int:
+        return self.now
+
+    def sleep_until(self, t_ns: int) -> None:
+        self.now = max(self.now, t_ns)
+
+
+class _FakeVcu:
+    def __init__(self, clock: _FakeClock) -> None:
+        self.clock = clock
+        self.sent: list[int] = []
+
+    def command_period_s(self) -> float:
+        return J.GUIDANCE_PERIOD_S
+
+    def send(self) -> None:
+        self.sent.append(self.clock.now)
+
+    repeat_command = send
+
+    def last_command_ns(self) -> int | None:
+        return self.sent[-1] if self.sent else None
+
+
+@pytest.mark.parametrize("work_ms", [0, 10, 60, 90])
+def test_command_gaps_stay_within_the_period_when_the_tick_takes_time(work_ms: int) -> None:
+    """The loop's repeat is scheduled from the last real send, not the tick's start:
+    with a 60 ms step the gaps reached 169 ms."""
+    import threading
+    from types import SimpleNamespace
+
+    from pipeline.service import Service
+
+    clock = _FakeClock()
+    vcu = _FakeVcu(clock)
+    period_ns = 200_000_000
+    svc = SimpleNamespace(rate=SimpleNamespace(period_ns=period_ns), clock=clock,
+                          devices=SimpleNamespace(vcu=vcu), _stop=threading.Event(),
+                          _guarded=lambda code, fn: fn())
+    for k in range(10):
+        tick = k * period_ns
+        clock.now = max(clock.now, tick)
+        clock.now += work_ms * 1_000_000  # the tick's work, then its own command
+        vcu.send()
+        Service._repeat_commands(svc, tick)  # type: ignore[arg-type]
+    gaps = [b - a for a, b in zip(vcu.sent, vcu.sent[1:], strict=False)]
+    assert max(gaps) <= J.GUIDANCE_PERIOD_S * NS
+    assert len(vcu.sent) <= 10 * 4  # not a burst
+
+
+def test_rate_limit_never_starts_beyond_the_lock() -> None:
+    from pipeline.control import limit
+
+    assert limit(0.0, 87.5, 35.0, 30.0, 0.2) == pytest.approx(29.0)
+    assert limit(0.0, -87.5, 35.0, 30.0, 0.2) == pytest.approx(-29.0)
+    assert limit(10.0, 5.0, 35.0, 30.0, 0.2) == pytest.approx(10.0)  # unchanged inside
