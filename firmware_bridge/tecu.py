@@ -76,6 +76,10 @@ class SimTecu:
         self.speed_mps = 0.0
         self.distance_m = 0.0
         self.forced_exit: int | None = None
+        #: a broken controller (fault injection): "frozen" reports steering but never
+        #: moves the wheel; "wrong_sign" steers the other way; "capped_speed" sends a
+        #: speed of at most 1 m/s (a forged or broken speed message)
+        self.broken: str | None = None
         self.reset_seen = False  # a "not intended" since power-up or the last exit
         self.powered = True
         self.angle_deg = 0.0
@@ -230,6 +234,8 @@ class SimTecu:
         if self.steering and self.cmd is not None and self.cmd.curvature_km is not None:
             want = J.wheel_angle_from_curvature(self.cmd.curvature_km, self.p.wheelbase_m,
                                                 self.p.steered_front)
+            if self.broken == "wrong_sign":
+                want = -want
             if want > self.p.max_angle_deg:
                 want, lim = self.p.max_angle_deg, J.LimitStatus.LIMITED_HIGH
             elif want < -self.p.max_angle_deg:
@@ -244,7 +250,7 @@ class SimTecu:
             target = self._targets.popleft()[1]
         if target is not None:
             self._target = target
-        if self.steering and self._target is not None:
+        if self.steering and self._target is not None and self.broken != "frozen":
             step = self.p.max_rate_deg_s * dt
             err = self._target - self.angle_deg
             self.angle_deg += max(-step, min(step, err))
@@ -266,7 +272,10 @@ class SimTecu:
         d = J.Direction.REVERSE if self.speed_mps < 0 else J.Direction.FORWARD
         # (the tractor's own ECU sends the speeds; simulated here, from its address)
         t = self.tractor_address
+        v = self.speed_mps
+        if self.broken == "capped_speed":
+            v = max(-1.0, min(1.0, v))
         self._send(J.can_id(J.SPEED_PRIORITY, J.PGN_WHEEL_BASED_SPEED, t),
-                   J.encode_speed(self.speed_mps, d, self.distance_m))
+                   J.encode_speed(v, d, self.distance_m))
         self._send(J.can_id(J.SPEED_PRIORITY, J.PGN_MACHINE_SELECTED_SPEED, t),
-                   J.encode_speed(self.speed_mps, d, self.distance_m))
+                   J.encode_speed(v, d, self.distance_m))

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field, replace
 
 from drivers.clock import NS_PER_S
 from drivers.samples import Direction, SteeringCommand, VcuState, all_finite
+from firmware_bridge import isobus
 from firmware_bridge.contract import ENGAGE_CONFIRM_TICKS
 from pipeline.config.machine import MachineConfig
 from pipeline.control import limit
@@ -35,6 +36,22 @@ SEQ_MODULO = 256
 ACCEL_FILTER = 0.5  # first-order filter on the acceleration between fixes
 DUAL_ANTENNA_FORWARD_DEG = 90.0  # course within this of the antennas' heading: forward
 COURSE_FLIP_DEG = 120.0  # no vehicle turns this far between two fixes: the motion reversed
+# An ISOBUS steering controller must follow the command (its Machine Info says what the
+# wheel does). The wheel is expected between the host's last two commands (the newer
+# one sent one tick, 200 ms, ago), widened by the tolerance: a fixed part (the
+# controller's own control error and resolution) and what the wheel moves at the
+# machine's full rate in the lag the band does not cover (the controller's dead time,
+# <= 100 ms, plus the machine info's age, <= 150 ms, beyond the 200 ms tick). The
+# simulated controller follows within 0.02 deg. Out of the band for the window: a fault.
+TRACK_TOLERANCE_DEG = 1.0
+TRACK_LAG_S = 0.05  # s: 100 ms + 150 ms - 200 ms
+TRACK_WINDOW_S = 0.6  # s: out of the band this long (3 ticks after the first)
+# The tractor's speed replaces GNSS's (no latency, the machine's direction); both fresh,
+# they must agree within the larger of an absolute and a relative tolerance (wheel slip)
+# for at most SPEED_DISAGREE_S, else a fault; the overspeed check takes the larger.
+SPEED_AGREE_TOL_MPS = 0.5
+SPEED_AGREE_REL = 0.25
+SPEED_DISAGREE_S = 1.0
 
 
 def _wrap_deg(a: float) -> float:
@@ -52,6 +69,9 @@ class State:
     supervisor: SupervisorMemory = field(default_factory=SupervisorMemory)
     guidance: GuidanceMemory = field(default_factory=GuidanceMemory)
     last_command: SteeringCommand = SteeringCommand(False, 0.0, 0)
+    prior_command: SteeringCommand = SteeringCommand(False, 0.0, 0)  # the one before
+    track_bad_since_ns: int | None = None  # the ISOBUS wheel out of the command's band
+    speed_disagree_since_ns: int | None = None  # the tractor's speed against GNSS's
     #: the engage switch was seen released (by a fresh VCU status) since its last
     #: press: only then is the next "pressed" a press. Unknown readings never arm it.
     switch_armed: bool = False
@@ -99,6 +119,9 @@ class Pipeline:
             InputSpec("was", m.wheel_angle.rate_hz, m.wheel_angle.max_age_s),
         )
         self.max_angle_deg = min(m.vcu.limits.max_angle_deg, m.vehicle.max_wheel_angle_deg)
+        #: the tracking check (a steering controller that decides on its own whether it
+        #: follows: ISOBUS); the CANopen VCU is this host's own firmware
+        self.check_tracking = m.vcu.driver == "isobus"
 
     def initial_state(self) -> State:
         return State(guidance=self.guide.initial())
@@ -196,11 +219,35 @@ class Pipeline:
             speed = None
         if speed is not None and not math.isfinite(speed):
             speed = None
+        steering_faults: list[tuple[str, str]] = []
+        if vcu is not None:
+            steering_faults += list(vcu.integrity)
         # the tractor's own speed (ISOBUS machine selected or wheel-based), when it
-        # reports one: no receiver latency, and its sign is the machine's direction
+        # reports one: no receiver latency, and its sign is the machine's direction;
+        # checked against a fresh GNSS speed (a capped or forged one hides an overspeed)
         machine_v = vcu.machine_speed_mps if (vcu_alive and vcu is not None) else None
+        disagree_since = state.speed_disagree_since_ns
         if machine_v is not None and math.isfinite(machine_v):
+            if speed is not None and health.gnss.alive:
+                gm, mm = abs(speed), abs(machine_v)
+                tol = max(SPEED_AGREE_TOL_MPS, SPEED_AGREE_REL * max(gm, mm))
+                if abs(gm - mm) > tol:
+                    disagree_since = now_ns if disagree_since is None else disagree_since
+                    if (now_ns - disagree_since) / NS_PER_S >= SPEED_DISAGREE_S:
+                        steering_faults.append((
+                            "speed_disagree",
+                            f"tractor speed {mm:.2f} m/s, GNSS {gm:.2f} m/s for "
+                            f"{(now_ns - disagree_since) / NS_PER_S:.1f} s"))
+                else:
+                    disagree_since = None
+                if gm > m.vehicle.max_engage_speed_mps and gm > mm:
+                    steering_faults.append(("overspeed", f"speed {gm:.2f} m/s (GNSS; the "
+                                                         f"tractor says {mm:.2f})"))
+            else:
+                disagree_since = None
             speed = machine_v
+        else:
+            disagree_since = None
 
         engaged_before = state.supervisor.state is SupervisorState.ENGAGED
         gmem, est = self.guide.update(state.guidance, inp, health, speed, now_ns,
@@ -239,6 +286,29 @@ class Pipeline:
             candidate = limit(target, prev, self.max_angle_deg,
                               m.vehicle.max_wheel_rate_deg_s, dt)
         command_ok = candidate is not None and math.isfinite(candidate)
+        # the ISOBUS controller follows the command: the wheel it reports lies between
+        # the last two commands sent, within the tolerance, after the dead time
+        track_since = None
+        if (self.check_tracking and engaged_before and state.last_command.engage
+                and state.prior_command.engage and was_ok and inp.was is not None):
+            a0 = state.prior_command.target_angle_deg
+            a1 = state.last_command.target_angle_deg
+            lo, hi = min(a0, a1), max(a0, a1)
+            if vcu is not None and vcu.limit_status in (isobus.LimitStatus.LIMITED_HIGH,
+                                                        isobus.LimitStatus.LIMITED_LOW):
+                lo, hi = min(lo, 0.0), max(hi, 0.0)  # limited: short of it, same side
+            tol = TRACK_TOLERANCE_DEG + m.vehicle.max_wheel_rate_deg_s * TRACK_LAG_S
+            actual = inp.was.angle_deg
+            err = max(lo - actual, actual - hi, 0.0)
+            if err > tol:
+                track_since = state.track_bad_since_ns
+                track_since = now_ns if track_since is None else track_since
+                if (now_ns - track_since) / NS_PER_S >= TRACK_WINDOW_S:
+                    steering_faults.append((
+                        "tecu_not_following",
+                        f"the steering controller does not follow the command: wheel "
+                        f"{actual:+.1f} deg, commanded {a1:+.1f} deg (tolerance {tol:.1f} "
+                        f"deg) for {(now_ns - track_since) / NS_PER_S:.1f} s"))
         off_line = ""
         if est.ok and est.lateral_offset_m is not None \
                 and abs(est.lateral_offset_m) > sf.max_offset_m:
@@ -276,6 +346,7 @@ class Pipeline:
             guidance_entry=est.entry_blockers,
             vcu_exit_code=vcu.exit_code if vcu is not None else 0,
             vcu_limit_status=vcu.limit_status if vcu is not None else 0,
+            steering_faults=tuple(steering_faults),
         )
         smem, decision = supervise(state.supervisor, cond, now_ns)
 
@@ -297,7 +368,9 @@ class Pipeline:
                               fault_reset=decision.fault_reset)
         new_state = replace(
             state, seq=seq, tick=state.tick + 1, health=health, supervisor=smem,
-            guidance=gmem, last_command=cmd, switch_armed=armed,
+            guidance=gmem, last_command=cmd, prior_command=state.last_command,
+            track_bad_since_ns=track_since, speed_disagree_since_ns=disagree_since,
+            switch_armed=armed,
             gnss_direction=gnss_dir, course_ref_deg=course_ref, motion_flipped=flipped,
             last_selector=vcu_dir,
             fix_speed_mps=v_fix, fix_t_ns=t_fix,

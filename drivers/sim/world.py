@@ -337,6 +337,14 @@ class World:
             tecu.stranger_claim()
         elif kind == "stranger_engage" and on:
             tecu.stranger_frame(engage=True, target_deg=f.value or 20.0)
+        elif kind == "tecu_no_follow":
+            t.broken = "frozen" if on else None
+        elif kind == "tecu_wrong_sign":
+            t.broken = "wrong_sign" if on else None
+        elif kind == "tecu_speed_capped":
+            t.broken = "capped_speed" if on else None
+        elif kind == "tecu_impostor" and on:
+            tecu.impostor_machine_info()
         else:
             # no wheel-angle sensor of ours to break (the tractor's own): was_* do nothing
             return kind in ("was_stuck", "was_open")

@@ -31,6 +31,9 @@ FAULT_KINDS = (
     # code in value, the operator's auto-steer switch off, a second claimant of this
     # host's address
     "tecu_exit", "tecu_disarm", "second_claimant",
+    # a broken or forged controller: never follows, steers the wrong way, a speed capped
+    # at 1 m/s, a stranger's machine info from the controller's address
+    "tecu_no_follow", "tecu_wrong_sign", "tecu_speed_capped", "tecu_impostor",
 )
 
 

@@ -224,6 +224,29 @@ CASES: tuple[Case, ...] = (
     Case("ISOBUS speed out of range or reversing", "reverse", "fused",
          (_f("reverse", value=0.5),), ("disengaged",), ISOBUS_DEADLINE_S,
          until_s=FAULT_AT_S + 8, extra=ISOBUS),
+    # a controller that does not do what it reports ready for (issue 16's review): the
+    # tracking check (commanded against estimated wheel angle) ends the engagement. On a
+    # settled straight line the commands are near 0: it trips once the host asks for
+    # more than the tolerance (2.5 deg) from the wheel, so the deadlines are long
+    Case("ISOBUS controller does not follow the command", "never moves the wheel", "fused",
+         (_f("tecu_no_follow"),), ("tecu_not_following/FAULT",), 7.0,
+         until_s=FAULT_AT_S + 9, extra=ISOBUS),
+    Case("ISOBUS controller does not follow the command", "steers the wrong way", "fused",
+         (_f("tecu_wrong_sign"),), ("tecu_not_following/FAULT",), 3.5,
+         until_s=FAULT_AT_S + 5, extra=ISOBUS),
+    # a stranger posing as the controller (its address, no claim): two senders
+    Case("ISOBUS stranger posing as the controller", "forged machine info, engage switch on",
+         "fused", (_f("tecu_impostor"),), ("tecu_two_senders/FAULT",), ISOBUS_DEADLINE_S,
+         extra=ISOBUS),
+    # the tractor's speed capped at 1 m/s while GNSS says 2.5: they disagree
+    Case("ISOBUS tractor speed disagrees with GNSS", "speed capped at 1 m/s", "fused",
+         (_f("tecu_speed_capped"),), ("speed_disagree/FAULT",), 1.5, extra=ISOBUS),
+    # one loop stall of 300 ms: the controller's own command timeout (250 ms) exits with
+    # reason 5 and the host faults. Unlike the CANopen VCU's "one missed deadline" row
+    # (it carries on), this is right: the tractor, not this host, decided to stop steering
+    Case("ISOBUS loop overrun", "one stall of 300 ms: the tractor's own command timeout",
+         "fused", (_f("loop_overrun", delay_s=0.3),), ("tecu_command_timeout/FAULT",),
+         0.6, extra=ISOBUS),
     *_isobus_exit_cases(),
 )
 

@@ -426,9 +426,11 @@ REACTIONS: dict[str, tuple[str, float | None]] = {
     # a steer-ready tractor's controller: the event and the state it led to
     "tecu_exit": ("event", 0.35), "tecu_disarm": ("event", 0.35),
     "second_claimant": ("event", 0.2),
+    "tecu_no_follow": ("event", 7.0), "tecu_wrong_sign": ("event", 3.5),
+    "tecu_speed_capped": ("event", 1.5), "tecu_impostor": ("event", 0.2),
 }
 #: faults whose reaction, with an ISOBUS controller, is read as its event and state
-ISOBUS_EVENT_KINDS = ("vcu_loss", "vcu_reboot", "stranger_engage")
+ISOBUS_EVENT_KINDS = ("vcu_loss", "vcu_reboot", "stranger_engage", "loop_overrun")
 STILL_S = 2.0  # "no effect": nothing changes for this long
 OVERRUN_LATE_NS = 1_000_000  # a tick this soon after a hang started late
 WAS_WRONG_DEG = 0.1  # two counts: a frozen sensor is wrong once the wheel moved this far
