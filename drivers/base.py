@@ -266,6 +266,11 @@ class SteeringVCU(Device):
     def repeat_command(self) -> None:
         """Send the last command again (called from the loop between ticks)."""
 
+    def last_command_ns(self) -> int | None:
+        """When the last command (or its repeat) actually went out (monotonic ns), for
+        the loop's repeat schedule; None: not known."""
+        return None
+
     def status(self) -> VcuStatus | None:
         """The newest status with its heartbeat age, or None before the first."""
         st = self._guard("status", self._status)

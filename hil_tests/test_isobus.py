@@ -433,7 +433,10 @@ def test_guidance_command_every_100_ms_from_the_loop(tmp_path: Path) -> None:
     assert J.decode_command(last[0]).status is J.CommandStatus.NOT_INTENDED
     gaps = [(b - a) / NS for a, b in itertools.pairwise(heard[:-1])]
     assert len(gaps) > 40
-    assert max(gaps) <= J.GUIDANCE_PERIOD_S + 0.002 and min(gaps) >= J.GUIDANCE_PERIOD_S - 0.002
+    # at most 100 ms apart; the last repeat goes just before the next tick (its own
+    # command leaves after its work, unknown in advance): at most 3 per 200 ms tick
+    assert max(gaps) <= J.GUIDANCE_PERIOD_S + 0.002
+    assert len(heard) <= 3 * (len(run.ticks.t_ns) + 1)
 
 
 def test_machine_file_isobus_keys_are_checked(tmp_path: Path) -> None:

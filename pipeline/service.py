@@ -54,6 +54,9 @@ SHUTDOWN_BUDGET_S = 1.0  # SIGTERM to exit, including the disengage and the flus
 SHUTDOWN_CLOSE_RESERVE_S = 0.15  # of the budget kept for closing the devices at the end
 SHUTDOWN_RETURN_MARGIN_S = 0.02  # the shutdown returns this much before the budget ends
 COMPUTE_WINDOW_TICKS = 3000
+#: the last repeated command goes out this long before the next tick (s): the gap to
+#: that tick's own command is this plus the tick's work
+REPEAT_LEAD_S = 0.005
 
 
 @dataclass
@@ -325,20 +328,30 @@ class Service:
         return code
 
     def _repeat_commands(self, tick_ns: int) -> None:
-        """Between two ticks, the last command again every ``vcu.command_period_s()``
-        (an ISOBUS controller wants one every 100 ms; the loop ticks every 200 ms), on
-        the loop's own clock: a hung loop sends nothing, and the controller times out."""
+        """Between two ticks, the last command again, at most ``vcu.command_period_s()``
+        after the last one that actually went out (an ISOBUS controller wants one every
+        100 ms; the loop ticks every 200 ms and the tick's own command leaves after its
+        work), the last repeat ``REPEAT_LEAD_S`` before the next tick: the gap to the
+        next tick's command is that lead plus the tick's work. On the loop's own clock:
+        a hung loop sends nothing, and the controller times out."""
         assert self.rate is not None
         period = self.devices.vcu.command_period_s()
         if period is None:
             return
         step_ns = int(round(period * 1e9))
-        due = tick_ns + step_ns
-        while due < tick_ns + self.rate.period_ns and not self._stop.is_set():
+        sent = self.devices.vcu.last_command_ns()
+        # (none yet, or long ago: a claim still held; not a burst of repeats to catch up)
+        last = tick_ns if sent is None else max(sent, tick_ns - step_ns)
+        end = tick_ns + self.rate.period_ns - int(REPEAT_LEAD_S * 1e9)
+        while last < end and not self._stop.is_set():
+            # evenly spaced, none further apart than the period, the last one at ``end``
+            k = -(-(end - last) // step_ns)
+            due = last + (end - last) // k
             if self.clock.monotonic_ns() < due:
                 self.clock.sleep_until(due)
             self._guarded("command_error", self.devices.vcu.repeat_command)
-            due += step_ns
+            sent = self.devices.vcu.last_command_ns()
+            last = sent if sent is not None and sent >= due else due
 
     def _guarded(self, code: str, fn: Callable[[], Any]) -> None:
         try:
