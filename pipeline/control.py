@@ -126,7 +126,11 @@ def _at_axle(t: Track, x: float) -> tuple[float, float]:
 
 def limit(angle_deg: float, prev_deg: float, max_deg: float, rate_deg_s: float, dt_s: float
           ) -> float:
-    """Clamp to the angle limit and, from the previous command, to the rate limit."""
+    """Clamp to the angle limit and, from the previous command, to the rate limit. The
+    base of the rate limit is clamped to the lock too: a reading beyond it (a wheel
+    sensor or an estimated curvature out of range) never yields a command beyond it."""
     a = max(-max_deg, min(max_deg, angle_deg))
+    # (a NaN stays NaN: the caller refuses a non-finite command)
+    base = prev_deg if math.isnan(prev_deg) else max(-max_deg, min(max_deg, prev_deg))
     step = rate_deg_s * dt_s
-    return max(prev_deg - step, min(prev_deg + step, a))
+    return max(base - step, min(base + step, a))
