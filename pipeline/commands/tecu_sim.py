@@ -23,6 +23,8 @@ import threading
 import time
 from typing import Any
 
+from firmware_bridge import isobus as J
+
 NAME = "tecu-sim"
 HELP = "run a simulated ISOBUS steering controller (steer-ready tractor) on a CAN bus"
 KINDS = ("override", "release", "disarm", "arm", "switch", "unswitch", "reverse", "forward",
@@ -34,9 +36,12 @@ def add_parser(sub: Any) -> None:
 
     p = sub.add_parser(NAME, help=HELP)
     add_bus_arguments(p)
-    p.add_argument("--address", type=lambda s: int(s, 0), default=0x13)
-    p.add_argument("--tractor-address", type=lambda s: int(s, 0), default=0xF0,
-                   help="the source of the simulated speed messages")
+    p.add_argument("--address", type=_address, default=None,
+                   help="the controller's address (default: --config's vcu.tecu_address, "
+                        "else 0x13)")
+    p.add_argument("--tractor-address", type=_address, default=None,
+                   help="the source of the simulated speed messages (default: --config's "
+                        "vcu.tractor_address, else 0xF0)")
     p.add_argument("--config", help="machine YAML: geometry, end stops and steering speed")
     p.add_argument("--speed", type=float, default=2.0, help="the tractor's speed, m/s")
     p.add_argument("--unarmed", action="store_true",
@@ -45,6 +50,47 @@ def add_parser(sub: Any) -> None:
                          "switch/unswitch (remote engage switch), reverse/forward, exit:N "
                          "(exit reason N), clear, silent (power off), at a time after start",
                       "KIND[:N]@SECONDS")
+
+
+def _address(text: str) -> int:
+    """A J1939 source address a controller may claim: 0..0xFD."""
+    try:
+        v = int(text, 0)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an address: {text!r}") from None
+    if not 0 <= v <= 0xFD:
+        raise argparse.ArgumentTypeError(f"address 0x{v:X} outside 0x00..0xFD")
+    return v
+
+
+def parse_fault(spec: str) -> tuple[float, str] | str:
+    """``KIND[:N]@SECONDS`` to (seconds, ``KIND[:N]``), or why not (a message)."""
+    what, sep, at = spec.rpartition("@")
+    if not sep or not what:
+        return f"bad --fault {spec!r}: KIND[:N]@SECONDS"
+    err = check_kind(what)
+    if err:
+        return f"bad --fault {spec!r}: {err}"
+    try:
+        t = float(at)
+    except ValueError:
+        return f"bad --fault {spec!r}: {at!r} is not a time in seconds"
+    if not (t >= 0 and t < float("inf")):
+        return f"bad --fault {spec!r}: the time must be >= 0 s"
+    return t, what
+
+
+def check_kind(what: str) -> str:
+    """'' when ``KIND[:N]`` is one this simulator applies, else why not."""
+    kind, colon, arg = what.partition(":")
+    if kind not in KINDS:
+        return f"unknown kind {kind!r} (one of {', '.join(KINDS)})"
+    if kind == "exit":
+        if not arg.isdigit() or not 0 <= int(arg) <= 63:
+            return "exit needs a reason code 0..63 (exit:N)"
+    elif colon:
+        return f"{kind} takes no value"
+    return ""
 
 
 def _apply(tecu: Any, spec: str, speed: float) -> bool:
@@ -79,6 +125,8 @@ def run(args: argparse.Namespace) -> int:
     from pipeline.ratekeeper import RateKeeper
 
     params = TecuParams()
+    address = args.address
+    tractor = args.tractor_address
     if args.config:
         from drivers.sim.tecu import tecu_params
         from pipeline.commands import load_machine_or_report
@@ -87,13 +135,20 @@ def run(args: argparse.Namespace) -> int:
         if m is None:
             return 1
         params = tecu_params(m.vehicle)
+        from drivers.settings import IsobusVcuSettings
+
+        if isinstance(m.vcu, IsobusVcuSettings):
+            address = m.vcu.tecu_address if address is None else address
+            tractor = m.vcu.tractor_address if tractor is None else tractor
+    address = J.DEFAULT_TECU_ADDRESS if address is None else address
+    tractor = J.DEFAULT_TRACTOR_ADDRESS if tractor is None else tractor
     faults: list[tuple[float, str]] = []
     for spec in args.fault:
-        kind, _, at = spec.rpartition("@")
-        if not kind or not at or kind.partition(":")[0] not in KINDS:
-            print(f"rowpilot tecu-sim: bad --fault {spec!r}", file=sys.stderr)
+        got = parse_fault(spec)
+        if isinstance(got, str):
+            print(f"rowpilot tecu-sim: {got}", file=sys.stderr)
             return 2
-        bisect.insort(faults, (float(at), kind))
+        bisect.insort(faults, got)
     clock = MonotonicClock()
     lock = threading.Lock()
     box: dict[str, Any] = {}
@@ -109,8 +164,8 @@ def run(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 1
     port = BusPort(bus, on_frame)
-    tecu = SimTecu(port.send_frame, params, args.address)
-    tecu.tractor_address = args.tractor_address
+    tecu = SimTecu(port.send_frame, params, address)
+    tecu.tractor_address = tractor
     tecu.armed = not args.unarmed
     tecu.speed_mps = args.speed
     box["tecu"] = tecu
@@ -127,7 +182,7 @@ def run(args: argparse.Namespace) -> int:
         read_stdin_into(pending)
     with lock:
         tecu.boot(clock.monotonic_ns())
-    event("started", address=args.address)
+    event("started", address=address)
     rk = RateKeeper(INNER_LOOP_HZ, clock)
     t0 = time.monotonic()
     while not stop["now"]:
@@ -138,12 +193,15 @@ def run(args: argparse.Namespace) -> int:
         with lock:
             while pending:
                 spec = pending.pop(0)
-                if _apply(tecu, spec, args.speed):
+                err = check_kind(spec)
+                if err:
+                    event("fault_refused", kind=spec, reason=err)
+                elif _apply(tecu, spec, args.speed):
                     event("fault_injected", kind=spec)
             while faults and faults[0][0] <= el:
                 spec = faults.pop(0)[1]
-                _apply(tecu, spec, args.speed)
-                event("fault_injected", kind=spec)
+                if _apply(tecu, spec, args.speed):  # (checked at the start)
+                    event("fault_injected", kind=spec)
             tecu.step(clock.monotonic_ns())
         rk.keep_time()
     event("stopped")
