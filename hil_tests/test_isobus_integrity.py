@@ -6,10 +6,13 @@ cross-check in the step, and the command period from the last real send."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from drivers.samples import Direction
 from firmware_bridge import isobus as J
+from pipeline.config.machine import load_machine
 
 from . import test_isobus as base
 from .test_isobus import NS, Rig
@@ -188,3 +191,28 @@ def test_rate_limit_never_starts_beyond_the_lock() -> None:
     assert limit(0.0, 87.5, 35.0, 30.0, 0.2) == pytest.approx(29.0)
     assert limit(0.0, -87.5, 35.0, 30.0, 0.2) == pytest.approx(-29.0)
     assert limit(10.0, 5.0, 35.0, 30.0, 0.2) == pytest.approx(10.0)  # unchanged inside
+
+
+@pytest.mark.parametrize(("body", "key"), [("  address: 0xF0\n", "vcu.address"),
+                                           ("  tecu_address: 0xF0\n", "vcu.tecu_address")])
+def test_an_address_shared_with_the_tractor_is_refused(tmp_path: Path, body: str,
+                                                       key: str) -> None:
+    from pipeline.config.loader import ConfigError
+
+    f = tmp_path / "m.yaml"
+    f.write_text(f"extends: {base.MACHINE}\nvcu:\n{body}")
+    with pytest.raises(ConfigError) as exc:
+        load_machine(f)
+    assert key in "\n".join(str(p) for p in exc.value.problems)
+
+
+def test_a_mock_vcu_file_keeps_the_extended_machines_gains(tmp_path: Path) -> None:
+    from .conftest import ROOT
+
+    corn = ROOT / "config" / "machines" / "jd9660sts-corn.yaml"
+    f = tmp_path / "m.yaml"
+    f.write_text(f"extends: {corn}\nvcu: {{driver: mock}}\n")
+    m = load_machine(f)
+    want = load_machine(corn).vcu
+    assert m.vcu.driver == "mock" and m.vcu.gains is not None
+    assert m.vcu.gains == want.gains  # type: ignore[union-attr]

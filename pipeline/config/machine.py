@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import typing
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -437,6 +438,13 @@ class MachineConfig:
             if v.address == v.tecu_address:
                 out.append(("vcu.address", "this host and the steering controller need "
                                            "different addresses"))
+            if v.address == v.tractor_address:
+                out.append(("vcu.address", "this host and the tractor ECU need different "
+                                           "addresses"))
+            if v.tecu_address == v.tractor_address:
+                out.append(("vcu.tecu_address", "the steering controller and the tractor ECU "
+                                                "need different addresses (the speed "
+                                                "messages would pass as the controller's)"))
         if isinstance(v, CanopenVcuSettings):
             if v.host_timeout_ms < VCU_HOST_TIMEOUT_MIN_TICKS * tick_ms:
                 out.append(("vcu.host_timeout_ms",
@@ -462,6 +470,24 @@ DEVICE_COMMON_KEYS: dict[str, frozenset[str]] = {
 }
 
 
+def _backend_keys() -> dict[str, dict[str, frozenset[str]]]:
+    """section -> driver -> the keys of that backend's settings."""
+    out: dict[str, dict[str, frozenset[str]]] = {}
+    for section, union in (("camera", CameraSettings), ("gnss", GnssSettings),
+                           ("vcu", VcuSettings), ("wheel_angle", WasSettings)):
+        for cls in typing.get_args(union):
+            hints = typing.get_type_hints(cls)
+            for driver in typing.get_args(hints["driver"]):
+                out.setdefault(section, {})[str(driver)] = frozenset(
+                    f.name for f in dataclasses.fields(cls))
+    return out
+
+
+#: the keys of every backend (a key both the base's and the new backend have is kept
+#: when a file changes the driver: the mock VCU's gains from a CANopen machine's)
+BACKEND_KEYS = _backend_keys()
+
+
 def _driver_of(node: Node) -> str | None:
     if isinstance(node, MappingNode):
         for k, v in node.value:
@@ -484,7 +510,9 @@ def _merge(base: Node, over: Node, section: str = "") -> Node:
     if section in DEVICE_COMMON_KEYS:
         new_driver, old_driver = _driver_of(over), _driver_of(base)
         if new_driver is not None and new_driver != old_driver:
-            keep = DEVICE_COMMON_KEYS[section]
+            both = BACKEND_KEYS.get(section, {})
+            keep = DEVICE_COMMON_KEYS[section] | (
+                both.get(new_driver, frozenset()) & both.get(old_driver or "", frozenset()))
             merged = [(k, v) for k, v in merged if k.value in keep]
     for k, v in over.value:
         for i, (bk, bv) in enumerate(merged):
