@@ -216,3 +216,17 @@ def test_a_mock_vcu_file_keeps_the_extended_machines_gains(tmp_path: Path) -> No
     want = load_machine(corn).vcu
     assert m.vcu.driver == "mock" and m.vcu.gains is not None
     assert m.vcu.gains == want.gains  # type: ignore[union-attr]
+
+
+def test_a_missing_isobus_key_names_the_file_choosing_the_driver(tmp_path: Path) -> None:
+    from pipeline.config.loader import ConfigError
+
+    from .conftest import ROOT
+
+    f = tmp_path / "m.yaml"
+    f.write_text(f"extends: {ROOT / 'config/machines/jd7700-soybean.yaml'}\n"
+                 "vcu:\n  driver: isobus\n  bus: {interface: virtual, channel: x}\n")
+    with pytest.raises(ConfigError) as exc:
+        load_machine(f)
+    names = [p for p in exc.value.problems if "vcu.name" in str(p)]
+    assert names and all(str(f) in str(p) for p in names), exc.value.problems

@@ -507,9 +507,11 @@ def _merge(base: Node, over: Node, section: str = "") -> Node:
     if not (isinstance(base, MappingNode) and isinstance(over, MappingNode)):
         return over
     merged = list(base.value)
+    mark = base
     if section in DEVICE_COMMON_KEYS:
         new_driver, old_driver = _driver_of(over), _driver_of(base)
         if new_driver is not None and new_driver != old_driver:
+            mark = over  # a key the new backend misses is the file choosing it's to add
             both = BACKEND_KEYS.get(section, {})
             keep = DEVICE_COMMON_KEYS[section] | (
                 both.get(new_driver, frozenset()) & both.get(old_driver or "", frozenset()))
@@ -522,7 +524,7 @@ def _merge(base: Node, over: Node, section: str = "") -> Node:
                 break
         else:
             merged.append((k, v))
-    return MappingNode(base.tag, merged, base.start_mark, base.end_mark)
+    return MappingNode(base.tag, merged, mark.start_mark, mark.end_mark)
 
 
 def compose_machine(path: Path, _depth: int = 0) -> Node:
