@@ -230,3 +230,20 @@ def test_a_missing_isobus_key_names_the_file_choosing_the_driver(tmp_path: Path)
         load_machine(f)
     names = [p for p in exc.value.problems if "vcu.name" in str(p)]
     assert names and all(str(f) in str(p) for p in names), exc.value.problems
+
+
+def test_gnss_speed_only_refuses_with_the_reason_named() -> None:
+    """vcu.speed_source: gnss on a single-antenna receiver: no engage, and the refusal
+    says why (no direction selector on a steer-ready tractor)."""
+    from pipeline.config.scenario import load_scenario
+    from pipeline.simulation.run import SimRun
+
+    from .conftest import ROOT
+
+    scen = load_scenario(ROOT / "config" / "scenarios" / "isobus" / "path-c.yaml",
+                         ["drive.distance_m=6", "machine.vcu.speed_source=gnss"])
+    run = SimRun(scen)
+    res = run.run()
+    assert res["engaged_share"] == 0.0
+    msgs = [m for _, code, m in run.ticks.messages if code == "direction_unknown"]
+    assert msgs and "second antenna" in msgs[0]

@@ -52,6 +52,10 @@ TRACK_WINDOW_S = 0.6  # s: out of the band this long (3 ticks after the first)
 SPEED_AGREE_TOL_MPS = 0.5
 SPEED_AGREE_REL = 0.25
 SPEED_DISAGREE_S = 1.0
+DIRECTION_UNKNOWN_ISOBUS = (
+    "direction of travel unknown: the tractor sends no speed with its direction "
+    "(machine selected or wheel-based speed; or vcu.speed_source is gnss) and the GNSS "
+    "receiver has no second antenna for a heading; no engage without a known direction")
 
 
 def _wrap_deg(a: float) -> float:
@@ -249,6 +253,11 @@ class Pipeline:
         else:
             disagree_since = None
 
+        # (ISOBUS: no direction selector; without the tractor's own speed and direction
+        # the direction comes from a second antenna only: say so when refusing)
+        direction_entry: tuple[tuple[str, str], ...] = ()
+        if self.check_tracking and direction is Direction.UNKNOWN and machine_v is None:
+            direction_entry = (("direction_unknown", DIRECTION_UNKNOWN_ISOBUS),)
         engaged_before = state.supervisor.state is SupervisorState.ENGAGED
         gmem, est = self.guide.update(state.guidance, inp, health, speed, now_ns,
                                       engaged=engaged_before)
@@ -343,7 +352,7 @@ class Pipeline:
             direction=direction,
             confirm_ticks=ENGAGE_CONFIRM_TICKS,
             foreign_command=vcu is not None and vcu.foreign_commands > 0,
-            guidance_entry=est.entry_blockers,
+            guidance_entry=est.entry_blockers + direction_entry,
             vcu_exit_code=vcu.exit_code if vcu is not None else 0,
             vcu_limit_status=vcu.limit_status if vcu is not None else 0,
             steering_faults=tuple(steering_faults),
