@@ -322,7 +322,8 @@ class IsobusVcuSettings(VcuCommon):
     name: IsobusName
     speed_source: Literal["machine", "gnss"] = param(
         "machine", doc="machine: machine selected speed, else wheel-based speed, when "
-        "fresh; GNSS otherwise")
+        "fresh; GNSS otherwise (the direction then only from a dual-antenna receiver: "
+        "with one antenna, no engage)")
     speed_max_age_s: float = param(0.3, gt=0, le=2, doc="an older speed message is not used")
 
 

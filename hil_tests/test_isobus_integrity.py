@@ -247,3 +247,18 @@ def test_gnss_speed_only_refuses_with_the_reason_named() -> None:
     assert res["engaged_share"] == 0.0
     msgs = [m for _, code, m in run.ticks.messages if code == "direction_unknown"]
     assert msgs and "second antenna" in msgs[0]
+
+
+def test_the_simulated_controller_falls_silent_after_losing_its_claim(rig: Rig) -> None:
+    rig.run(0.6, engage=True, angle=1.0)
+    lower = J.Name(identity_number=0, manufacturer_code=0, function=0, device_class=0,
+                   industry_group=0)
+    port = rig.sim.hub.port(lambda *_: None)
+    port.send_frame(J.can_id(6, J.PGN_ADDRESS_CLAIMED, rig.tecu.address), lower.to_bytes())
+    t = rig.clock.now_ns
+    rig.run(1.0, engage=True, angle=1.0)
+    assert rig.sent_by(J.NULL_ADDRESS, J.PGN_ADDRESS_CLAIMED, t - 1) or \
+        rig.tecu.claim.state is J.ClaimState.LOST
+    heard = [f for tn, f, _ in rig.frames if tn > t and f.source in (
+        rig.tecu.address, rig.m.vcu.tractor_address)]
+    assert heard == []  # no machine info, no speeds: silent
