@@ -262,3 +262,17 @@ def test_the_simulated_controller_falls_silent_after_losing_its_claim(rig: Rig) 
     heard = [f for tn, f, _ in rig.frames if tn > t and f.source in (
         rig.tecu.address, rig.m.vcu.tractor_address)]
     assert heard == []  # no machine info, no speeds: silent
+
+
+def test_a_file_switching_to_isobus_does_not_inherit_the_canopen_bus(tmp_path: Path) -> None:
+    from pipeline.config.loader import ConfigError
+
+    from .conftest import ROOT
+
+    f = tmp_path / "m.yaml"
+    f.write_text(f"extends: {ROOT / 'config/machines/jd7700-soybean.yaml'}\n"
+                 "vcu:\n  driver: isobus\n  name: {identity_number: 1, manufacturer_code: 1, "
+                 "function: 0x81, device_class: 0}\n")
+    with pytest.raises(ConfigError) as exc:
+        load_machine(f)
+    assert any("vcu.bus" in str(p) for p in exc.value.problems)

@@ -486,6 +486,9 @@ def _backend_keys() -> dict[str, dict[str, frozenset[str]]]:
 #: the keys of every backend (a key both the base's and the new backend have is kept
 #: when a file changes the driver: the mock VCU's gains from a CANopen machine's)
 BACKEND_KEYS = _backend_keys()
+#: never carried across a driver change, though both backends have them: the bus is
+#: the backend's own (ISOBUS on its own channel, not the CANopen VCU's)
+BACKEND_OWN_KEYS = frozenset({"bus"})
 
 
 def _driver_of(node: Node) -> str | None:
@@ -513,8 +516,9 @@ def _merge(base: Node, over: Node, section: str = "") -> Node:
         if new_driver is not None and new_driver != old_driver:
             mark = over  # a key the new backend misses is the file choosing it's to add
             both = BACKEND_KEYS.get(section, {})
-            keep = DEVICE_COMMON_KEYS[section] | (
+            keep = DEVICE_COMMON_KEYS[section] | ((
                 both.get(new_driver, frozenset()) & both.get(old_driver or "", frozenset()))
+                - BACKEND_OWN_KEYS)
             merged = [(k, v) for k, v in merged if k.value in keep]
     for k, v in over.value:
         for i, (bk, bv) in enumerate(merged):
