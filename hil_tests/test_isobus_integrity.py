@@ -276,3 +276,29 @@ def test_a_file_switching_to_isobus_does_not_inherit_the_canopen_bus(tmp_path: P
     with pytest.raises(ConfigError) as exc:
         load_machine(f)
     assert any("vcu.bus" in str(p) for p in exc.value.problems)
+
+
+def test_the_sign_by_hand_not_through_the_shared_conversion(rig: Rig) -> None:
+    """The host's and the controller's conversions both live in firmware_bridge/isobus.py;
+    here each side is checked against numbers written by hand (0.25 km^-1 per bit,
+    offset -8032, right positive; rowpilot's angles left positive)."""
+    import math
+
+    wheelbase = rig.m.vehicle.wheelbase_m
+    rig.run(0.6, engage=False)  # the claim (250 ms), then the controller's reset
+    rig.run(0.5, engage=True, angle=-4.0)  # wheels 4 deg to the right
+    _, data = rig.sent_by(rig.m.vcu.address, J.PGN_GUIDANCE_SYSTEM_COMMAND)[-1]
+    km = int.from_bytes(data[0:2], "little") * 0.25 - 8032.0
+    assert km == pytest.approx(1000.0 * math.tan(math.radians(4.0)) / wheelbase, abs=0.25)
+    # the controller, given +40 km^-1 by raw bytes, turns its wheels right by atan(0.04 L)
+    raw = round((40.0 + 8032.0) / 0.25)
+    frame = raw.to_bytes(2, "little") + bytes([0xFD]) + b"\xff" * 5
+    stranger = rig.sim.hub.port(lambda *_: None)
+    for _ in range(30):
+        stranger.send_frame(J.can_id(3, J.PGN_GUIDANCE_SYSTEM_COMMAND, rig.m.vcu.address,
+                                     rig.tecu.address), frame)
+        for _ in range(10):
+            rig.clock.advance(0.01)
+    assert rig.tecu.steering
+    want = -math.degrees(math.atan(0.040 * rig.tecu.p.wheelbase_m))
+    assert rig.sim.angle_deg == pytest.approx(want, abs=0.1)
