@@ -58,6 +58,50 @@ DIRECTION_UNKNOWN_ISOBUS = (
     "receiver has no second antenna for a heading; no engage without a known direction")
 
 
+def _speed_against_gnss(machine_v: float, gnss_v: float | None, since_ns: int | None,
+                        now_ns: int, max_speed_mps: float
+                        ) -> tuple[list[tuple[str, str]], int | None]:
+    """The tractor's speed (m/s, signed) against a fresh GNSS speed (None: none fresh):
+    the faults (a lasting disagreement, an overspeed only GNSS sees) and since when
+    they disagree (ns, None: they agree)."""
+    if gnss_v is None:
+        return [], None
+    faults: list[tuple[str, str]] = []
+    gm, mm = abs(gnss_v), abs(machine_v)
+    tol = max(SPEED_AGREE_TOL_MPS, SPEED_AGREE_REL * max(gm, mm))
+    since = None
+    if abs(gm - mm) > tol:
+        since = now_ns if since_ns is None else since_ns
+        if (now_ns - since) / NS_PER_S >= SPEED_DISAGREE_S:
+            faults.append(("speed_disagree", f"tractor speed {mm:.2f} m/s, GNSS {gm:.2f} m/s "
+                                             f"for {(now_ns - since) / NS_PER_S:.1f} s"))
+    if gm > max_speed_mps and gm > mm:
+        faults.append(("overspeed", f"speed {gm:.2f} m/s (GNSS; the tractor says {mm:.2f})"))
+    return faults, since
+
+
+def _tracking(a0_deg: float, a1_deg: float, actual_deg: float, limited: bool,
+              max_rate_deg_s: float, since_ns: int | None, now_ns: int
+              ) -> tuple[tuple[str, str] | None, int | None]:
+    """Whether the wheel (deg) lies between the last two commands (``a0``, ``a1``;
+    ``limited``: the controller says it stops short, on the same side), within the
+    tolerance: the fault once out of the band for the window, and since when it is
+    out (ns, None: within)."""
+    lo, hi = min(a0_deg, a1_deg), max(a0_deg, a1_deg)
+    if limited:
+        lo, hi = min(lo, 0.0), max(hi, 0.0)
+    tol = TRACK_TOLERANCE_DEG + max_rate_deg_s * TRACK_LAG_S
+    if max(lo - actual_deg, actual_deg - hi, 0.0) <= tol:
+        return None, None
+    since = now_ns if since_ns is None else since_ns
+    if (now_ns - since) / NS_PER_S < TRACK_WINDOW_S:
+        return None, since
+    return ("tecu_not_following",
+            f"the steering controller does not follow the command: wheel {actual_deg:+.1f} "
+            f"deg, commanded {a1_deg:+.1f} deg (tolerance {tol:.1f} deg) for "
+            f"{(now_ns - since) / NS_PER_S:.1f} s"), since
+
+
 def _wrap_deg(a: float) -> float:
     """``a`` in [-180, 180] (deg), exactly: IEEE remainder, no rounding."""
     return math.remainder(a, 360.0)
@@ -230,28 +274,14 @@ class Pipeline:
         # reports one: no receiver latency, and its sign is the machine's direction;
         # checked against a fresh GNSS speed (a capped or forged one hides an overspeed)
         machine_v = vcu.machine_speed_mps if (vcu_alive and vcu is not None) else None
-        disagree_since = state.speed_disagree_since_ns
+        disagree_since = None
         if machine_v is not None and math.isfinite(machine_v):
-            if speed is not None and health.gnss.alive:
-                gm, mm = abs(speed), abs(machine_v)
-                tol = max(SPEED_AGREE_TOL_MPS, SPEED_AGREE_REL * max(gm, mm))
-                if abs(gm - mm) > tol:
-                    disagree_since = now_ns if disagree_since is None else disagree_since
-                    if (now_ns - disagree_since) / NS_PER_S >= SPEED_DISAGREE_S:
-                        steering_faults.append((
-                            "speed_disagree",
-                            f"tractor speed {mm:.2f} m/s, GNSS {gm:.2f} m/s for "
-                            f"{(now_ns - disagree_since) / NS_PER_S:.1f} s"))
-                else:
-                    disagree_since = None
-                if gm > m.vehicle.max_engage_speed_mps and gm > mm:
-                    steering_faults.append(("overspeed", f"speed {gm:.2f} m/s (GNSS; the "
-                                                         f"tractor says {mm:.2f})"))
-            else:
-                disagree_since = None
+            gnss_v = speed if health.gnss.alive else None
+            faults, disagree_since = _speed_against_gnss(
+                machine_v, gnss_v, state.speed_disagree_since_ns, now_ns,
+                m.vehicle.max_engage_speed_mps)
+            steering_faults += faults
             speed = machine_v
-        else:
-            disagree_since = None
 
         # (ISOBUS: no direction selector; without the tractor's own speed and direction
         # the direction comes from a second antenna only: say so when refusing)
@@ -300,24 +330,14 @@ class Pipeline:
         track_since = None
         if (self.check_tracking and engaged_before and state.last_command.engage
                 and state.prior_command.engage and was_ok and inp.was is not None):
-            a0 = state.prior_command.target_angle_deg
-            a1 = state.last_command.target_angle_deg
-            lo, hi = min(a0, a1), max(a0, a1)
-            if vcu is not None and vcu.limit_status in (isobus.LimitStatus.LIMITED_HIGH,
-                                                        isobus.LimitStatus.LIMITED_LOW):
-                lo, hi = min(lo, 0.0), max(hi, 0.0)  # limited: short of it, same side
-            tol = TRACK_TOLERANCE_DEG + m.vehicle.max_wheel_rate_deg_s * TRACK_LAG_S
-            actual = inp.was.angle_deg
-            err = max(lo - actual, actual - hi, 0.0)
-            if err > tol:
-                track_since = state.track_bad_since_ns
-                track_since = now_ns if track_since is None else track_since
-                if (now_ns - track_since) / NS_PER_S >= TRACK_WINDOW_S:
-                    steering_faults.append((
-                        "tecu_not_following",
-                        f"the steering controller does not follow the command: wheel "
-                        f"{actual:+.1f} deg, commanded {a1:+.1f} deg (tolerance {tol:.1f} "
-                        f"deg) for {(now_ns - track_since) / NS_PER_S:.1f} s"))
+            limited = vcu is not None and vcu.limit_status in (
+                isobus.LimitStatus.LIMITED_HIGH, isobus.LimitStatus.LIMITED_LOW)
+            fault, track_since = _tracking(
+                state.prior_command.target_angle_deg, state.last_command.target_angle_deg,
+                inp.was.angle_deg, limited, m.vehicle.max_wheel_rate_deg_s,
+                state.track_bad_since_ns, now_ns)
+            if fault is not None:
+                steering_faults.append(fault)
         off_line = ""
         if est.ok and est.lateral_offset_m is not None \
                 and abs(est.lateral_offset_m) > sf.max_offset_m:

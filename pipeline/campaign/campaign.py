@@ -16,8 +16,9 @@ The output folder::
 from __future__ import annotations
 
 import contextlib
+import io
 import json
-import os
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,7 +27,14 @@ from typing import Any
 import yaml
 from yaml.nodes import MappingNode, ScalarNode, SequenceNode
 
-from pipeline.campaign.engine import Engine, RunResult, RunTask, make_task, run_all
+from pipeline.campaign.engine import (
+    Engine,
+    RunResult,
+    RunTask,
+    deterministic,
+    make_task,
+    run_all,
+)
 from pipeline.campaign.progress import Progress
 from pipeline.campaign.report import rank_worst, write_file, write_report
 from pipeline.campaign.spec import Campaign, Draw, draw
@@ -188,8 +196,6 @@ def run_campaign(camp: Campaign, engine: Engine, out: Path, runs: int | None = N
     """Draw, run, judge, keep and report; returns every run's record.
 
     ``only`` runs just those indices (a failure re-run by hand, a test)."""
-    import time
-
     say = log or (lambda s: None)
     n = runs if runs is not None else camp.config.runs
     s = seed if seed is not None else camp.config.seed
@@ -217,7 +223,7 @@ def run_campaign(camp: Campaign, engine: Engine, out: Path, runs: int | None = N
             break
     if problems:  # the spec is wrong, not the guidance: nothing runs
         raise ConfigError(problems)
-    prog = progress or Progress(len(indices), stream=open(os.devnull, "w"))  # noqa: SIM115
+    prog = progress or Progress(len(indices), stream=io.StringIO())  # nobody watching
     records: dict[int, RunRecord] = {}
 
     def on_result(r: RunResult) -> None:
@@ -252,10 +258,8 @@ def run_campaign(camp: Campaign, engine: Engine, out: Path, runs: int | None = N
             rec = records[r.index]
             rec.kept = keep[r.index]
             again = judge(camp, rec.draw, r)
-            first = {k: v for k, v in (rec.metrics or {}).items()
-                     if k not in ("wall_s", "realtime_factor")}
-            second = {k: v for k, v in (again.metrics or {}).items()
-                      if k not in ("wall_s", "realtime_factor")}
+            first = deterministic(rec.metrics or {})
+            second = deterministic(again.metrics or {})
             # a run that did not finish the first time (lost with its worker) has
             # nothing to compare with
             rec.reproduced = (None if rec.error is not None

@@ -65,9 +65,12 @@ class RunResult:
 
     def deterministic(self) -> dict[str, Any] | None:
         """The metrics without the timing (what must agree wherever the run ran)."""
-        if self.metrics is None:
-            return None
-        return {k: v for k, v in self.metrics.items() if k not in TIMING_KEYS}
+        return None if self.metrics is None else deterministic(self.metrics)
+
+
+def deterministic(metrics: dict[str, Any]) -> dict[str, Any]:
+    """A run's metrics without those of the machine it ran on (its timing)."""
+    return {k: v for k, v in metrics.items() if k not in TIMING_KEYS}
 
 
 def _paths(obj: Any) -> Iterator[Path]:

@@ -488,9 +488,9 @@ def load_campaign(path: Path) -> Campaign:
             problems.append(ConfigProblem(file, line, f"scenarios[{i}]", f"{sc}: no such file"))
             continue
         # the extremes of every distribution, so a value out of a key's range shows here
-        for probe in _probes(camp):
+        for probe in _probes(camp, sc):
             try:
-                load_scenario(sc, probe.overrides(sc))
+                load_scenario(sc, probe.overrides())
             except ConfigError as exc:
                 problems += [camp.locate(i, p, f"{sc.name} with {probe.label}")
                              for p in exc.problems]
@@ -522,10 +522,9 @@ class Draw:
     def drawn_faults(self) -> tuple[dict[str, str], ...]:
         return self.faults[self.base_faults:]
 
-    def overrides(self, scenario: Path | None = None) -> list[str]:
+    def overrides(self) -> list[str]:
         """``--set`` items for the scenario: the spec's fixed keys, the drawn keys,
         and the faults (appended to the scenario's own)."""
-        del scenario
         out = [*self.fixed, *(f"{k}={v}" for k, v in self.values.items())]
         if self.faults:
             out.append("faults=[" + ", ".join(
@@ -575,17 +574,6 @@ def _short(v: str) -> str:
     return v
 
 
-@dataclass(frozen=True)
-class _Probe:
-    values: dict[str, str]
-    faults: tuple[dict[str, str], ...]
-    fixed: tuple[str, ...]
-    label: str
-
-    def overrides(self, scenario: Path) -> list[str]:
-        return Draw(0, scenario, self.values, self.faults, self.fixed).overrides()
-
-
 def _extremes(d: Dist) -> list[str]:
     if isinstance(d, Choice):
         return list(d.values)
@@ -600,7 +588,7 @@ def _extremes(d: Dist) -> list[str]:
     return [yaml_float(d.low), yaml_float(d.high)]
 
 
-def _probes(camp: Campaign) -> list[_Probe]:
+def _probes(camp: Campaign, scenario: Path) -> list[Draw]:
     """A few drawn-like settings at the ends of every range (every choice value in
     turn), with every fault: what a scenario must accept."""
     cfg = camp.config
@@ -619,6 +607,6 @@ def _probes(camp: Campaign) -> list[_Probe]:
     out = []
     for j in range(n):
         vals = {k: v[j % len(v)] for k, v in options}
-        out.append(_Probe(vals, faults_by_probe[j], cfg.set,
-                          ", ".join(f"{k}={v}" for k, v in vals.items()) or "fixed keys"))
+        out.append(Draw(0, scenario, vals, faults_by_probe[j], cfg.set,
+                        ", ".join(f"{k}={v}" for k, v in vals.items()) or "fixed keys"))
     return out

@@ -263,14 +263,16 @@ class Outcome:
 
 def judge(case: Case, r: dict[str, Any]) -> str | None:
     """Why one measured reaction fails its row (None: it passes)."""
-    if r["reaction"] not in case.expect:
-        return f"reaction {r['reaction']!r}, expected {'/'.join(case.expect)}"
-    t = r["reaction_s"]
+    reaction = r.get("reaction")
+    if reaction not in case.expect:
+        return f"reaction {reaction!r}, expected {'/'.join(case.expect)}"
+    t = r.get("reaction_s")
     if case.deadline_s == SAME_TICK:
-        if t is None or t > r["first_tick_s"] + 1e-9:
-            return f"reaction after {t} s, not the first tick ({r['first_tick_s']} s)"
+        first = r.get("first_tick_s")  # absent: no tick after the onset (the run ended)
+        if t is None or first is None or t > first + 1e-9:
+            return f"reaction after {t} s, not the first tick ({first} s)"
         return None
-    if r["reaction"] in UNTIMED:
+    if reaction in UNTIMED:
         return None
     if case.name == "was_stuck":
         err = r.get("wheel_error_at_fault_deg")
@@ -279,9 +281,11 @@ def judge(case: Case, r: dict[str, Any]) -> str | None:
         return None
     if case.deadline_s is not None and (t is None or t > case.deadline_s + 1e-9):
         return f"reaction after {t} s, deadline {case.deadline_s} s"
-    if r.get("kind") == "ntrip_outage" and r["reaction"] == "mode_vision":
+    if r.get("kind") == "ntrip_outage" and reaction == "mode_vision":
         # back to fused only once RTK fixed held for the hysteresis, and not much later
-        back, hold = r.get("fused_again_s"), r["fixed_hold_s"]
+        back, hold = r.get("fused_again_s"), r.get("fixed_hold_s")
+        if hold is None:
+            return "reaction not measured (the run ended before the corrections came back)"
         if back is None or not hold <= back <= hold + NTRIP_REFIX_SLACK_S:
             return (f"fused again {back} s after the corrections came back, expected "
                     f"{hold}-{hold + NTRIP_REFIX_SLACK_S} s")
@@ -303,12 +307,7 @@ def judge_reaction(r: dict[str, Any]) -> str | None:
     cases = [c for c in CASES if c.faults[-1]["kind"] == r.get("kind")]
     if not cases:
         return f"no row of the fault table for {r.get('kind')!r}"
-    problems = []
-    for c in cases:
-        try:
-            problems.append(judge(c, r))
-        except KeyError as exc:  # the run ended before the reaction could be measured
-            problems.append(f"reaction not measured ({exc} missing)")
+    problems = [judge(c, r) for c in cases]
     return None if any(p is None for p in problems) else problems[0]
 
 
@@ -332,11 +331,7 @@ def outcome(case: Case, seed: int, res: dict[str, Any] | None, error: str | None
     if case.row == "NaN or out-of-range command" and not res.get("commands_finite", True):
         return Outcome(case, seed, r["reaction"], r["reaction_s"], r,
                        "a non-finite command reached the VCU")
-    try:
-        problem = judge(case, r)
-    except KeyError as exc:
-        problem = f"reaction not measured ({exc} missing)"
-    return Outcome(case, seed, r.get("reaction"), r.get("reaction_s"), r, problem)
+    return Outcome(case, seed, r.get("reaction"), r.get("reaction_s"), r, judge(case, r))
 
 
 def sweep(seeds: Sequence[int], cases: Sequence[int] | None = None, jobs: int | None = None,
