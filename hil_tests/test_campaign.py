@@ -323,22 +323,37 @@ def _processes() -> list[tuple[int, int, bytes]]:
     return out
 
 
+def _alive(pid: int) -> bool:
+    """Running, not a zombie left by a pool that has ended."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
 @pytest.mark.slow
 def test_a_local_worker_killed_mid_run_is_retried(tmp_path: Path) -> None:
-    scen = load_scenario(BASE, ["drive.distance_m=25"])
+    scen = load_scenario(BASE, ["drive.distance_m=150"])  # runs of seconds, not less
     tasks = [make_task(i, scen) for i in range(3)]
     eng = LocalEngine(2)
     killed: list[int] = []
 
+    before = {pid for pid, _, _ in _processes()}  # earlier tests' exiting workers too
+
+    def workers() -> list[int]:
+        return [pid for pid, ppid, cmd in _processes() if ppid == os.getpid()
+                and b"spawn_main" in cmd and pid not in before and _alive(pid)]
+
     def killer() -> None:
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and not killed:
-            kids = [pid for pid, ppid, cmd in _processes()
-                    if ppid == os.getpid() and b"spawn_main" in cmd]
-            if kids:
-                time.sleep(3.0)  # into its first run
-                os.kill(kids[0], signal.SIGKILL)
-                killed.append(kids[0])
+            if workers():
+                time.sleep(2.0)  # into its first run
+                live = workers()
+                if live:
+                    os.kill(live[0], signal.SIGKILL)
+                    killed.append(live[0])
             time.sleep(0.2)
 
     th = threading.Thread(target=killer, daemon=True)
