@@ -1,14 +1,15 @@
-"""Closed-loop simulator speed: the default camera (the wavefront renderer casting only
-the rays perception reads) against the previous (column) renderer, in the same run, on
-the 001 paths A-D at each scenario's own speed.
+"""Closed-loop simulator speed: today's defaults against the renderer the issue started
+from and against the previous default, in the same run, on the 001 paths A-D at each
+scenario's own speed.
 
-Three variants: ``old`` (the column renderer, every pixel, the receiver on a pty),
-``wavefront`` (the wavefront renderer, every pixel: ``sim.camera_view: all``, and the
-pty), ``new`` (the defaults faster than real time: wavefront, ``sim.camera_view:
-perception``, ``sim.gnss_link: direct``, the receiver's bytes handed to the driver's
-parser without the pty and its reader thread). Everything else is today's in all three
-(the simulated receiver's faster NMEA, the CAN hub's own queues, the field built once
-per spec and seed). Each path runs ``--runs`` times with each,
+Three variants: ``old`` (the column renderer, every pixel, rays through 2 x 2 pixel
+blocks, the receiver on a pty), ``2x2`` (the previous default faster than real time:
+the wavefront renderer casting only the rays perception reads, ``sim.camera_view:
+perception``, the receiver's bytes handed to the driver's parser without the pty,
+``sim.gnss_link: direct``, 2 x 2 blocks each at its ray's depth), ``new`` (today's
+defaults: as ``2x2`` with ``sim.render_scale: auto`` and ``sim.render_blocks: auto``,
+at 640x400 rays through 4 x 4 blocks, each pixel on the disparity's slope through its ray).
+Everything else is today's in all three. Each path runs ``--runs`` times with each,
 interleaved so all see the same machine load; medians. The real-time factor is
 ``rowpilot sim``'s (simulated seconds over the wall clock of the service's run, the
 field built before), and, next to it, over the process's CPU time in the service's
@@ -24,10 +25,11 @@ render (march and disparity pass), the VCU firmware's inner loop, the simulated
 receiver's NMEA (and the wait for the driver to parse it), the service's step,
 the physics, the rest; and what a run costs around it (CPU s): its setup with the
 field built and with the field already built in the process, and its metrics. Then
-how far the new camera's frames are from the old ones on the pixels perception reads
-(frames along each path: of the pixels it reads in both, those within 1/8 px and the
-mean absolute difference; the share it reads in only one), and, with ``--speeds``,
-each path's closed-loop result with each variant at those speeds.
+how far each variant's frames are from every pixel's own ray on the pixels perception
+reads (frames along each path, noise off: of the pixels it reads in both, the mean and
+99th percentile difference; the share it reads in only one), and, with ``--speeds``,
+each path's closed-loop result with each variant at those speeds
+(``bench/render_tolerance.py`` weighs such differences against the seeds' spread).
 
 With ``--camera-models FRAMES`` only the cost per frame of the two camera models
 (``sim.camera.model``: geometric, matched) on the same frames along each path::
@@ -72,20 +74,25 @@ from pipeline.simulation.run import SimRun, world_spec
 
 ROOT = Path(__file__).resolve().parents[1]
 PATHS = {k: ROOT / "config" / "scenarios" / f"path-{k}.yaml" for k in "abcd"}
-OLD, WAVE, NEW = "old", "wavefront", "new"
-#: name: (sim.renderer, sim.camera_view, sim.gnss_link)
-VARIANTS = {OLD: ("column", "all", "pty"), WAVE: ("wavefront", "all", "pty"),
-            NEW: ("wavefront", "perception", "direct")}
-SUBPX_TOL_RAW = 1  # 1/8 px in raw OAK-D subpixel units
+OLD, PREV, NEW = "old", "2x2", "new"
+#: name: the scenario keys it sets (the rest as the scenario has them)
+VARIANTS = {
+    OLD: ("sim.renderer=column", "sim.camera_view=all", "sim.gnss_link=pty",
+          "sim.render_scale=2", "sim.render_blocks=flat"),
+    PREV: ("sim.renderer=wavefront", "sim.camera_view=perception", "sim.gnss_link=direct",
+           "sim.render_scale=2", "sim.render_blocks=flat"),
+    NEW: ("sim.renderer=wavefront", "sim.camera_view=perception", "sim.gnss_link=direct",
+          "sim.render_scale=auto", "sim.render_blocks=auto"),
+}
 FRAMES_PER_PATH = 12  # frames compared per path, evenly along it
 PER_SIM_S = 50.0  # the breakdown is scaled to this many simulated seconds
-WALL_KEYS = {"wall_s", "realtime_factor", "cpu_s", "main_s"}  # differ run to run
 
 #: (label, module or class, attribute) timed for the breakdown
 TIMED: tuple[tuple[str, Any, str], ...] = (
     ("render: march", render, "_raycast"), ("render: march", render, "_wavefront"),
     ("render: disparity", render, "_disparity"),
     ("render: disparity", render, "_disparity_rows"),
+    ("render: disparity", render, "_disparity_sloped"),
     ("VCU firmware (100 Hz)", sim_vcu.SimulatedVcu, "_step"),
     ("GNSS NMEA + driver wait", sim_gnss.SimGnss, "_emit"),
     ("service step (perception, guidance, safety)", step.Pipeline, "step"),
@@ -121,9 +128,7 @@ def one_run(path: Path, variant: str, overrides: tuple[str, ...] = (),
             acc: dict[str, float] | None = None) -> dict[str, Any]:
     """One closed-loop run of a VARIANTS entry; adds ``cpu_s`` (process) and ``main_s``
     (main thread) during the service's run to ``rowpilot sim``'s result."""
-    renderer, view, link = VARIANTS[variant]
-    scen = load_scenario(path, [f"sim.renderer={renderer}", f"sim.camera_view={view}",
-                                f"sim.gnss_link={link}", *overrides])
+    scen = load_scenario(path, [*VARIANTS[variant], *overrides])
     cpu: dict[str, float] = {}
 
     def measured(run: SimRun) -> SimRun:
@@ -193,8 +198,8 @@ def speed_table(runs: int) -> None:
     print(f"real-time factor, {runs} runs per variant (medians), "
           f"NUMBA_NUM_THREADS={os.environ.get('NUMBA_NUM_THREADS')}, "
           f"cpus {sorted(os.sched_getaffinity(0))}")
-    for n, (r, view, link) in VARIANTS.items():
-        print(f"  {n:10} sim.renderer={r}, sim.camera_view={view}, sim.gnss_link={link}")
+    for n, keys in VARIANTS.items():
+        print(f"  {n:10} {', '.join(k.removeprefix('sim.') for k in keys)}")
     head = " ".join(f"{n + ' x':>11}" for n in names)
     w = 12 * len(names) - 1
     print(f"{'path':5} {'m/s':>4} {'sim s':>6} | {head} {'gain':>5} | "
@@ -252,10 +257,20 @@ def path_world(path: Path) -> tuple[Any, Any, Field, Any, Any]:
             calib.resolve(cam.calibration, cam.width_px, cam.height_px))
 
 
+#: the frames compared against every pixel's own ray: name, (render_scale, blocks, view)
+FRAME_VARIANTS = {"old": (2, "flat", False), "2x2": (2, "flat", True),
+                  "4x4 flat": (4, "flat", True), "new": (4, "sloped", True)}
+
+
 def frame_diffs() -> None:
-    print("\nframes, new against old, on the pixels perception reads (noise 0.05 px, "
-          "render_scale 2, as the scenarios)")
-    print(f"{'path':5} {'within 1/8 px':>14} {'mean |diff| px':>15} {'read in one':>12}")
+    """The frames of each variant against every pixel's own ray (the truth the blocks
+    approximate; no noise in either, so only the geometry differs), on the pixels
+    perception reads, along each path."""
+    print("\nframes against every pixel's own ray, on the pixels perception reads (noise "
+          "off): mean and p99 |disparity difference| px of the pixels read in both, and "
+          "the share read in only one")
+    names = list(FRAME_VARIANTS)
+    print(f"{'path':5} " + " ".join(f"{n:>26}" for n in names))
     for key, path in PATHS.items():
         scen, ws, fld, cam, cal = path_world(path)
         proj = build_detector(scen.machine, cal, warm=False).proj
@@ -264,43 +279,52 @@ def frame_diffs() -> None:
         flat = np.zeros(cal.width_px * cal.height_px, bool)
         flat[proj.candidates] = True
         cand = flat.reshape(cal.height_px, cal.width_px)
-        rs = {r: StereoRenderer(cal, cam.mount, noise_px=ws.camera_noise_px,
-                                min_disparity_px=cam.min_disparity_px, seed=ws.seed,
-                                render_scale=ws.render_scale, renderer=VARIANTS[r][0])
-              for r in (OLD, NEW)}
-        rs[NEW].set_view(*proj.row_reach())
-        within, mean_abs, one = [], [], []
+
+        def renderer(scale: int, blocks: str, view: bool, _cam: Any = cam, _ws: Any = ws,
+                     _cal: Any = cal, _proj: Any = proj) -> StereoRenderer:
+            r = StereoRenderer(_cal, _cam.mount, noise_px=0.0,
+                               min_disparity_px=_cam.min_disparity_px, seed=_ws.seed,
+                               render_scale=scale, blocks=blocks,
+                               renderer="wavefront" if view else "column")
+            if view:
+                r.set_view(*_proj.row_reach())
+            return r
+
+        truth = renderer(1, "flat", False)
+        rs = {n: renderer(*v) for n, v in FRAME_VARIANTS.items()}
+        got: dict[str, list[tuple[float, float, float]]] = {n: [] for n in names}
         for i, s in enumerate(np.linspace(2.0, ws.distance_m - 2.0, FRAMES_PER_PATH)):
             x, y, yaw = fld.path.point(float(s))
             pose = Pose(x, y, fld.ground_at(x, y), yaw)
-            a = rs[OLD].render(fld, pose, i).astype(np.int64)
-            b = rs[NEW].render(fld, pose, i).astype(np.int64)
-            ra, rb = ((f >= lo) & (f <= hi) & cand for f in (a, b))
-            both = ra & rb
-            d = np.abs(a - b)[both]
-            within.append(float((d <= SUBPX_TOL_RAW).mean()))
-            mean_abs.append(float(d.mean()) / render.SUBPX)
-            one.append(float((ra != rb).sum() / max(1, (ra | rb).sum())))
-        print(f"{key:5} {100 * np.mean(within):13.4f}% {np.mean(mean_abs):15.2e} "
-              f"{100 * np.mean(one):11.4f}%")
+            a = truth.render(fld, pose, i).astype(np.int64)
+            ra = (a >= lo) & (a <= hi) & cand
+            for n, r in rs.items():
+                b = r.render(fld, pose, i).astype(np.int64)
+                rb = (b >= lo) & (b <= hi) & cand
+                d = np.abs(a - b)[ra & rb] / render.SUBPX
+                got[n].append((float(d.mean()), float(np.percentile(d, 99)),
+                               float((ra != rb).sum() / max(1, (ra | rb).sum()))))
+        cells = []
+        for n in names:
+            m = np.mean(got[n], axis=0)
+            cells.append(f"{m[0]:8.4f} {m[1]:7.3f} {100 * m[2]:8.2f}%")
+        print(f"{key:5} " + " ".join(f"{c:>26}" for c in cells))
 
 
 def closed_loop(speeds: list[float]) -> None:
-    print("\nclosed loop, old against new, the vehicle on the path at the operator's engage "
-          "(drive.pose_at: engage): RMS lateral error m, plants run over, max |error| m, "
-          "share of ticks engaged (new); wavefront (every pixel): the same result as new?")
-    print(f"{'path':5} {'m/s':>4} | {'old rms':>9} {'new rms':>9} | {'old run over':>12} "
-          f"{'new run over':>12} | {'old max':>8} {'new max':>8} | {'engaged':>7} | "
-          f"{'wave same':>9}")
+    print("\nclosed loop, each variant, the vehicle on the path at the operator's engage "
+          "(drive.pose_at: engage): RMS lateral error mm, plants run over, max |error| mm; "
+          "bench/render_tolerance.py weighs the differences against the seeds' spread")
+    names = list(VARIANTS)
+    print(f"{'path':5} {'m/s':>4} | " + " | ".join(f"{n + ' rms, over, max':>21}"
+                                                    for n in names))
     for key, path in PATHS.items():
         for v in speeds:
             o = (f"drive.speed_mps={v}", "drive.pose_at=engage")
-            a, b, c = (one_run(path, n, o) for n in (OLD, NEW, WAVE))
-            same = all(b[k] == c[k] for k in b if k not in WALL_KEYS)
-            print(f"{key:5} {v:4.1f} | {a['rms_m']:9.5f} {b['rms_m']:9.5f} | "
-                  f"{a['plants_run_over']:12d} {b['plants_run_over']:12d} | "
-                  f"{a['max_abs_m']:8.4f} {b['max_abs_m']:8.4f} | {b['engaged_share']:7.3f} | "
-                  f"{'yes' if same else 'NO':>9}")
+            res = [one_run(path, n, o) for n in names]
+            print(f"{key:5} {v:4.1f} | " + " | ".join(
+                f"{1e3 * r['rms_m']:7.2f} {r['plants_run_over']:5d} {1e3 * r['max_abs_m']:7.2f}"
+                for r in res))
 
 
 CAMERA_MODELS_START_M = 10.0  # the first frame's distance along the path

@@ -45,9 +45,10 @@ import operator
 import re
 from collections import Counter
 from collections.abc import Iterator
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
+from drivers.frozen import evolve
 from drivers.samples import GnssFix
 
 KNOT_MPS = 1852.0 / 3600.0
@@ -144,17 +145,17 @@ def _digits(s: str) -> bool:
     return s.isascii() and s.isdigit()  # isdigit: at least one, and "" is not
 
 
+#: the grammar of :func:`_decimal` (ASCII digits only: ``\d`` would take others)
+_DECIMAL = re.compile(r"[0-9]+(?:\.[0-9]*)?|\.[0-9]+")
+_SIGNED_DECIMAL = re.compile(r"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)")
+
+
 def _decimal(s: str, signed: bool) -> bool:
     """The NMEA number grammar: an optional sign (only where the field allows a
     negative value), ASCII digits with at most one decimal point and a digit on at
     least one side of it. Nothing else: no blanks, ``_``, exponent, ``inf``,
     ``nan`` or hex, all of which Python's ``float()`` takes."""
-    if signed and s[:1] in ("+", "-"):
-        s = s[1:]
-    head, _, frac = s.partition(".")
-    if head == "" and frac == "":
-        return False
-    return all(part == "" or _digits(part) for part in (head, frac))
+    return (_SIGNED_DECIMAL if signed else _DECIMAL).fullmatch(s) is not None
 
 
 def _float(s: str, what: str, lo: float = -math.inf, hi: float = math.inf) -> float | None:
@@ -600,11 +601,11 @@ class FixAssembler:
         """The current epoch's fix with ``changes``: a new ``seq`` when anything
         changed, so that every distinct fix has its own (a consumer that checks
         "new" by seq, or records a sample once per seq, sees each version)."""
-        g = replace(f, **changes)
-        if g == f:
+        # unchanged as a dataclass compares its fields: the same object or equal
+        if all((v is (w := getattr(f, k))) or v == w for k, v in changes.items()):
             return f
         self.seq += 1
-        return replace(g, seq=self.seq)
+        return evolve(f, seq=self.seq, **changes)
 
     def _close_epoch(self) -> None:
         """The current epoch ends (a new one opens, or a no-fix without a time)."""

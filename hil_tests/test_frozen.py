@@ -8,7 +8,7 @@ from typing import ClassVar
 
 import pytest
 
-from pipeline.frozen import evolve
+from drivers.frozen import evolve
 from pipeline.guidance.rowlock import RowLock
 from pipeline.step import State
 

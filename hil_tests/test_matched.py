@@ -300,7 +300,8 @@ def test_the_scenarios_scenes_and_models_are_the_cameras() -> None:
     (["machine.camera.width_px=2560", "machine.camera.height_px=1600"], "camera.height_px",
      "OAK-D's stereo frame"),
     # the geometric renderer's half-resolution rays need an even frame
-    (["sim.camera.model=geometric", "machine.camera.width_px=641"], "camera.width_px",
+    (["sim.camera.model=geometric", "sim.render_scale=2", "machine.camera.width_px=641"],
+     "camera.width_px",
      "sim.render_scale"),
 ])
 def test_a_frame_the_simulated_camera_cannot_make_is_a_config_error(

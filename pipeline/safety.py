@@ -25,9 +25,9 @@ import enum
 import math
 from dataclasses import dataclass, field, replace
 
+from drivers.frozen import evolve
 from drivers.samples import Direction, VcuState
 from firmware_bridge import isobus
-from pipeline.frozen import evolve
 
 #: guidance reasons that are faults of their own name (not "no_guidance")
 GUIDANCE_FAULTS = frozenset({"row_lock_lost"})

@@ -12,12 +12,12 @@ import math
 from dataclasses import dataclass, field, replace
 
 from drivers.clock import NS_PER_S
+from drivers.frozen import evolve
 from drivers.samples import Direction, SteeringCommand, VcuState, all_finite
 from firmware_bridge import isobus
 from firmware_bridge.contract import ENGAGE_CONFIRM_TICKS
 from pipeline.config.machine import MachineConfig
 from pipeline.control import limit
-from pipeline.frozen import evolve
 from pipeline.guidance.core import GuidanceEstimate, GuidanceMemory, Guide, finite_estimate
 from pipeline.health import InputSpec, assess
 from pipeline.inputs import LINE_ACTIONS, Health, Inputs, OperatorRequest, Reply

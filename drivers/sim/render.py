@@ -56,6 +56,12 @@ STEP_CELLS = 1.5  # march step in height-grid cells (the hit is refined by a sec
 WAVEFRONT_MARGIN_STEPS = 0.5
 WAVEFRONT_BACKOFF_STEPS = 1.0
 RENDERERS = ("wavefront", "column")
+RENDER_SCALES = (1, 2, 4)  # the sides (px) of the pixel blocks a ray can be cast through
+#: a block's pixels: at its ray's disparity (flat) or on its slope (sloped, see the doc)
+BLOCKS = ("flat", "sloped")
+#: the steepest slope a sloped block keeps (px of disparity per px, across and down): a
+#: pixel is then within SLOPE_MAX_PX * (scale - 1) of its ray's disparity
+SLOPE_MAX_PX = 0.25
 #: a view's margin beyond the smallest disparity its reader keeps (px): its window's
 #: rounding and the quantisation's half step, with room to spare
 VIEW_MARGIN_PX = 0.25
@@ -336,6 +342,100 @@ def _disparity_rows_loop(zc: npt.NDArray[np.float32], scale: int, k_px_m: float,
 _disparity_rows = jit(_disparity_rows_loop)
 
 
+def _minmod(a: float, b: float) -> float:
+    """Of two slopes of one sign the one smaller in size; 0 when their signs differ."""
+    if a > 0.0 and b > 0.0:
+        return min(a, b)
+    if a < 0.0 and b < 0.0:
+        return max(a, b)
+    return 0.0
+
+
+_minmod_jit = jit_inline(_minmod)
+
+
+def _disparity_sloped_loop(zc: npt.NDArray[np.float32], scale: int, k_px_m: float,
+                           min_disp: float, noise: npt.NDArray[np.float32], offset: int,
+                           sigma_px: float, col0: npt.NDArray[np.int64],
+                           out: npt.NDArray[np.uint16]) -> None:
+    """As :func:`_disparity_rows_loop`, with each block's pixels on the disparity's
+    slope through its ray (sloped blocks): across and down, the smaller of the steps to
+    the neighbouring rays when both go the same way (minmod), 0 at a ridge, a trough,
+    next to a ray without a hit and past :data:`SLOPE_MAX_PX`. Exact on a plane (the
+    disparity of a plane is affine in the pixel); a pixel stays between its ray's
+    disparity and its neighbours'. The left-right check on the middle of each block
+    row."""
+    W = out.shape[1]
+    h = zc.shape[0]
+    w = zc.shape[1]
+    mask = noise.shape[0] - 1  # a power of two
+    half = 0.5 * (scale - 1)
+    inv = 1.0 / scale
+    ray_d = np.zeros((h, w))  # each ray's disparity (px), 0: no hit
+    for vz in range(h):
+        for ul in range(w):
+            z = zc[vz, ul]
+            if z > 0.0:
+                ray_d[vz, ul] = k_px_m / z
+    d = np.zeros(W)
+    sv_u = np.zeros(W)
+    ok = np.zeros(W, np.bool_)
+    for vz in range(h):
+        c0 = min(col0[vz], w)
+        if c0 == w:  # nothing cast in this row
+            for r in range(scale):
+                out[vz * scale + r, :] = 0
+            continue
+        reach = 1e18  # leftmost right-image column seen so far, scanning right to left
+        for ul in range(w - 1, c0 - 1, -1):
+            dd = ray_d[vz, ul]
+            su = 0.0
+            sv = 0.0
+            if dd > 0.0:
+                if 0 < ul < w - 1 and ray_d[vz, ul - 1] > 0.0 and ray_d[vz, ul + 1] > 0.0:
+                    su = _minmod_jit(ray_d[vz, ul + 1] - dd, dd - ray_d[vz, ul - 1]) * inv
+                if 0 < vz < h - 1 and ray_d[vz - 1, ul] > 0.0 and ray_d[vz + 1, ul] > 0.0:
+                    sv = _minmod_jit(ray_d[vz + 1, ul] - dd, dd - ray_d[vz - 1, ul]) * inv
+                if abs(su) > SLOPE_MAX_PX:
+                    su = 0.0
+                if abs(sv) > SLOPE_MAX_PX:
+                    sv = 0.0
+            for k in range(scale - 1, -1, -1):
+                u = ul * scale + k
+                ok[u] = False
+                sv_u[u] = sv
+                if dd <= 0.0:
+                    d[u] = 0.0
+                    continue
+                du = dd + su * (k - half)
+                d[u] = du
+                xr = u - du
+                if xr >= reach - 0.5:  # hidden from the right camera by something nearer
+                    continue
+                reach = min(reach, xr)
+                ok[u] = xr >= 0.0  # else outside the right camera's view
+        u0 = c0 * scale
+        for r in range(scale):
+            v = vz * scale + r
+            dv = r - half
+            for u in range(u0):
+                out[v, u] = 0
+            start = (offset + v * W) & mask
+            if start + W <= mask + 1:  # the row's noise is contiguous in the bank
+                for u in range(u0, W):
+                    dn = d[u] + sv_u[u] * dv + sigma_px * noise[start + u]
+                    q = np.int32(min(max(dn * SUBPX + 0.5, 0.0), RAW_MAX))
+                    out[v, u] = q if ok[u] and dn >= min_disp else 0
+            else:
+                for u in range(u0, W):
+                    dn = d[u] + sv_u[u] * dv + sigma_px * noise[(start + u) & mask]
+                    q = np.int32(min(max(dn * SUBPX + 0.5, 0.0), RAW_MAX))
+                    out[v, u] = q if ok[u] and dn >= min_disp else 0
+
+
+_disparity_sloped = jit(_disparity_sloped_loop)
+
+
 @dataclass(frozen=True)
 class Pose:
     """Vehicle pose in the world: position of the reference point (on the
@@ -359,13 +459,18 @@ class StereoRenderer:
 
     def __init__(self, cal: CameraCalibration, mount: Mount, max_range_m: float = 20.0,
                  noise_px: float = 0.05, min_disparity_px: float = 0.5, seed: int = 0,
-                 render_scale: int = 1, renderer: str = "wavefront") -> None:
-        if render_scale not in (1, 2) or (cal.width_px % render_scale
-                                          or cal.height_px % render_scale):
-            raise ValueError("render_scale must be 1 or 2 and divide the frame size")
+                 render_scale: int = 1, renderer: str = "wavefront",
+                 blocks: str = "flat") -> None:
+        if render_scale not in RENDER_SCALES or (cal.width_px % render_scale
+                                                 or cal.height_px % render_scale):
+            raise ValueError("render_scale must be 1, 2 or 4 and divide the frame size")
+        if blocks not in BLOCKS:
+            raise ValueError(f"blocks must be one of {', '.join(BLOCKS)}")
         if renderer not in RENDERERS:
             raise ValueError(f"renderer must be one of {', '.join(RENDERERS)}")
         self.renderer = renderer
+        #: each block's pixels on the disparity's slope (wavefront renderer, scale > 1)
+        self.sloped = blocks == "sloped" and render_scale > 1 and renderer == "wavefront"
         #: pixel rows above this one are not rendered (0: invalid); see ``sim.camera_rows``
         self.first_row_px = 0
         self.cal = cal
@@ -406,6 +511,8 @@ class StereoRenderer:
             raise ValueError(f"a view needs {H} finite values per pixel row")
         read = (first < W) & (zmax > 0.0)
         margin = VIEW_MARGIN_PX + self.noise_px * float(np.abs(self.noise).max())
+        if self.sloped:  # a block's pixel can be this much nearer than its ray
+            margin += SLOPE_MAX_PX * (s - 1)
         with np.errstate(divide="ignore"):
             d_far = self.k_px_m / np.where(read, zmax, 1.0) - margin
             far = np.where(d_far > 0.0, self.k_px_m / np.where(d_far > 0.0, d_far, 1.0),
@@ -463,7 +570,9 @@ class StereoRenderer:
         offset = int(frame_index * 104729) % self.noise.shape[0]
         args = (zc, self.scale, self.k_px_m, self.min_disparity_px, self.noise, offset,
                 self.noise_px)
-        if self.renderer == "wavefront":
+        if self.sloped:
+            _disparity_sloped(*args, self._view_cols(), out)
+        elif self.renderer == "wavefront":
             _disparity_rows(*args, self._view_cols(), out)
         else:
             _disparity(*args, out)

@@ -80,6 +80,7 @@ class WorldSpec:
     accel_mps2: float
     render_scale: int
     camera_noise_px: float
+    render_blocks: str
     gnss_rtk_sigma_m: float
     gnss_dual_antenna: bool
     slip_per_roll: float
@@ -160,7 +161,7 @@ class World:
         self.renderer = StereoRenderer(cal, self.camera_mount, noise_px=spec.camera_noise_px,
                                        min_disparity_px=min_disparity_px, seed=spec.seed,
                                        render_scale=spec.render_scale,
-                                       renderer=spec.renderer)
+                                       renderer=spec.renderer, blocks=spec.render_blocks)
         self._mount_t = self.renderer.t_mount.copy()  # camera_shift moves it from here
         if spec.camera_model not in CAMERA_MODELS:
             raise ValueError(f"camera model must be one of {', '.join(CAMERA_MODELS)}")

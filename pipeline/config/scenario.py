@@ -217,7 +217,18 @@ class SimCameraConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class SimConfig:
-    render_scale: int = param(2, ge=1, le=2, doc="2: rays at half resolution (4x faster)")
+    render_scale: Literal["auto", 1, 2, 4] = param(
+        "auto", doc="the geometric camera's rays go through blocks of this many pixels a "
+        "side (each block takes its ray's depth; noise and the left-right check stay per "
+        "pixel). auto (default): the coarsest of 4, 2, 1 that divides the frame and "
+        "leaves at least 160 x 100 rays (4 at 640x400, 2 at 320x200): within the "
+        "simulator's tolerance, bench/render_tolerance.py")
+    render_blocks: Literal["auto", "flat", "sloped"] = param(
+        "auto", doc="a block's pixels: flat (at its ray's disparity) or sloped (on the "
+        "disparity's slope through its ray, from the neighbouring rays; exact on a plane). "
+        "auto (default): sloped with 4 x 4 blocks, flat with smaller ones. "
+        "bench/render_tolerance.py: 4 x 4 flat is outside the simulator's tolerance, "
+        "4 x 4 sloped and 2 x 2 flat within")
     renderer: Literal["wavefront", "column"] = param(
         "wavefront", doc="the camera's ray caster: wavefront (default, serial, the same bits "
         "everywhere) or column (the previous one, for comparisons; drivers/sim/render.py)")
@@ -344,6 +355,34 @@ def load_scenario(path: Path, overrides: list[str] | None = None) -> Scenario:
     return Scenario(scen, machine, path)
 
 
+#: ``sim.render_scale: auto``: the blocks the rays go through, coarsest first, and the
+#: fewest rays a frame keeps across and down
+AUTO_RENDER_SCALES = (4, 2, 1)
+AUTO_MIN_RAYS = (160, 100)
+
+
+def render_scale(setting: str | int, width_px: int, height_px: int) -> int:
+    """The side of the pixel blocks the simulated camera casts a ray through (px) for
+    ``sim.render_scale`` and the frame size: a number as it is; ``auto`` the coarsest
+    of :data:`AUTO_RENDER_SCALES` that divides the frame and leaves at least
+    :data:`AUTO_MIN_RAYS` rays across and down."""
+    if setting != "auto":
+        return int(setting)
+    for k in AUTO_RENDER_SCALES:
+        if (width_px % k == 0 and height_px % k == 0 and width_px // k >= AUTO_MIN_RAYS[0]
+                and height_px // k >= AUTO_MIN_RAYS[1]):
+            return k
+    return 1
+
+
+def render_blocks(setting: str, scale: int) -> str:
+    """How the simulated camera fills a ray's block (flat, sloped) for
+    ``sim.render_blocks`` and the block side ``scale`` (px)."""
+    if setting != "auto":
+        return setting
+    return "sloped" if scale >= 4 else "flat"
+
+
 def camera_problems(scen: ScenarioConfig, machine: MachineConfig, msrc: Source
                     ) -> list[ConfigProblem]:
     """The simulated camera against the machine's frame (located in the machine file):
@@ -351,10 +390,11 @@ def camera_problems(scen: ScenarioConfig, machine: MachineConfig, msrc: Source
     frame wider than its search range and no larger than the OAK-D's."""
     cam, sim = machine.camera, scen.sim
     out: list[ConfigProblem] = []
+    scale = render_scale(sim.render_scale, cam.width_px, cam.height_px)
     for key, size in (("width_px", cam.width_px), ("height_px", cam.height_px)):
-        if size % sim.render_scale:
+        if size % scale:
             out.append(msrc.problem(f"camera.{key}", f"{size} px is not a multiple of the "
-                                    f"scenario's sim.render_scale ({sim.render_scale})"))
+                                    f"scenario's sim.render_scale ({scale})"))
     if sim.camera.model == "matched":
         from drivers.sim.matched import MatcherSettings, frame_problems
 

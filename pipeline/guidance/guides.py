@@ -24,10 +24,10 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from drivers.frozen import evolve
 from pipeline import control
 from pipeline.config.loader import read_regular
 from pipeline.config.machine import MIN_AB_LENGTH_M, GeoPoint, MachineConfig, ground_distance_m
-from pipeline.frozen import evolve
 from pipeline.guidance import fusion, rowlock
 from pipeline.guidance.core import GuidanceEstimate, GuidanceMemory, finite_estimate
 from pipeline.guidance.lines import LocalFrame, Polyline, build_line

@@ -44,9 +44,9 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from drivers.frozen import evolve
 from pipeline import control
 from pipeline.config.machine import MachineConfig, RowLockConfig, VehicleConfig
-from pipeline.frozen import evolve
 
 APPROACH_SAMPLES = 33  # points along a candidate approach checked for the tyres
 APPROACH_CANDIDATES = 24  # approach lengths tried, geometric from acquire_min_m to _max_m

@@ -15,7 +15,7 @@ import math
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
-from pipeline.frozen import evolve
+from drivers.frozen import evolve
 from pipeline.guidance.core import GuidanceMemory
 from pipeline.guidance.rowlock import Approach, RowLock
 from pipeline.perception.detector import Detector

@@ -44,7 +44,7 @@ from drivers.sim.vcu import SimulatedVcu
 from drivers.sim.world import World, WorldSpec
 from pipeline.app import build_devices, build_guide
 from pipeline.config.machine import GeoPoint, LineConfig, MachineConfig, RecordingConfig
-from pipeline.config.scenario import Scenario, load_scenario
+from pipeline.config.scenario import Scenario, load_scenario, render_blocks, render_scale
 from pipeline.guidance.core import GuidanceEstimate, GuidanceMemory
 from pipeline.guidance.guides import saved_line_names, saved_lines_of
 from pipeline.guidance.lines import write_path_csv
@@ -143,9 +143,12 @@ def world_spec(scen: Scenario) -> WorldSpec:
         edge_offset_m=f.edge_offset_m, uncut_side=f.uncut_side)
     d = sc.drive
     s = sc.sim
+    scale = render_scale(s.render_scale, scen.machine.camera.width_px,
+                         scen.machine.camera.height_px)
     return WorldSpec(field=fs, seed=sc.seed, speed_mps=d.speed_mps, distance_m=d.distance_m,
                      start_offset_m=d.start_offset_m, start_heading_deg=d.start_heading_deg,
-                     accel_mps2=d.accel_mps2, render_scale=s.render_scale,
+                     accel_mps2=d.accel_mps2, render_scale=scale,
+                     render_blocks=render_blocks(s.render_blocks, scale),
                      camera_noise_px=s.camera_noise_px, gnss_rtk_sigma_m=s.gnss_rtk_sigma_m,
                      gnss_dual_antenna=s.gnss_dual_antenna,
                      gnss_correction_timeout_s=s.gnss_correction_timeout_s,
