@@ -27,12 +27,12 @@ from drivers.samples import DepthFrame, DepthUnit
 from drivers.sim.matched import SCENES, MatchedCamera, MatcherSettings
 from drivers.sim.render import Pose, StereoRenderer
 from hil_tests.scenes import TRACTOR, calibration, field, line_in_vehicle, machine
+from pipeline.config.scenario import render_blocks, render_scale
 from pipeline.perception.rows import RowDetector
 
 POSE_SEED = 5
 FIRST_X_M, STEP_X_M = 8.0, 1.3  # the frames' positions along the field
 MAX_OFFSET_M, MAX_YAW_DEG = 0.2, 3.0
-GEOMETRIC_SCALE = 2  # the scenarios' sim.render_scale
 
 
 def main() -> None:
@@ -47,7 +47,9 @@ def main() -> None:
     rng = np.random.default_rng(POSE_SEED)
     poses = [(FIRST_X_M + STEP_X_M * k, rng.uniform(-MAX_OFFSET_M, MAX_OFFSET_M),
               rng.uniform(-MAX_YAW_DEG, MAX_YAW_DEG)) for k in range(args.frames)]
-    geo = StereoRenderer(cal, m.camera.mount, render_scale=GEOMETRIC_SCALE)
+    scale = render_scale("auto", cal.width_px, cal.height_px)  # as the scenarios have it
+    geo = StereoRenderer(cal, m.camera.mount, render_scale=scale,
+                         blocks=render_blocks("auto", scale))
     full = StereoRenderer(cal, m.camera.mount, render_scale=1)
     print("| camera | scene | found | coverage | median cm | p95 cm | max cm | quality, min | "
           "heading sd mrad | heading max mrad | offset at x=0 p95 cm |")

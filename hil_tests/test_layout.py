@@ -126,5 +126,5 @@ def test_tools_live_in_subpackages() -> None:
     """``pipeline/`` at the top holds the 5 Hz path and the daemon; the tools have
     subpackages of their own."""
     top = sorted(p.stem for p in (ROOT / "pipeline").glob("*.py"))
-    assert top == ["__init__", "app", "cli", "control", "frozen", "health", "inputs", "notify",
+    assert top == ["__init__", "app", "cli", "control", "health", "inputs", "notify",
                    "operator", "ratekeeper", "runner", "safety", "service", "step"], top

@@ -29,13 +29,21 @@ from .scenes import COMBINE, CORN, TRACTOR, calibration, field, machine
 SUBPX_TOL_RAW = 1  # 1/8 px in raw subpixel units
 MIN_WITHIN = 0.999  # of the pixels valid in both, at least this share within 1/8 px
 MAX_VALID_IN_ONE = 1e-4  # at most this share of the pixels valid in only one frame
+#: sloped blocks on a plane against every pixel's own ray: within 1/8 px, valid in one
+PLANE_WITHIN, PLANE_VALID_IN_ONE = 0.998, 3e-3
+SLOPED_VS_FLAT2 = 1.15  # 4 x 4 sloped blocks' mean difference at most this x 2 x 2 flat
 
 
-def renderers(noise_px: float = 0.05, scale: int = 2, machine_file: Path = TRACTOR
-              ) -> dict[str, StereoRenderer]:
+def renderers(noise_px: float = 0.05, scale: int = 2, machine_file: Path = TRACTOR,
+              blocks: str = "flat") -> dict[str, StereoRenderer]:
     m = machine(str(machine_file))
     return {r: StereoRenderer(calibration(m), m.camera.mount, noise_px=noise_px, seed=3,
-                              render_scale=scale, renderer=r) for r in ("column", "wavefront")}
+                              render_scale=scale, renderer=r, blocks=blocks)
+            for r in ("column", "wavefront")}
+
+
+#: the ray grids a frame can be rendered with: (render_scale, blocks)
+GRIDS = ((1, "flat"), (2, "flat"), (4, "sloped"))
 
 
 def poses(fld: Field, n: int = 4) -> list[Pose]:
@@ -119,11 +127,13 @@ RENDER_DIGEST = textwrap.dedent("""\
     from hil_tests.scenes import calibration, field, machine
     m, fld = machine(), field()
     out = {}
-    for r in ("column", "wavefront"):
-        rr = StereoRenderer(calibration(m), m.camera.mount, seed=1, render_scale=2, renderer=r)
+    for r, scale, blocks in (("column", 2, "flat"), ("wavefront", 2, "flat"),
+                             ("wavefront", 4, "sloped")):
+        rr = StereoRenderer(calibration(m), m.camera.mount, seed=1, render_scale=scale,
+                            renderer=r, blocks=blocks)
         x, y, yaw = fld.path.point(12.0)
         d = rr.render(fld, Pose(x, y + 0.05, fld.ground_at(x, y), yaw + math.radians(1)), 3)
-        out[r] = hashlib.sha256(d.tobytes()).hexdigest()
+        out[f"{r} {scale} {blocks}"] = hashlib.sha256(d.tobytes()).hexdigest()
     print(json.dumps(out))
 """)
 
@@ -145,8 +155,8 @@ def test_rows_perception_does_not_read_are_left_out_and_the_rest_are_unchanged()
     first = perception_first_row(m, calibration(m))
     assert 0 < first < calibration(m).height_px // 2
     fld = field()
-    for scale in (1, 2):
-        r = renderers(scale=scale)["wavefront"]
+    for scale, blocks in GRIDS:
+        r = renderers(scale=scale, blocks=blocks)["wavefront"]
         pose = poses(fld, 1)[0]
         full = r.render(fld, pose, 5)
         r.first_row_px = first
@@ -184,9 +194,9 @@ def test_a_view_keeps_every_pixel_perception_reads_bit_for_bit(machine_file: Pat
     m = machine(str(machine_file))
     det = build_detector(m, calibration(m), warm=False)
     fld = field() if crop == "soybean" else field(**CORN)  # type: ignore[arg-type]
-    for scale in (1, 2):
-        full = renderers(scale=scale, machine_file=machine_file)["wavefront"]
-        part = renderers(scale=scale, machine_file=machine_file)["wavefront"]
+    for scale, blocks in GRIDS:
+        full = renderers(scale=scale, machine_file=machine_file, blocks=blocks)["wavefront"]
+        part = renderers(scale=scale, machine_file=machine_file, blocks=blocks)["wavefront"]
         part.set_view(*det.proj.row_reach())
         for i, pose in enumerate(poses(fld, 3)):
             a, b = full.render(fld, pose, i), part.render(fld, pose, i)
@@ -231,3 +241,88 @@ def test_auto_view_is_every_pixel_at_wall_clock_speed_and_perception_s_faster() 
     full = fast.max_range_m
     assert np.all(watched._zlim == full) and np.all(watched._col0 == 0)
     assert np.any(fast._zlim < full) or np.any(fast._col0 > 0)
+
+
+def _against_every_pixel(fld: Field, scale: int, blocks: str, n: int = 3
+                         ) -> tuple[float, float, float]:
+    """A grid's frames (no noise) against every pixel's own ray: of the pixels valid in
+    both, the share within 1/8 px and the mean difference (px); the share valid in
+    only one."""
+    truth = renderers(noise_px=0.0, scale=1)["wavefront"]
+    r = renderers(noise_px=0.0, scale=scale, blocks=blocks)["wavefront"]
+    within, mean, one = [], [], []
+    for i, pose in enumerate(poses(fld, n)):
+        a = truth.render(fld, pose, i).astype(np.int64)
+        b = r.render(fld, pose, i).astype(np.int64)
+        both = (a > 0) & (b > 0)
+        diff = np.abs(a - b)[both]
+        within.append(float((diff <= SUBPX_TOL_RAW).mean()))
+        mean.append(float(diff.mean()) / 8.0)
+        one.append(float(((a > 0) != (b > 0)).mean()))
+    return min(within), float(np.mean(mean)), max(one)
+
+
+def test_sloped_blocks_are_every_pixel_s_own_ray_on_a_plane() -> None:
+    """On bare sloping ground each 4 x 4 block's pixels on the tangent plane at its ray's
+    hit are what each pixel's own ray sees (the disparity of a plane is affine in the
+    pixel); flat blocks are not."""
+    fld = Field(FieldSpec(length_m=40.0, plant_height_m=0.0, canopy_width_m=0.0,
+                          ground_roll_deg=3.0, ground_pitch_deg=-2.0), 5)
+    within, mean, one = _against_every_pixel(fld, 4, "sloped")
+    # the rest: quantisation ties, and blocks across the far field's 20 m and the horizon
+    assert within >= PLANE_WITHIN and mean < 0.01 and one <= PLANE_VALID_IN_ONE, \
+        (within, mean, one)
+    _, flat_mean, _ = _against_every_pixel(fld, 4, "flat")
+    assert flat_mean > 10 * mean, (flat_mean, mean)
+
+
+def test_sloped_4x4_blocks_are_about_as_near_every_pixel_s_ray_as_flat_2x2_in_the_crop(
+        ) -> None:
+    """The default ray grid at 640x400 (4 x 4 sloped blocks, a quarter of the rays of
+    2 x 2) renders the crop about as close to every pixel's own ray as 2 x 2 flat blocks
+    (the previous default) do, on the mean over every pixel; 4 x 4 flat blocks are twice
+    as far. (On the pixels perception reads, along the 001 paths, sloped 4 x 4 is the
+    nearer: bench/sim_speed.py.)"""
+    fld = field()
+    _, sloped, _ = _against_every_pixel(fld, 4, "sloped")
+    _, flat2, _ = _against_every_pixel(fld, 2, "flat")
+    _, flat4, _ = _against_every_pixel(fld, 4, "flat")
+    assert sloped <= SLOPED_VS_FLAT2 * flat2 and flat4 > 1.5 * flat2, (sloped, flat2, flat4)
+
+
+def test_a_block_grid_the_renderer_cannot_make_is_refused(tmp_path: Path) -> None:
+    m = machine()
+    with pytest.raises(ValueError, match="render_scale"):
+        StereoRenderer(calibration(m), m.camera.mount, render_scale=3)
+    with pytest.raises(ValueError, match="blocks"):
+        StereoRenderer(calibration(m), m.camera.mount, blocks="smooth")
+    for key, bad in (("render_scale", "3"), ("render_blocks", "yes")):
+        p = tmp_path / f"{key}.yaml"
+        p.write_text((CONFIG / "scenarios" / "path-a.yaml").read_text().replace(
+            "machine: config/", f"machine: {CONFIG}/") + f"sim: {{{key}: {bad}}}\n")
+        with pytest.raises(ConfigError) as e:
+            load_scenario(p)
+        msgs = [str(q) for q in e.value.problems]
+        assert any(f"{p}:" in q and f"sim.{key}: {bad} is not one of" in q for q in msgs), msgs
+
+
+@pytest.mark.parametrize(("sets", "grid"), [
+    ([], (4, "sloped")),  # 640x400: 160 x 100 rays of 4 x 4 pixels
+    (["machine.camera.width_px=320", "machine.camera.height_px=200"], (2, "flat")),
+    (["machine.camera.width_px=1280", "machine.camera.height_px=800"], (4, "sloped")),
+    (["machine.camera.width_px=642", "machine.camera.height_px=400"], (2, "flat")),
+    (["machine.camera.width_px=321", "machine.camera.height_px=200"], (1, "flat")),
+    (["sim.render_scale=2"], (2, "flat")),
+    (["sim.render_scale=2", "sim.render_blocks=sloped"], (2, "sloped")),
+    (["sim.render_blocks=flat"], (4, "flat")),
+])
+def test_the_ray_grid_follows_the_frame_size(sets: list[str], grid: tuple[int, str]) -> None:
+    """``sim.render_scale: auto`` and ``sim.render_blocks: auto`` (the defaults): the
+    coarsest blocks that divide the frame and leave at least 160 x 100 rays, sloped at
+    4 x 4; the replay fixture (320x200) keeps its 2 x 2 flat blocks."""
+    from pipeline.simulation.run import world_spec
+
+    ws = world_spec(load_scenario(CONFIG / "scenarios" / "path-c.yaml", sets))
+    assert (ws.render_scale, ws.render_blocks) == grid
+    fixture = world_spec(load_scenario(CONFIG / "scenarios" / "replay-fixture.yaml"))
+    assert (fixture.render_scale, fixture.render_blocks) == (2, "flat")

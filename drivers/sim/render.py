@@ -5,10 +5,17 @@ slab of heights the field spans and stopped where it first goes below the
 surface (secant refinement between the last two samples). The column's
 pixels are processed bottom to top, each starting just before the hit of the
 pixel below it: in a height field the hit distance grows up a column, so the
-march is short. With ``render_scale = 2`` the rays are cast at half
-resolution, through the centres of 2 x 2 pixel blocks, and each block takes its
-ray's depth before noise and the left-right check are applied per pixel: four
-times faster, and no coarser than the device's own 7 x 7 median filter.
+march is short. With ``render_scale`` 2 or 4 the rays are cast through the centres
+of 2 x 2 or 4 x 4 pixel blocks (4 or 16 times fewer rays), and noise and the
+left-right check are still applied per pixel. A block's pixels are either
+``flat`` (each at its ray's disparity) or ``sloped``: on the tangent plane of the
+surface at its ray's hit (the field's bilinear heights give the plane), whose
+disparity is affine in the pixel, so a sloped block is exact wherever the surface
+is flat across it; a surface seen edge on, or steeper than :data:`SLOPE_MAX_PX`,
+is flat. The scenarios' ``auto`` (``pipeline.config.scenario.render_scale``) takes
+4 x 4 sloped blocks at 640x400 and 2 x 2 flat ones at 320x200;
+``bench/render_tolerance.py`` measures both within the simulator's tolerance
+(4 x 4 flat blocks are not).
 Camera depth becomes disparity ``f * b / z`` with Gaussian disparity noise
 (so depth noise grows with the square of range), pixels hidden from the right
 camera are invalidated (left-right check), small disparities
@@ -30,7 +37,8 @@ Two renderers (``StereoRenderer(renderer=...)``, the scenario's ``sim.renderer``
 A view (:meth:`StereoRenderer.set_view`, the scenario's ``sim.camera_view``) has the
 wavefront renderer cast only the rays a reader of the frames can use: in each row
 from the first column it reads, out to the farthest depth it reads; the pixels it
-reads keep their bits.
+reads keep their bits (a sloped block's pixel within ``SLOPE_MAX_PX * (scale - 1)``
+of its ray's disparity: the view casts that much further).
 """
 
 from __future__ import annotations
@@ -62,6 +70,9 @@ BLOCKS = ("flat", "sloped")
 #: the steepest slope a sloped block keeps (px of disparity per px, across and down): a
 #: pixel is then within SLOPE_MAX_PX * (scale - 1) of its ray's disparity
 SLOPE_MAX_PX = 0.25
+#: the least a sloped block's surface faces its ray: -(n . D) of the upward normal
+#: (-dh/dx, -dh/dy, 1) and the ray (z_c = 1); less, seen edge on: flat
+SLOPE_MIN_FACING = 1e-3
 #: a view's margin beyond the smallest disparity its reader keeps (px): its window's
 #: rounding and the quantisation's half step, with room to spare
 VIEW_MARGIN_PX = 0.25
@@ -83,6 +94,27 @@ def _height(g: npt.NDArray[np.float32], x0: float, y0: float, inv: float, x: flo
 
 
 _height_jit = jit_inline(_height)
+
+
+def _gradient(g: npt.NDArray[np.float32], x0: float, y0: float, inv: float, x: float,
+              y: float) -> tuple[float, float]:
+    """The slope (dh/dx, dh/dy) of :func:`_height`'s bilinear surface at (x, y); 0, 0
+    outside the grid."""
+    fi = (x - x0) * inv
+    fj = (y - y0) * inv
+    ny, nx = g.shape
+    if fi < 0.0 or fj < 0.0 or fi >= nx - 1 or fj >= ny - 1:
+        return 0.0, 0.0
+    i = int(fi)
+    j = int(fj)
+    a = fi - i
+    b = fj - j
+    dha = (1 - b) * (g[j, i + 1] - g[j, i]) + b * (g[j + 1, i + 1] - g[j + 1, i])
+    dhb = (1 - a) * (g[j + 1, i] - g[j, i]) + a * (g[j + 1, i + 1] - g[j, i + 1])
+    return float(dha * inv), float(dhb * inv)
+
+
+_gradient_jit = jit_inline(_gradient)
 
 
 def _raycast_loop(g: npt.NDArray[np.float32], bmax: npt.NDArray[np.float32], block: int,
@@ -204,7 +236,9 @@ def _wavefront_loop(g: npt.NDArray[np.float32], bmax: npt.NDArray[np.float32], b
                     x0: float, y0: float, cell: float, zmin: float, zmax: float, ox: float,
                     oy: float, oz: float, R: npt.NDArray[np.float64],
                     rays: npt.NDArray[np.float64], col0: npt.NDArray[np.int64],
-                    zlim: npt.NDArray[np.float64], out: npt.NDArray[np.float32]) -> None:
+                    zlim: npt.NDArray[np.float64], out: npt.NDArray[np.float32],
+                    sloped: bool, k_fx: float, k_fy: float,
+                    slope: npt.NDArray[np.float32]) -> None:
     """Camera depth z_c (m, 0: no hit) of every ray, a pixel row at a time from the
     bottom up; the march of :func:`_raycast_loop` with the wavefront margin and
     back-off. Row v's rays left of ``col0[v]`` are not cast and the others march to
@@ -281,6 +315,24 @@ def _wavefront_loop(g: npt.NDArray[np.float32], bmax: npt.NDArray[np.float32], b
                     f = f2
             out[v, u] = hit if hit > 0.0 else 0.0
             prev[u] = hit if hit > 0.0 else s
+            if sloped:
+                # the disparity's change per pixel across and down on the surface's
+                # tangent plane n.X = c at the hit: d = k n.r / c (camera frame, z_c = 1
+                # rays), 0 for a surface seen edge on or steeper than SLOPE_MAX_PX
+                su = 0.0
+                sv = 0.0
+                if hit > 0.0:
+                    gx, gy = _gradient_jit(g, x0, y0, inv, ox + hit * dx, oy + hit * dy)
+                    nd = dz - gx * dx - gy * dy  # (-gx, -gy, 1) . D: < 0 facing the camera
+                    if nd < -SLOPE_MIN_FACING:
+                        c = hit * nd
+                        su = k_fx * (R[2, 0] - gx * R[0, 0] - gy * R[1, 0]) / c
+                        sv = k_fy * (R[2, 1] - gx * R[0, 1] - gy * R[1, 1]) / c
+                        if abs(su) > SLOPE_MAX_PX or abs(sv) > SLOPE_MAX_PX:
+                            su = 0.0
+                            sv = 0.0
+                slope[v, u, 0] = su
+                slope[v, u, 1] = sv
 
 
 _wavefront = jit(_wavefront_loop)
@@ -342,44 +394,26 @@ def _disparity_rows_loop(zc: npt.NDArray[np.float32], scale: int, k_px_m: float,
 _disparity_rows = jit(_disparity_rows_loop)
 
 
-def _minmod(a: float, b: float) -> float:
-    """Of two slopes of one sign the one smaller in size; 0 when their signs differ."""
-    if a > 0.0 and b > 0.0:
-        return min(a, b)
-    if a < 0.0 and b < 0.0:
-        return max(a, b)
-    return 0.0
+#: a pixel's disparity where it has none (no hit, hidden, outside the right camera):
+#: far below any minimum disparity, so the quantisation's test drops it
+_NO_DISPARITY = -1e9
 
 
-_minmod_jit = jit_inline(_minmod)
-
-
-def _disparity_sloped_loop(zc: npt.NDArray[np.float32], scale: int, k_px_m: float,
-                           min_disp: float, noise: npt.NDArray[np.float32], offset: int,
-                           sigma_px: float, col0: npt.NDArray[np.int64],
-                           out: npt.NDArray[np.uint16]) -> None:
-    """As :func:`_disparity_rows_loop`, with each block's pixels on the disparity's
-    slope through its ray (sloped blocks): across and down, the smaller of the steps to
-    the neighbouring rays when both go the same way (minmod), 0 at a ridge, a trough,
-    next to a ray without a hit and past :data:`SLOPE_MAX_PX`. Exact on a plane (the
-    disparity of a plane is affine in the pixel); a pixel stays between its ray's
-    disparity and its neighbours'. The left-right check on the middle of each block
-    row."""
+def _disparity_sloped_loop(zc: npt.NDArray[np.float32], slope: npt.NDArray[np.float32],
+                           scale: int, k_px_m: float, min_disp: float,
+                           noise: npt.NDArray[np.float32], offset: int, sigma_px: float,
+                           col0: npt.NDArray[np.int64], out: npt.NDArray[np.uint16]) -> None:
+    """As :func:`_disparity_rows_loop`, with each block's pixels on the tangent plane
+    of the surface at its ray's hit (sloped blocks): ``slope`` holds per ray the
+    disparity's change per pixel across and down (:func:`_wavefront_loop`). The
+    left-right check on the middle of each block row."""
     W = out.shape[1]
     h = zc.shape[0]
     w = zc.shape[1]
     mask = noise.shape[0] - 1  # a power of two
     half = 0.5 * (scale - 1)
-    inv = 1.0 / scale
-    ray_d = np.zeros((h, w))  # each ray's disparity (px), 0: no hit
-    for vz in range(h):
-        for ul in range(w):
-            z = zc[vz, ul]
-            if z > 0.0:
-                ray_d[vz, ul] = k_px_m / z
-    d = np.zeros(W)
+    d = np.zeros(W)  # the block row's middle, per pixel column (px, or _NO_DISPARITY)
     sv_u = np.zeros(W)
-    ok = np.zeros(W, np.bool_)
     for vz in range(h):
         c0 = min(col0[vz], w)
         if c0 == w:  # nothing cast in this row
@@ -388,49 +422,41 @@ def _disparity_sloped_loop(zc: npt.NDArray[np.float32], scale: int, k_px_m: floa
             continue
         reach = 1e18  # leftmost right-image column seen so far, scanning right to left
         for ul in range(w - 1, c0 - 1, -1):
-            dd = ray_d[vz, ul]
-            su = 0.0
-            sv = 0.0
-            if dd > 0.0:
-                if 0 < ul < w - 1 and ray_d[vz, ul - 1] > 0.0 and ray_d[vz, ul + 1] > 0.0:
-                    su = _minmod_jit(ray_d[vz, ul + 1] - dd, dd - ray_d[vz, ul - 1]) * inv
-                if 0 < vz < h - 1 and ray_d[vz - 1, ul] > 0.0 and ray_d[vz + 1, ul] > 0.0:
-                    sv = _minmod_jit(ray_d[vz + 1, ul] - dd, dd - ray_d[vz - 1, ul]) * inv
-                if abs(su) > SLOPE_MAX_PX:
-                    su = 0.0
-                if abs(sv) > SLOPE_MAX_PX:
-                    sv = 0.0
+            z = zc[vz, ul]
+            dd = k_px_m / z if z > 0.0 else 0.0
+            su = slope[vz, ul, 0]
+            sv = slope[vz, ul, 1]
             for k in range(scale - 1, -1, -1):
                 u = ul * scale + k
-                ok[u] = False
                 sv_u[u] = sv
-                if dd <= 0.0:
-                    d[u] = 0.0
+                d[u] = _NO_DISPARITY
+                if z <= 0.0:
                     continue
                 du = dd + su * (k - half)
-                d[u] = du
                 xr = u - du
                 if xr >= reach - 0.5:  # hidden from the right camera by something nearer
                     continue
-                reach = min(reach, xr)
-                ok[u] = xr >= 0.0  # else outside the right camera's view
+                reach = xr
+                if xr >= 0.0:  # else outside the right camera's view
+                    d[u] = du
         u0 = c0 * scale
         for r in range(scale):
             v = vz * scale + r
             dv = r - half
+            orow = out[v]
             for u in range(u0):
-                out[v, u] = 0
+                orow[u] = 0
             start = (offset + v * W) & mask
             if start + W <= mask + 1:  # the row's noise is contiguous in the bank
                 for u in range(u0, W):
                     dn = d[u] + sv_u[u] * dv + sigma_px * noise[start + u]
                     q = np.int32(min(max(dn * SUBPX + 0.5, 0.0), RAW_MAX))
-                    out[v, u] = q if ok[u] and dn >= min_disp else 0
+                    orow[u] = q if dn >= min_disp else 0
             else:
                 for u in range(u0, W):
                     dn = d[u] + sv_u[u] * dv + sigma_px * noise[(start + u) & mask]
                     q = np.int32(min(max(dn * SUBPX + 0.5, 0.0), RAW_MAX))
-                    out[v, u] = q if ok[u] and dn >= min_disp else 0
+                    orow[u] = q if dn >= min_disp else 0
 
 
 _disparity_sloped = jit(_disparity_sloped_loop)
@@ -489,6 +515,10 @@ class StereoRenderer:
         # the view (set_view), per ray row: the first ray column cast (the width: none)
         # and how far the rays march (m of z_c)
         h = self.rays.shape[0]
+        #: per ray of the last depth(), sloped: the disparity's change per pixel (px/px)
+        #: across and down its block
+        self._slope = np.zeros((h, self.rays.shape[1], 2) if self.sloped else (h, 1, 2),
+                               np.float32)
         self._col0 = np.zeros(h, np.int64)
         self._zlim = np.full(h, float(max_range_m))
 
@@ -549,7 +579,9 @@ class StereoRenderer:
                 fld.z_max, float(o[0]), float(o[1]), float(o[2]), np.ascontiguousarray(R),
                 self.rays[v0:])
         if self.renderer == "wavefront":
-            _wavefront(*args, self._col0[v0:], self._zlim[v0:], out[v0:])
+            _wavefront(*args, self._col0[v0:], self._zlim[v0:], out[v0:], self.sloped,
+                       self.k_px_m / self.cal.fx_px, self.k_px_m / self.cal.fy_px,
+                       self._slope[v0:])
         else:
             _raycast(*args, self.max_range_m, out[v0:])
         return out
@@ -571,7 +603,7 @@ class StereoRenderer:
         args = (zc, self.scale, self.k_px_m, self.min_disparity_px, self.noise, offset,
                 self.noise_px)
         if self.sloped:
-            _disparity_sloped(*args, self._view_cols(), out)
+            _disparity_sloped(zc, self._slope, *args[1:], self._view_cols(), out)
         elif self.renderer == "wavefront":
             _disparity_rows(*args, self._view_cols(), out)
         else:
