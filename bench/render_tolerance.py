@@ -19,8 +19,8 @@ itself uncertain by 0.4 sd), it runs over no plant, and it refuses no more press
 than ``1`` does, give or take what ``2`` does (a press near the limit of the engage
 rules goes either way with any change of the frames)::
 
-    python bench/render_tolerance.py [--seeds 6] [--speeds 1,2,3] [--variants 1,2,4,4s]
-        [--jobs 2] [--json-out runs.jsonl]
+    python bench/render_tolerance.py [--seeds 6] [--first-seed 1] [--speeds 1,2,3]
+        [--variants 1,2,4,4s] [--paths abcd] [--jobs 2] [--json-out runs.jsonl]
 """
 
 from __future__ import annotations
@@ -74,6 +74,7 @@ def one(key: Key) -> dict[str, Any]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=6, help="noise seeds per path and speed")
+    ap.add_argument("--first-seed", type=int, default=1, help="the seeds from this one")
     ap.add_argument("--speeds", default="1,2,3", metavar="V,V,...")
     ap.add_argument("--variants", default="1,2,4,4s", metavar="V,V,...")
     ap.add_argument("--paths", default="abcd")
@@ -84,7 +85,7 @@ def main() -> int:
     variants = a.variants.split(",")
     if TRUTH not in variants or PREVIOUS not in variants:
         ap.error(f"--variants must hold {TRUTH} and {PREVIOUS}")
-    seeds = range(1, a.seeds + 1)
+    seeds = range(a.first_seed, a.first_seed + a.seeds)
     keys = [(p, v, i, n) for p in a.paths for v in speeds for i in seeds for n in variants]
     with ProcessPoolExecutor(a.jobs) as ex:
         runs = list(ex.map(one, keys, chunksize=1))
