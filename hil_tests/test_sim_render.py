@@ -39,7 +39,7 @@ def renderers(noise_px: float = 0.05, scale: int = 2, machine_file: Path = TRACT
     m = machine(str(machine_file))
     return {r: StereoRenderer(calibration(m), m.camera.mount, noise_px=noise_px, seed=3,
                               render_scale=scale, renderer=r, blocks=blocks)
-            for r in ("column", "wavefront")}
+            for r in ("column", "wavefront") if blocks == "flat" or r == "wavefront"}
 
 
 #: the ray grids a frame can be rendered with: (render_scale, blocks)
@@ -326,3 +326,57 @@ def test_the_ray_grid_follows_the_frame_size(sets: list[str], grid: tuple[int, s
     assert (ws.render_scale, ws.render_blocks) == grid
     fixture = world_spec(load_scenario(CONFIG / "scenarios" / "replay-fixture.yaml"))
     assert (fixture.render_scale, fixture.render_blocks) == (2, "flat")
+
+
+@pytest.mark.parametrize(("sets", "grid"), [
+    # the column renderer makes flat blocks only: auto keeps the 2 x 2 that are within
+    # the simulator's tolerance (4 x 4 flat are not, bench/render_tolerance.py)
+    (["sim.renderer=column"], (2, "flat")),
+    (["sim.renderer=column", "sim.render_scale=4"], (4, "flat")),
+    (["sim.renderer=column", "machine.camera.width_px=320",
+      "machine.camera.height_px=200"], (2, "flat")),
+])
+def test_auto_gives_the_column_renderer_blocks_it_can_make(sets: list[str],
+                                                           grid: tuple[int, str]) -> None:
+    from pipeline.simulation.run import world_spec
+
+    ws = world_spec(load_scenario(CONFIG / "scenarios" / "path-c.yaml", sets))
+    assert (ws.render_scale, ws.render_blocks) == grid
+
+
+def test_sloped_blocks_with_the_column_renderer_are_refused(tmp_path: Path) -> None:
+    """The column renderer has no sloped blocks: asked for them, it says so (the file
+    and line of the key), instead of rendering flat ones."""
+    m = machine()
+    with pytest.raises(ValueError, match="sloped"):
+        StereoRenderer(calibration(m), m.camera.mount, render_scale=4, renderer="column",
+                       blocks="sloped")
+    p = tmp_path / "column-sloped.yaml"
+    p.write_text((CONFIG / "scenarios" / "path-a.yaml").read_text().replace(
+        "machine: config/", f"machine: {CONFIG}/")
+        + "sim: {renderer: column,\n      render_blocks: sloped}\n")
+    with pytest.raises(ConfigError) as e:
+        load_scenario(p)
+    line = len(p.read_text().splitlines())
+    msgs = [str(q) for q in e.value.problems]
+    assert any(f"{p}:{line}:" in q and "sim.render_blocks" in q and "wavefront" in q
+               for q in msgs), msgs
+
+
+def test_sloped_disparity_refuses_a_depth_other_than_the_last_one() -> None:
+    """A sloped block's pixels need its ray's slope, which :meth:`StereoRenderer.depth`
+    keeps for the frame it returns: the disparity of another frame's depth would mix
+    that depth with the last frame's slopes, so it is refused."""
+    fld = field()
+    r = renderers(scale=4, blocks="sloped")["wavefront"]
+    a, b = poses(fld, 2)
+    ref = r.render(fld, a, 1)
+    za = r.depth(fld, a)
+    assert np.array_equal(r.disparity(za, 1), ref)
+    r.depth(fld, b)
+    with pytest.raises(ValueError, match="depth"):
+        r.disparity(za, 1)
+    flat = renderers(scale=4, blocks="flat")["wavefront"]  # flat: any depth will do
+    zf = flat.depth(fld, a)
+    flat.depth(fld, b)
+    assert np.array_equal(flat.disparity(zf, 1), flat.render(fld, a, 1))

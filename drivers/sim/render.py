@@ -494,6 +494,8 @@ class StereoRenderer:
             raise ValueError(f"blocks must be one of {', '.join(BLOCKS)}")
         if renderer not in RENDERERS:
             raise ValueError(f"renderer must be one of {', '.join(RENDERERS)}")
+        if blocks == "sloped" and renderer != "wavefront":
+            raise ValueError("sloped blocks need the wavefront renderer")
         self.renderer = renderer
         #: each block's pixels on the disparity's slope (wavefront renderer, scale > 1)
         self.sloped = blocks == "sloped" and render_scale > 1 and renderer == "wavefront"
@@ -519,6 +521,8 @@ class StereoRenderer:
         #: across and down its block
         self._slope = np.zeros((h, self.rays.shape[1], 2) if self.sloped else (h, 1, 2),
                                np.float32)
+        #: the depth the slopes are of (the last depth()'s), sloped
+        self._slope_of: npt.NDArray[np.float32] | None = None
         self._col0 = np.zeros(h, np.int64)
         self._zlim = np.full(h, float(max_range_m))
 
@@ -584,6 +588,7 @@ class StereoRenderer:
                        self._slope[v0:])
         else:
             _raycast(*args, self.max_range_m, out[v0:])
+        self._slope_of = out if self.sloped else None
         return out
 
     def depth_full(self, fld: Field, pose: Pose) -> npt.NDArray[np.float32]:
@@ -595,7 +600,14 @@ class StereoRenderer:
 
     def disparity(self, zc: npt.NDArray[np.float32], frame_index: int) -> npt.NDArray[np.uint16]:
         """OAK-D raw subpixel disparity (uint16, 8 * d px; 0 = invalid) from the
-        depth of :meth:`depth` (at 1/scale resolution)."""
+        depth of :meth:`depth` (at 1/scale resolution); with sloped blocks, of the last
+        one (its rays' slopes are kept for it alone).
+
+        :raises ValueError: sloped blocks and another depth than the last one.
+        """
+        if self.sloped and zc is not self._slope_of:
+            raise ValueError("sloped blocks need the depth of the last depth() call "
+                             "(its rays' slopes)")
         # the wavefront pass writes every pixel
         new = np.empty if self.renderer == "wavefront" else np.zeros
         out = new((self.cal.height_px, self.cal.width_px), np.uint16)

@@ -219,14 +219,16 @@ class SimCameraConfig:
 class SimConfig:
     render_scale: Literal["auto", 1, 2, 4] = param(
         "auto", doc="the geometric camera's rays go through blocks of this many pixels a "
-        "side (each block takes its ray's depth; noise and the left-right check stay per "
+        "side (filled as sim.render_blocks says; noise and the left-right check stay per "
         "pixel). auto (default): the coarsest of 4, 2, 1 that divides the frame and "
-        "leaves at least 160 x 100 rays (4 at 640x400, 2 at 320x200): within the "
-        "simulator's tolerance, bench/render_tolerance.py")
+        "leaves at least 160 x 100 rays (4 at 640x400, 2 at 320x200; at most 2 with the "
+        "column renderer, which has no sloped blocks): within the simulator's tolerance, "
+        "bench/render_tolerance.py")
     render_blocks: Literal["auto", "flat", "sloped"] = param(
         "auto", doc="a block's pixels: flat (at its ray's disparity) or sloped (on the "
-        "disparity's slope through its ray, from the neighbouring rays; exact on a plane). "
-        "auto (default): sloped with 4 x 4 blocks, flat with smaller ones. "
+        "tangent plane of the surface at its ray's hit, from the field's heights; exact "
+        "on a plane; the wavefront renderer only). auto (default): sloped with 4 x 4 "
+        "blocks of the wavefront renderer, flat otherwise. "
         "bench/render_tolerance.py: 4 x 4 flat is outside the simulator's tolerance, "
         "4 x 4 sloped and 2 x 2 flat within")
     renderer: Literal["wavefront", "column"] = param(
@@ -336,7 +338,8 @@ def load_scenario(path: Path, overrides: list[str] | None = None) -> Scenario:
         raise ConfigError([ConfigProblem(str(path), line, "machine",
                                          f"{m_node.value} not found from {path.parent} upward")])
     m_node.value = str(found)
-    scen = build(ScenarioConfig, node, Source(str(path)), path.parent)
+    ssrc = Source(str(path))
+    scen = build(ScenarioConfig, node, ssrc, path.parent)
     mnode = compose_machine(found)
     if not isinstance(mnode, MappingNode):
         raise ConfigError([ConfigProblem(str(found), 1, "", "not a mapping")])
@@ -349,7 +352,7 @@ def load_scenario(path: Path, overrides: list[str] | None = None) -> Scenario:
     for key, value in mach_over:
         set_path(mnode, key, value, f"--set machine.{key}")
     machine, msrc = build_machine(mnode, found)
-    problems = camera_problems(scen, machine, msrc)
+    problems = camera_problems(scen, machine, msrc, ssrc)
     if problems:
         raise ConfigError(problems)
     return Scenario(scen, machine, path)
@@ -359,38 +362,52 @@ def load_scenario(path: Path, overrides: list[str] | None = None) -> Scenario:
 #: fewest rays a frame keeps across and down
 AUTO_RENDER_SCALES = (4, 2, 1)
 AUTO_MIN_RAYS = (160, 100)
+#: the coarsest flat blocks within the simulator's tolerance (bench/render_tolerance.py):
+#: ``auto``'s largest for a renderer without sloped blocks (the column renderer)
+AUTO_FLAT_SCALE_MAX = 2
+#: the renderers that make sloped blocks (drivers/sim/render.py)
+SLOPED_RENDERERS = ("wavefront",)
 
 
-def render_scale(setting: str | int, width_px: int, height_px: int) -> int:
+def render_scale(setting: str | int, width_px: int, height_px: int,
+                 renderer: str = "wavefront") -> int:
     """The side of the pixel blocks the simulated camera casts a ray through (px) for
-    ``sim.render_scale`` and the frame size: a number as it is; ``auto`` the coarsest
-    of :data:`AUTO_RENDER_SCALES` that divides the frame and leaves at least
-    :data:`AUTO_MIN_RAYS` rays across and down."""
+    ``sim.render_scale``, the frame size and ``sim.renderer``: a number as it is;
+    ``auto`` the coarsest of :data:`AUTO_RENDER_SCALES` that divides the frame and
+    leaves at least :data:`AUTO_MIN_RAYS` rays across and down (at most
+    :data:`AUTO_FLAT_SCALE_MAX` for a renderer without sloped blocks)."""
     if setting != "auto":
         return int(setting)
     for k in AUTO_RENDER_SCALES:
+        if renderer not in SLOPED_RENDERERS and k > AUTO_FLAT_SCALE_MAX:
+            continue
         if (width_px % k == 0 and height_px % k == 0 and width_px // k >= AUTO_MIN_RAYS[0]
                 and height_px // k >= AUTO_MIN_RAYS[1]):
             return k
     return 1
 
 
-def render_blocks(setting: str, scale: int) -> str:
+def render_blocks(setting: str, scale: int, renderer: str = "wavefront") -> str:
     """How the simulated camera fills a ray's block (flat, sloped) for
-    ``sim.render_blocks`` and the block side ``scale`` (px)."""
+    ``sim.render_blocks``, the block side ``scale`` (px) and ``sim.renderer``."""
     if setting != "auto":
         return setting
-    return "sloped" if scale >= 4 else "flat"
+    return "sloped" if scale >= 4 and renderer in SLOPED_RENDERERS else "flat"
 
 
-def camera_problems(scen: ScenarioConfig, machine: MachineConfig, msrc: Source
-                    ) -> list[ConfigProblem]:
+def camera_problems(scen: ScenarioConfig, machine: MachineConfig, msrc: Source,
+                    ssrc: Source) -> list[ConfigProblem]:
     """The simulated camera against the machine's frame (located in the machine file):
     ``sim.render_scale`` must divide the frame size, and the matched camera needs a
-    frame wider than its search range and no larger than the OAK-D's."""
+    frame wider than its search range and no larger than the OAK-D's; sloped blocks
+    need a renderer that makes them (located in the scenario's source ``ssrc``)."""
     cam, sim = machine.camera, scen.sim
     out: list[ConfigProblem] = []
-    scale = render_scale(sim.render_scale, cam.width_px, cam.height_px)
+    if sim.render_blocks == "sloped" and sim.renderer not in SLOPED_RENDERERS:
+        out.append(ssrc.problem("sim.render_blocks", f"sloped blocks need the "
+                                f"{' or '.join(SLOPED_RENDERERS)} renderer (sim.renderer: "
+                                f"{sim.renderer})"))
+    scale = render_scale(sim.render_scale, cam.width_px, cam.height_px, sim.renderer)
     for key, size in (("width_px", cam.width_px), ("height_px", cam.height_px)):
         if size % scale:
             out.append(msrc.problem(f"camera.{key}", f"{size} px is not a multiple of the "

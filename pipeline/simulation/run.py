@@ -144,11 +144,11 @@ def world_spec(scen: Scenario) -> WorldSpec:
     d = sc.drive
     s = sc.sim
     scale = render_scale(s.render_scale, scen.machine.camera.width_px,
-                         scen.machine.camera.height_px)
+                         scen.machine.camera.height_px, s.renderer)
     return WorldSpec(field=fs, seed=sc.seed, speed_mps=d.speed_mps, distance_m=d.distance_m,
                      start_offset_m=d.start_offset_m, start_heading_deg=d.start_heading_deg,
                      accel_mps2=d.accel_mps2, render_scale=scale,
-                     render_blocks=render_blocks(s.render_blocks, scale),
+                     render_blocks=render_blocks(s.render_blocks, scale, s.renderer),
                      camera_noise_px=s.camera_noise_px, gnss_rtk_sigma_m=s.gnss_rtk_sigma_m,
                      gnss_dual_antenna=s.gnss_dual_antenna,
                      gnss_correction_timeout_s=s.gnss_correction_timeout_s,
