@@ -13,14 +13,15 @@ default at 640x400). For each 001 path (A-D) and speed, the same ``--seeds`` run
 Per path and speed and metric, over the seeds in which every variant steered: the
 mean of each variant, the seeds' standard deviation at ``1``, and each variant's
 distance from ``1`` in those standard deviations. A variant is within tolerance when
-those distances are of the size chance gives (over all cells on average at most
-:data:`MEAN_SD_MAX`, in any one at most :data:`CELL_SD_MAX`: with six seeds a mean is
-itself uncertain by 0.4 sd), it runs over no plant, and it refuses no more presses
+those distances are of the size chance gives (per metric, over its cells on average at
+most :data:`MEAN_SD_MAX`, in any one at most :data:`CELL_SD_MAX`: with six seeds a mean
+is itself uncertain by 0.4 sd), it runs over no plant, and it refuses no more presses
 than ``1`` does, give or take what ``2`` does (a press near the limit of the engage
-rules goes either way with any change of the frames)::
+rules goes either way with any change of the frames). With no cell to judge (fewer
+than two seeds, or too few runs steered) a variant is not judged::
 
     python bench/render_tolerance.py [--seeds 6] [--speeds 1,2,3] [--variants 1,2,4,4s]
-        [--jobs 2] [--json-out runs.jsonl]
+        [--jobs N (default: every core)] [--json-out runs.jsonl]
 """
 
 from __future__ import annotations
@@ -138,6 +139,9 @@ def main() -> int:
         cells = [f"{m} {statistics.fmean(ratios[(m, n)]):.2f} / {max(ratios[(m, n)]):.2f}"
                  for m in METRICS if ratios[(m, n)]]
         mine = [ratios[(m, n)] for m in METRICS if ratios[(m, n)]]
+        if not mine:  # no cell had two seeds that every variant steered: no evidence
+            print(f"  {n:>3}: no cell to judge (too few runs steered); NOT judged")
+            continue
         ok = (all(statistics.fmean(r) <= MEAN_SD_MAX and max(r) <= CELL_SD_MAX for r in mine)
               and plants[n] == 0 and refused[n] <= refused[TRUTH] + slack)
         print(f"  {n:>3}: {', '.join(cells)}; {'within tolerance' if ok else 'NOT within'}")

@@ -347,7 +347,8 @@ def camera_models(frames: int) -> None:
         scen, ws, fld, cam, cal = path_world(path)
         geo = {k: StereoRenderer(cal, cam.mount, noise_px=ws.camera_noise_px,
                                  min_disparity_px=cam.min_disparity_px, seed=ws.seed,
-                                 render_scale=k) for k in (ws.render_scale, 1)}
+                                 render_scale=k, blocks=ws.render_blocks if k > 1 else "flat")
+               for k in (ws.render_scale, 1)}
         # the geometric camera as a run renders it: the rays perception reads
         det = build_detector(scen.machine, cal, warm=False)
         geo[ws.render_scale].set_view(*det.proj.row_reach())
