@@ -8,7 +8,8 @@ pixel below it: in a height field the hit distance grows up a column, so the
 march is short. With ``render_scale`` 2 or 4 the rays are cast through the centres
 of 2 x 2 or 4 x 4 pixel blocks (4 or 16 times fewer rays), and noise and the
 left-right check are still applied per pixel. A block's pixels are either
-``flat`` (each at its ray's disparity) or ``sloped``: on the tangent plane of the
+``flat`` (each at its ray's disparity) or ``sloped`` (the wavefront renderer only;
+the column renderer refuses them): on the tangent plane of the
 surface at its ray's hit (the field's bilinear heights give the plane), whose
 disparity is affine in the pixel, so a sloped block is exact wherever the surface
 is flat across it; a surface seen edge on, or steeper than :data:`SLOPE_MAX_PX`,
