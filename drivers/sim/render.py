@@ -500,7 +500,8 @@ class StereoRenderer:
         self.renderer = renderer
         #: each block's pixels on the disparity's slope (wavefront renderer, scale > 1)
         self.sloped = blocks == "sloped" and render_scale > 1 and renderer == "wavefront"
-        #: pixel rows above this one are not rendered (0: invalid); see ``sim.camera_rows``
+        #: pixel rows above the block row holding this one are not rendered (0: invalid); see
+        #: ``sim.camera_rows``
         self.first_row_px = 0
         self.cal = cal
         self.mount = mount
@@ -572,7 +573,7 @@ class StereoRenderer:
 
     def depth(self, fld: Field, pose: Pose) -> npt.NDArray[np.float32]:
         """Camera depth z_c per pixel (m), 0 where the ray hits nothing (and in the
-        rows above :attr:`first_row_px`)."""
+        rows above the block row of :attr:`first_row_px`)."""
         R, o = self.camera_pose(pose)
         h, w = self.rays.shape[:2]
         out = np.zeros((h, w), np.float32)
