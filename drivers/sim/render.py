@@ -8,7 +8,8 @@ pixel below it: in a height field the hit distance grows up a column, so the
 march is short. With ``render_scale`` 2 or 4 the rays are cast through the centres
 of 2 x 2 or 4 x 4 pixel blocks (4 or 16 times fewer rays), and noise and the
 left-right check are still applied per pixel. A block's pixels are either
-``flat`` (each at its ray's disparity) or ``sloped``: on the tangent plane of the
+``flat`` (each at its ray's disparity) or ``sloped`` (the wavefront renderer only;
+the column renderer refuses them): on the tangent plane of the
 surface at its ray's hit (the field's bilinear heights give the plane), whose
 disparity is affine in the pixel, so a sloped block is exact wherever the surface
 is flat across it; a surface seen edge on, or steeper than :data:`SLOPE_MAX_PX`,
@@ -494,10 +495,13 @@ class StereoRenderer:
             raise ValueError(f"blocks must be one of {', '.join(BLOCKS)}")
         if renderer not in RENDERERS:
             raise ValueError(f"renderer must be one of {', '.join(RENDERERS)}")
+        if blocks == "sloped" and renderer != "wavefront":
+            raise ValueError("sloped blocks need the wavefront renderer")
         self.renderer = renderer
         #: each block's pixels on the disparity's slope (wavefront renderer, scale > 1)
         self.sloped = blocks == "sloped" and render_scale > 1 and renderer == "wavefront"
-        #: pixel rows above this one are not rendered (0: invalid); see ``sim.camera_rows``
+        #: pixel rows above the block row holding this one are not rendered (0: invalid); see
+        #: ``sim.camera_rows``
         self.first_row_px = 0
         self.cal = cal
         self.mount = mount
@@ -519,6 +523,8 @@ class StereoRenderer:
         #: across and down its block
         self._slope = np.zeros((h, self.rays.shape[1], 2) if self.sloped else (h, 1, 2),
                                np.float32)
+        #: the depth the slopes are of (the last depth()'s), sloped
+        self._slope_of: npt.NDArray[np.float32] | None = None
         self._col0 = np.zeros(h, np.int64)
         self._zlim = np.full(h, float(max_range_m))
 
@@ -567,7 +573,7 @@ class StereoRenderer:
 
     def depth(self, fld: Field, pose: Pose) -> npt.NDArray[np.float32]:
         """Camera depth z_c per pixel (m), 0 where the ray hits nothing (and in the
-        rows above :attr:`first_row_px`)."""
+        rows above the block row of :attr:`first_row_px`)."""
         R, o = self.camera_pose(pose)
         h, w = self.rays.shape[:2]
         out = np.zeros((h, w), np.float32)
@@ -584,6 +590,7 @@ class StereoRenderer:
                        self._slope[v0:])
         else:
             _raycast(*args, self.max_range_m, out[v0:])
+        self._slope_of = out if self.sloped else None
         return out
 
     def depth_full(self, fld: Field, pose: Pose) -> npt.NDArray[np.float32]:
@@ -595,7 +602,14 @@ class StereoRenderer:
 
     def disparity(self, zc: npt.NDArray[np.float32], frame_index: int) -> npt.NDArray[np.uint16]:
         """OAK-D raw subpixel disparity (uint16, 8 * d px; 0 = invalid) from the
-        depth of :meth:`depth` (at 1/scale resolution)."""
+        depth of :meth:`depth` (at 1/scale resolution); with sloped blocks, of the last
+        one (its rays' slopes are kept for it alone).
+
+        :raises ValueError: sloped blocks and another depth than the last one.
+        """
+        if self.sloped and zc is not self._slope_of:
+            raise ValueError("sloped blocks need the depth of the last depth() call "
+                             "(its rays' slopes)")
         # the wavefront pass writes every pixel
         new = np.empty if self.renderer == "wavefront" else np.zeros
         out = new((self.cal.height_px, self.cal.width_px), np.uint16)
