@@ -309,7 +309,9 @@ class CanopenVcu(SteeringVCU):
         if len(data) != HEARTBEAT_SIZE:
             self.counters["rejected:heartbeat_length"] += 1
             return
-        with self._lock:
+        lock = self._lock
+        lock.acquire()  # (not ``with``: it costs twice as much, at the frames' rate)
+        try:
             self._hb_ns = self.clock.monotonic_ns()
             state = data[0] & 0x7F
             if state == C.NMT_BOOTUP and self._hb_state is not None:
@@ -320,6 +322,8 @@ class CanopenVcu(SteeringVCU):
             if state != C.NMT_OPERATIONAL:
                 self._not_op_ns = self._hb_ns
             self._hb_state = state
+        finally:
+            lock.release()
 
     def _on_foreign_command(self, can_id: int, data: bytearray, timestamp: float) -> None:
         """Another node's command on the VCU's RPDO: counted and reported in the next
@@ -363,10 +367,12 @@ class CanopenVcu(SteeringVCU):
         word, angle, pwm, fault = _TPDO1_UNPACK(data)
         # C.decode_status, without the flag objects (the state is the enum's member)
         state = _STATES[word & 0x3]
-        switch = bool(word & _ENGAGE_SWITCH)
-        host_alive = bool(word & _HOST_ALIVE)
-        override = bool(word & _OVERRIDE)
-        with self._lock:
+        switch = (word & _ENGAGE_SWITCH) != 0
+        host_alive = (word & _HOST_ALIVE) != 0
+        override = (word & _OVERRIDE) != 0
+        lock = self._lock
+        lock.acquire()  # (as in _on_heartbeat)
+        try:
             self._tpdo1 = (word, angle, pwm, fault)
             self._tpdo_ns = now = self.clock.monotonic_ns()
             self._seq += 1
@@ -376,15 +382,21 @@ class CanopenVcu(SteeringVCU):
                 self._switch_frames = 0
             self._switch_frames += 1
             self._recent.append((now, state, host_alive, override, fault))
+        finally:
+            lock.release()
 
     def _on_tpdo2(self, can_id: int, data: bytearray, timestamp: float) -> None:
         if len(data) != _TPDO2_SIZE:
             self.counters["rejected:tpdo_length"] += 1
             return
         counts, torque, age, inputs = _TPDO2_UNPACK(data)
-        with self._lock:
+        lock = self._lock
+        lock.acquire()  # (as in _on_heartbeat)
+        try:
             self._tpdo2 = (counts, torque, age, inputs)
             self._recent_inputs.append((self.clock.monotonic_ns(), inputs & 0x3))
+        finally:
+            lock.release()
 
     # ----------------------------------------------------------------- the loop
 

@@ -54,6 +54,7 @@ OVERRIDE_HOLD_S = 1.0  # the override bit stays set this long after the operator
 RATE_NOISE_DEG_S = 20.0  # sensor noise between two samples, allowed above the steering's rate
 OVERRIDE_MIN_RATE_DEG_S = 2.0  # a wheel turning against the valve faster than this: the operator
 RATE_FILTER = 0.3  # first-order filter on the wheel's angular rate
+MIN_STEP_DT_S = 1e-4  # a step's time step is at least this (two steps at one instant)
 
 
 class SteeringIO(Protocol):
@@ -89,6 +90,7 @@ _CONFIGURED_ALL = frozenset({0x2200, 0x2300, 0x2400})  # the objects the host mu
 #: the states, for the loop's tests (a module lookup, not two)
 _BOOT, _READY, _ENGAGED, _FAULT = C.State.BOOT, C.State.READY, C.State.ENGAGED, C.State.FAULT
 _TPDO1_PACK, _TPDO2_PACK = C.TPDO1.pack, C.TPDO2.pack
+_CENTI = C.CENTI
 _MIN_RATE_DT_S = 1.0 / INNER_LOOP_HZ  # a rate is taken over at least one nominal period
 
 #: the PDOs' COB-IDs, transmission types and mappings (index: subindices; None: all):
@@ -526,9 +528,13 @@ class VcuFirmware:
         """One inner-loop step at the clock's now."""
         if not self.powered:
             return
-        with self.lock:
+        lock = self.lock
+        lock.acquire()  # (not ``with``: it costs twice as much, at the loop's rate)
+        try:
             now = self.clock.monotonic_ns()
-            dt = max(1e-4, (now - self.last_step_ns) / NS_PER_S)
+            dt = (now - self.last_step_ns) / NS_PER_S
+            if not dt > MIN_STEP_DT_S:  # max(MIN_STEP_DT_S, dt), as a comparison
+                dt = MIN_STEP_DT_S
             self.last_step_ns = now
             if self.node.nmt.state == "INITIALISING":  # NMT reset node / communication
                 self.boot(keep_fault=self.nmt_reset_command == NMT_RESET_COMMUNICATION)
@@ -538,12 +544,18 @@ class VcuFirmware:
             self._control(dt)
             self.io.set_pwm(self.pwm if self.state is _ENGAGED else 0.0)
             self._transmit(now)
+        finally:
+            lock.release()
 
     def _sense(self, now: int, dt: float) -> None:
         p = self.p
-        c = int(self.io.was_counts())
+        io = self.io
+        c = io.was_counts()
+        if type(c) is not int:  # (int() of an int is that int: called only when it is not)
+            c = int(c)
         self.counts = c
-        self.torque_nm = float(self.io.steering_torque_nm())
+        torque = io.steering_torque_nm()
+        self.torque_nm = torque if type(torque) is float else float(torque)
         in_range = p.min_counts <= c <= p.max_counts
         lin = (c - p.zero_counts) / p.counts_per_deg  # counts_to_angle, inline
         angle = lin + p.ackermann * lin * abs(lin)
@@ -600,8 +612,14 @@ class VcuFirmware:
         # reverses stops the wheel in less than the model's dead time, and a wheel that
         # is turning round stands still for a moment (counting the delayed flow there
         # faulted a healthy sensor on a hard reversal)
-        window = (*history, delayed)
-        lo, hi = min(window), max(window)
+        # the window's extremes (min and max of the history, then the delayed duty: the
+        # comparisons of min((*history, delayed)) and max(...), in their order)
+        lo = min(history)
+        if delayed < lo:
+            lo = delayed
+        hi = max(history)
+        if delayed > hi:
+            hi = delayed
         if lo > 0 or hi < 0:  # all of it one way (a duty is never NaN)
             slowest = lo if lo > 0 else hi  # the smallest |duty|
             # in a valve test the deadband is unknown (it is what is measured): no flow
@@ -660,7 +678,8 @@ class VcuFirmware:
             self.override = False
         # the direction selector the VCU reads itself: it steers only going forward,
         # whatever the host (or a forged status frame) says
-        forward = (int(self.io.direction_input()) & 0x3) == _FORWARD
+        d = self.io.direction_input()
+        forward = ((d if type(d) is int else int(d)) & 0x3) == _FORWARD
         if self.state is _ENGAGED:
             if hb_lost:
                 self._enter_fault(C.Fault.HOST_HEARTBEAT_LOST)
@@ -708,17 +727,25 @@ class VcuFirmware:
             self._control_test()
             return
         step = p.max_rate_deg_s * dt
+        # the target rate-limited: max(-step, min(step, error)), as comparisons
         err_t = self.target_deg - self.target_rl_deg
-        self.target_rl_deg += max(-step, min(step, err_t))
+        if not err_t < step:
+            err_t = step
+        if not err_t > -step:
+            err_t = -step
+        self.target_rl_deg += err_t
         err = self.target_rl_deg - self.angle_deg
         if abs(err) <= p.deadband_deg:
             self.pwm = 0.0
             return
         # deadband compensation: the minimum duty opens the valve, P + I act beyond it
         u = math.copysign(p.min_pwm, err) + p.kp * err + p.ki * self.integrator
-        if abs(u) < p.max_pwm:  # integrate only when not saturated (anti-windup)
+        hi = p.max_pwm
+        if abs(u) < hi:  # integrate only when not saturated (anti-windup)
             self.integrator += err * dt
-        self.pwm = max(-p.max_pwm, min(p.max_pwm, u))
+        # max(-hi, min(hi, u)), as comparisons
+        u = u if u < hi else hi
+        self.pwm = u if u > -hi else -hi
 
     def _control_test(self) -> None:
         """Valve test: the host's duty as it comes, bounded by the maximum PWM, and
@@ -740,25 +767,34 @@ class VcuFirmware:
             self.network.send_message(C.HEARTBEAT_BASE + self.node_id,
                                       _HEARTBEAT_FRAMES.get(nmt.state, _HEARTBEAT_PREOPERATIONAL))
             period = int(self.p.heartbeat_period_s * NS_PER_S)
-            self.next_hb_ns = max(self.next_hb_ns + period, now - period)
-        if nmt.state == "OPERATIONAL" and now >= self.next_tpdo_ns:
+            # max(next + period, now - period): never more than a period behind
+            due = self.next_hb_ns + period
+            self.next_hb_ns = now - period if now - period > due else due
+        if now >= self.next_tpdo_ns and nmt.state == "OPERATIONAL":
             # the status PDOs' bytes straight from the loop's values (what _status_word,
             # _cmd_age_ms and _digital_inputs give, clamped as _i16 does)
             state = self.state
             seq = self.accepted_seq or 0
             word = ((int(state) & 0x3) | (self._status_bits_int() & 0xFC)
                     | ((seq & 0xFF) << 8))
-            pwm = round(self.pwm * C.CENTI) if state is _ENGAGED else 0
-            t1 = _TPDO1_PACK(word, _i16(self.angle_deg * C.CENTI), _i16(pwm),
+            # (the angle, duty and torque clamped as _i16 does, inline)
+            pwm = round(self.pwm * _CENTI) if state is _ENGAGED else 0
+            angle = round(self.angle_deg * _CENTI)
+            t1 = _TPDO1_PACK(word, -32768 if angle < -32768 else 32767 if angle > 32767 else angle,
+                             -32768 if pwm < -32768 else 32767 if pwm > 32767 else pwm,
                              int(self.last_fault))
             counts = self.counts
+            torque = round(self.torque_nm * _CENTI)
             last_cmd = self.last_valid_cmd_ns
             age = (0xFFFF if last_cmd is None
-                   else min(0xFFFF, (self.clock.monotonic_ns() - last_cmd) // 1_000_000))
+                   else (self.clock.monotonic_ns() - last_cmd) // 1_000_000)
+            d = self.io.direction_input()
             t2 = _TPDO2_PACK(0 if counts < 0 else 65535 if counts > 65535 else counts,
-                             _i16(self.torque_nm * C.CENTI), age,
-                             int(self.io.direction_input()) & _DIRECTION_MASK)
+                             -32768 if torque < -32768 else 32767 if torque > 32767 else torque,
+                             age if age < 0xFFFF else 0xFFFF,
+                             (d if type(d) is int else int(d)) & _DIRECTION_MASK)
             self.network.send_message(C.TPDO1_BASE + self.node_id, t1)
             self.network.send_message(C.TPDO2_BASE + self.node_id, t2)
             period = int(self.p.status_period_s * NS_PER_S)
-            self.next_tpdo_ns = max(self.next_tpdo_ns + period, now - period)
+            due = self.next_tpdo_ns + period
+            self.next_tpdo_ns = now - period if now - period > due else due

@@ -199,38 +199,50 @@ class SyncHub:
         order, without its passes."""
         # what the virtual bus hands each receiver: the data as a bytearray, the
         # wall-clock time of the send (nothing here steers by it)
-        frame = (can_id, bytearray(data), time.time(), remote)
-        with self._lock:
-            if self._outside():
-                return False
+        payload, timestamp = bytearray(data), time.time()
+        lock = self._lock
+        lock.acquire()  # (not ``with``: it costs twice as much, for every frame)
+        try:
             nets = self._open
+            channel = self._channel
+            # (:meth:`_outside`'s answer is False while the channel holds just the hub's
+            # buses: asked only when that is not plainly so)
+            if (self._mixed or type(channel) is not list or len(channel) != len(nets)) \
+                    and self._outside():
+                return False
             if self._pumping:  # sent by a handler: the outer pump delivers it
+                frame = (can_id, payload, timestamp, remote)
                 for n in nets:
                     if n is not sender:
                         n.rx.append(frame)
                 return True
-            if len(nets) == 2 and not nets[0].rx and not nets[1].rx and (
-                    nets[0] is sender or nets[1] is sender):
-                other = nets[1] if nets[0] is sender else nets[0]
-                self._pumping = True
-                try:
-                    self.delivered += 1
-                    if not remote:
-                        try:
-                            other.notify(can_id, frame[1], frame[2])
-                        except Exception:
-                            self.handler_errors += 1
-                            log.warning("frame 0x%X: handler failed", can_id, exc_info=True)
-                    for n in self._open:
-                        if n.rx:  # the handlers sent frames: the pump's passes, from here
-                            self._drain(False, resume=other)
-                            break
-                finally:
-                    self._pumping = False
-                return True
+            if len(nets) == 2:
+                a, b = nets
+                other = b if a is sender else a if b is sender else None
+                if other is not None and not a.rx and not b.rx:
+                    self._pumping = True
+                    try:
+                        self.delivered += 1
+                        if not remote:
+                            try:
+                                other.notify(can_id, payload, timestamp)
+                            except Exception:
+                                self.handler_errors += 1
+                                log.warning("frame 0x%X: handler failed", can_id,
+                                            exc_info=True)
+                        for n in self._open:
+                            if n.rx:  # the handlers sent frames: the pump's passes, from here
+                                self._drain(False, resume=other)
+                                break
+                    finally:
+                        self._pumping = False
+                    return True
+            frame = (can_id, payload, timestamp, remote)
             for n in nets:
                 if n is not sender:
                     n.rx.append(frame)
+        finally:
+            lock.release()
         self.pump()
         return True
 
@@ -291,6 +303,19 @@ class SyncNetwork(canopen.Network):
                 self.bus.send(_Frame(is_extended_id=can_id > 0x7FF, arbitration_id=can_id,
                                      data=bytes(data), is_remote_frame=remote))
             self.hub.pump()
+
+    def notify(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        """canopen's :meth:`~canopen.Network.notify` (the identifier's subscribers, then
+        the node scanner), with one look-up for the subscribers and the scanner asked
+        only about a node it has not listed (its first test): every frame of the
+        simulated bus comes through here."""
+        callbacks = self.subscribers.get(can_id)
+        if callbacks:
+            for callback in callbacks:
+                callback(can_id, data, timestamp)
+        scanner = self.scanner
+        if (can_id & 0x7F) not in scanner.nodes:
+            scanner.on_message_received(can_id)
 
     def connect(self, *args: Any, **kwargs: Any) -> canopen.Network:
         return self  # frames are pumped, not read by a thread

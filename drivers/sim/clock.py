@@ -89,15 +89,17 @@ class SimClock:
             task = pop(heap)[2]
             if not task.active:
                 continue
-            if task.due_ns > self.now_ns:
-                self.now_ns = task.due_ns
+            now = self.now_ns
+            if task.due_ns > now:
+                self.now_ns = now = task.due_ns
             self.running_task = task.name
-            task.fn(self.now_ns)
+            task.fn(now)
             self.running_task = None
-            if task.period_ns > 0 and task.active:
-                task.due_ns += task.period_ns
-                task.order = next(order)
-                push(heap, (task.due_ns, task.order, task))
+            period = task.period_ns
+            if period > 0 and task.active:
+                due = task.due_ns = task.due_ns + period
+                o = task.order = next(order)
+                push(heap, (due, o, task))
         if deadline_ns > self.now_ns:
             self.now_ns = deadline_ns
         if self.realtime and self._wall0 is not None:

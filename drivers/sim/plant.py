@@ -42,6 +42,8 @@ class PlantParams:
     rate_scale_right: float = 1.0  # the right (negative duty) flow, times max_rate_deg_s
 
 
+_isfinite = math.isfinite
+
 #: the sensor's noise is drawn this many samples at a time (the same stream as one by one)
 NOISE_BLOCK = 1024
 
@@ -87,16 +89,19 @@ class SteeringPlant:
             # a block of standard normals is the stream one call per sample would give
             noise += reversed(self.rng.standard_normal(NOISE_BLOCK).tolist())
         c += p.noise_counts * noise.pop()
-        return int(min(ADC_MAX_COUNTS, max(0, round(c))))
+        r = round(c)  # clipped to the ADC: min(ADC_MAX_COUNTS, max(0, r)), as comparisons
+        return int(r if 0 < r < ADC_MAX_COUNTS else 0 if r <= 0 else ADC_MAX_COUNTS)
 
     def steering_torque_nm(self) -> float:
         return self.torque_nm
 
     def set_pwm(self, duty_pct: float) -> None:
-        if not math.isfinite(duty_pct):
+        if not _isfinite(duty_pct):
             duty_pct = 0.0
-        self.pwm_cmd = max(-100.0, min(100.0, duty_pct))
-        self._delay.append((self.t_s + self.p.dead_time_s, self.pwm_cmd))
+        # max(-100.0, min(100.0, duty)), as comparisons (it runs at the inner loop's rate)
+        d = duty_pct if duty_pct < 100.0 else 100.0
+        self.pwm_cmd = d = d if d > -100.0 else -100.0
+        self._delay.append((self.t_s + self.p.dead_time_s, d))
 
     def engage_switch(self) -> bool:
         return self.switch_pressed
@@ -110,7 +115,9 @@ class SteeringPlant:
         a = abs(duty)
         if a <= p.deadband_pct or self.valve_dead:
             return 0.0
-        frac = min(1.0, (a - p.deadband_pct) / (p.saturation_pct - p.deadband_pct))
+        frac = (a - p.deadband_pct) / (p.saturation_pct - p.deadband_pct)
+        if not frac < 1.0:  # min(1.0, frac), as a comparison
+            frac = 1.0
         scale = p.rate_scale_left if duty > 0 else p.rate_scale_right
         return math.copysign(frac * p.max_rate_deg_s * scale, duty)
 
@@ -136,10 +143,13 @@ class SteeringPlant:
         rate = self.flow_rate_deg_s(self.pwm_applied) + self.operator_rate_deg_s
         lim = self.p.max_angle_deg
         if seg_start == t0:  # no change inside the step: the whole step at one rate
-            self.angle_deg = max(-lim, min(lim, self.angle_deg + rate * dt_s))
+            a = self.angle_deg + rate * dt_s
         else:
             travel += rate * (t1 - seg_start)
-            self.angle_deg = max(-lim, min(lim, self.angle_deg + travel))
+            a = self.angle_deg + travel
+        # within the end stops: max(-lim, min(lim, a)), as comparisons
+        a = a if a < lim else lim
+        self.angle_deg = a if a > -lim else -lim
 
     def freeze_sensor(self) -> None:
         """``was_stuck``: the potentiometer's wiper sticks at its present value."""

@@ -18,6 +18,8 @@ from drivers.sim.field import Field
 from drivers.sim.render import Pose
 
 ATTITUDE_EVERY = 5  # physics steps between ground-contact updates (20 Hz at 100 Hz)
+#: math's functions, looked up once (a step runs at the physics' 100 Hz)
+_cos, _sin, _tan, _radians = math.cos, math.sin, math.tan, math.radians
 
 
 @dataclass
@@ -50,7 +52,8 @@ class Vehicle:
     def reference(self) -> tuple[float, float]:
         """World position of the vehicle reference point."""
         d = -self.geo.fixed_axle_x_m
-        return (self.ax + math.cos(self.yaw) * d, self.ay + math.sin(self.yaw) * d)
+        yaw = self.yaw
+        return (self.ax + _cos(yaw) * d, self.ay + _sin(yaw) * d)
 
     def point(self, x_v: float, y_v: float) -> tuple[float, float]:
         """World position of a point given in the vehicle frame (flat)."""
@@ -60,19 +63,19 @@ class Vehicle:
 
     def step(self, dt: float, wheel_angle_deg: float, speed_mps: float, fld: Field) -> None:
         self.speed_mps = speed_mps
-        d = math.radians(wheel_angle_deg)
         g = self.geo
-        omega = speed_mps * math.tan(d) / g.wheelbase_m
+        omega = speed_mps * _tan(_radians(wheel_angle_deg)) / g.wheelbase_m
         if not g.steered_front:
             omega = -omega
-        c, s = math.cos(self.yaw), math.sin(self.yaw)
-        slip = self.slip_per_roll * math.tan(self.roll) * abs(speed_mps)  # downhill (right)
+        yaw = self.yaw
+        c, s = _cos(yaw), _sin(yaw)
+        slip = self.slip_per_roll * _tan(self.roll) * abs(speed_mps)  # downhill (right)
         self.ax += (c * speed_mps + s * slip) * dt
         self.ay += (s * speed_mps - c * slip) * dt
-        self.yaw += omega * dt
+        self.yaw = yaw + omega * dt
         self.odometer_m += abs(speed_mps) * dt
-        self._steps += 1
-        if self._steps % ATTITUDE_EVERY == 0:  # the ground changes slowly under the wheels
+        steps = self._steps = self._steps + 1
+        if steps % ATTITUDE_EVERY == 0:  # the ground changes slowly under the wheels
             self._attitude(fld)
 
     def _attitude(self, fld: Field) -> None:

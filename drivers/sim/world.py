@@ -227,30 +227,37 @@ class World:
     def _physics(self, now_ns: int) -> None:
         if self.finished:
             return
-        if self.faults.camera_creep is not None:
-            rate, since = self.faults.camera_creep
+        faults, spec, v, dt = self.faults, self.spec, self.vehicle, self.dt_s
+        if faults.camera_creep is not None:
+            rate, since = faults.camera_creep
             self.renderer.t_mount = self._mount_t + np.array(
                 [0.0, rate * (now_ns - since) / 1e9, 0.0])
-        target = (self.faults.speed_override_mps if self.faults.speed_override_mps is not None
-                  else self.spec.speed_mps)
-        v = self.vehicle
-        dv = self.spec.accel_mps2 * self.dt_s
-        speed = v.speed_mps + max(-dv, min(dv, target - v.speed_mps))
-        v.step(self.dt_s, self.steering.angle_deg, speed, self.field)
+        override = faults.speed_override_mps
+        target = override if override is not None else spec.speed_mps
+        dv = spec.accel_mps2 * dt
+        # the speed's change limited to +-dv: max(-dv, min(dv, change)), as comparisons
+        change = target - v.speed_mps
+        if not change < dv:
+            change = dv
+        if not change > -dv:
+            change = -dv
+        speed = v.speed_mps + change
+        v.step(dt, self.steering.angle_deg, speed, self.field)
         if self.tecu is not None:
             self.tecu.set_speed(speed)
         self._record(now_ns)
-        if v.odometer_m >= self.spec.distance_m:
+        if v.odometer_m >= spec.distance_m:
             self.finished = True
 
     def _record(self, now_ns: int) -> None:
         v = self.vehicle
         x, y = v.reference()  # the pose's position (Vehicle.pose)
         yaw = v.yaw
-        self._hist_t.append(now_ns)
+        hist_t = self._hist_t
+        hist_t.append(now_ns)
         self._hist.append((x, y, v.z, yaw, v.roll, v.pitch, v.speed_mps))
-        if len(self._hist_t) > 2000:  # 20 s of history is plenty for latency and GNSS
-            del self._hist_t[:1000]
+        if len(hist_t) > 2000:  # 20 s of history is plenty for latency and GNSS
+            del hist_t[:1000]
             del self._hist[:1000]
         t = self.truth
         t.t_ns.append(now_ns)
