@@ -366,6 +366,19 @@ class Field:
     def ground_at(self, x: float, y: float) -> float:
         return _bilinear(self.ground, self.x0, self.y0, self.cell, x, y)
 
+    def ground_at4(self, xa: float, ya: float, xb: float, yb: float, xc: float, yc: float,
+                   xd: float, yd: float) -> tuple[float, float, float, float]:
+        """:meth:`ground_at` at four points (the physics' tyres), in one compiled call
+        when all are Python floats (each as ground_at has it)."""
+        g, x0, y0, cell = self.ground, self.x0, self.y0, self.cell
+        if (type(x0) is float and type(y0) is float and type(cell) is float
+                and type(xa) is float and type(ya) is float and type(xb) is float
+                and type(yb) is float and type(xc) is float and type(yc) is float
+                and type(xd) is float and type(yd) is float):
+            return _bilinear4_f32(g, x0, y0, cell, xa, ya, xb, yb, xc, yc, xd, yd)
+        return (_bilinear(g, x0, y0, cell, xa, ya), _bilinear(g, x0, y0, cell, xb, yb),
+                _bilinear(g, x0, y0, cell, xc, yc), _bilinear(g, x0, y0, cell, xd, yd))
+
 
 def _bilinear(g: F32, x0: float, y0: float, cell: float, x: float, y: float) -> float:
     if (type(x) is float and type(y) is float and type(x0) is float
@@ -401,7 +414,19 @@ def _bilinear_f32_loop(g: F32, x0: float, y0: float, cell: float, x: float,
     return float(v)
 
 
-_bilinear_f32 = jit(_bilinear_f32_loop)  # the physics asks for four tyres every 50 ms
+_bilinear_f32 = jit(_bilinear_f32_loop)
+
+
+def _bilinear4_f32_loop(g: F32, x0: float, y0: float, cell: float, xa: float, ya: float,
+                        xb: float, yb: float, xc: float, yc: float, xd: float,
+                        yd: float) -> tuple[float, float, float, float]:
+    """:func:`_bilinear_f32` at four points, in that order (one call from Python, not
+    four: the physics asks for its four tyres every 50 ms)."""
+    return (_bilinear_f32(g, x0, y0, cell, xa, ya), _bilinear_f32(g, x0, y0, cell, xb, yb),
+            _bilinear_f32(g, x0, y0, cell, xc, yc), _bilinear_f32(g, x0, y0, cell, xd, yd))
+
+
+_bilinear4_f32 = jit(_bilinear4_f32_loop)
 
 
 #: fields kept built per process (about 100 MB each at the 001 paths' size): runs of one

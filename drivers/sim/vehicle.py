@@ -84,15 +84,15 @@ class Vehicle:
         # the four tyres as point() gives them, the reference and the heading's
         # cosine and sine taken once
         rx, ry = self.reference()
-        c, s = math.cos(self.yaw), math.sin(self.yaw)
-
-        def ground(x_v: float, y_v: float) -> float:
-            return fld.ground_at(rx + c * x_v - s * y_v, ry + s * x_v + c * y_v)
-
-        fl = ground(g.front_axle_x_m, half)
-        fr = ground(g.front_axle_x_m, -half)
-        rl = ground(g.rear_axle_x_m, half)
-        rr = ground(g.rear_axle_x_m, -half)
+        c, s = _cos(self.yaw), _sin(self.yaw)
+        fx, bx, nh = g.front_axle_x_m, g.rear_axle_x_m, -half
+        # front left, front right, rear left, rear right: (x_v, y_v) to the world as
+        # rx + c x_v - s y_v, ry + s x_v + c y_v, the heights in one call
+        fl, fr, rl, rr = fld.ground_at4(
+            rx + c * fx - s * half, ry + s * fx + c * half,
+            rx + c * fx - s * nh, ry + s * fx + c * nh,
+            rx + c * bx - s * half, ry + s * bx + c * half,
+            rx + c * bx - s * nh, ry + s * bx + c * nh)
         # roll positive: right side down; pitch positive: nose down
         self.roll = math.atan2(((fl + rl) - (fr + rr)) / 2, g.track_width_m)
         self.pitch = math.atan2(((rl + rr) - (fl + fr)) / 2, g.wheelbase_m)
