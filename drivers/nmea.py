@@ -48,7 +48,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
-from drivers.frozen import evolve
+from drivers.frozen import build, evolve
 from drivers.samples import GnssFix
 
 KNOT_MPS = 1852.0 / 3600.0
@@ -89,11 +89,32 @@ def checksum(body: str) -> int:
     return functools.reduce(operator.xor, body.encode("ascii"), 0)
 
 
+#: all-ones masks of 8, 16, 32 ... 2048 bits (:func:`_xor_bytes` folds with them)
+_FOLD_MASKS = tuple((1 << (8 << k)) - 1 for k in range(9))
+
+
+def _xor_bytes(data: bytes) -> int:
+    """XOR of the bytes (:func:`checksum` of an ASCII body, faster): the bytes read as
+    one integer, folded in halves down to a byte (the XOR of the two halves' bytes is
+    the XOR of all)."""
+    if len(data) > 1 << (len(_FOLD_MASKS) - 1):
+        return functools.reduce(operator.xor, data, 0)
+    x = int.from_bytes(data, "little")
+    k = max(len(data) - 1, 0).bit_length()  # the smallest 2**k bytes >= len(data)
+    while k:
+        k -= 1
+        x = (x >> (8 << k)) ^ (x & _FOLD_MASKS[k])
+    return x
+
+
 #: a character a sentence's body must not hold: a control or non-ASCII character, or
 #: one of the delimiters
 _BAD_CHAR = re.compile(r"[^\x20-\x7e]|[$*!]")
 #: the bytes that end a line's run of ordinary bytes (LineSplitter)
 _LINE_SPECIAL = re.compile(rb"[$\r\n]")
+#: a line that passes every check of :func:`split` up to the checksum's value: ``$``,
+#: a body of printable ASCII without ``$``, ``*`` or ``!``, ``*``, two hex digits
+_WELL_FORMED = re.compile(rb"\$([ \x22\x23\x25-\x29\x2b-\x7e]*)\*([0-9A-Fa-f]{2})")
 
 
 def split(line: str | bytes) -> Sentence:
@@ -101,6 +122,21 @@ def split(line: str | bytes) -> Sentence:
 
     :raises NmeaError: reasons ``format``, ``checksum``, ``no_checksum``, ``charset``.
     """
+    return Sentence(*_split(line))
+
+
+def _split(line: str | bytes) -> tuple[str, str, tuple[str, ...]]:
+    """:func:`split`'s talker, kind and fields."""
+    if type(line) is bytes:
+        m = _WELL_FORMED.fullmatch(line)
+        if m is not None:  # every check up to the checksum's value passed
+            raw, ck = m.groups()
+            want = int(ck, 16)
+            if _xor_bytes(raw) == want:
+                return _fields(raw.decode("ascii"))
+            body = raw.decode("ascii")
+            raise NmeaError("checksum", f"checksum {ck.decode()} does not match "
+                                        f"{checksum(body):02X}")
     if isinstance(line, bytes):
         try:
             text = line.decode("ascii")
@@ -121,15 +157,22 @@ def split(line: str | bytes) -> Sentence:
         raise NmeaError("charset", "control or reserved character in the sentence")
     if checksum(body) != int(ck, 16):
         raise NmeaError("checksum", f"checksum {ck} does not match {checksum(body):02X}")
-    parts = body.split(",")
-    address = parts[0]
+    return _fields(body)
+
+
+def _fields(body: str) -> tuple[str, str, tuple[str, ...]]:
+    """A checksummed body's talker, kind and fields.
+
+    :raises NmeaError: ``format``, a bad address field.
+    """
+    address, *parts = body.split(",")
     if not address or not address.isalnum() or not address.isupper():
         raise NmeaError("format", f"bad address field {address!r}")
-    if address.startswith("P"):
-        return Sentence("P", address[1:], tuple(parts[1:]))
+    if address[0] == "P":
+        return "P", address[1:], tuple(parts)
     if len(address) != 5:  # a vendor's own sentence (e.g. Unicore's GYOACC): valid, unused
-        return Sentence("", address, tuple(parts[1:]))
-    return Sentence(address[:2], address[2:], tuple(parts[1:]))
+        return "", address, tuple(parts)
+    return address[:2], address[2:], tuple(parts)
 
 
 # --------------------------------------------------------------------------- fields
@@ -145,24 +188,26 @@ def _digits(s: str) -> bool:
     return s.isascii() and s.isdigit()  # isdigit: at least one, and "" is not
 
 
-#: the grammar of :func:`_decimal` (ASCII digits only: ``\d`` would take others)
+#: the NMEA number grammar: an optional sign (only where the field allows a negative
+#: value), ASCII digits (``\d`` would take others) with at most one decimal point and a
+#: digit on at least one side of it. Nothing else: no blanks, ``_``, exponent, ``inf``,
+#: ``nan`` or hex, all of which Python's ``float()`` takes.
 _DECIMAL = re.compile(r"[0-9]+(?:\.[0-9]*)?|\.[0-9]+")
 _SIGNED_DECIMAL = re.compile(r"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)")
 
 
-def _decimal(s: str, signed: bool) -> bool:
-    """The NMEA number grammar: an optional sign (only where the field allows a
-    negative value), ASCII digits with at most one decimal point and a digit on at
-    least one side of it. Nothing else: no blanks, ``_``, exponent, ``inf``,
-    ``nan`` or hex, all of which Python's ``float()`` takes."""
-    return (_SIGNED_DECIMAL if signed else _DECIMAL).fullmatch(s) is not None
+#: the field readers are pure: their results are kept (a receiver repeats most values:
+#: an epoch's GGA and RMC share the position, RMC and VTG speed and course, and HDOP,
+#: sigmas and time stay for many epochs); an error is raised anew each time
+_field_cache = functools.lru_cache(maxsize=256)
 
 
+@_field_cache
 def _float(s: str, what: str, lo: float = -math.inf, hi: float = math.inf) -> float | None:
     """A decimal field; a sign is allowed only when the range has negative values."""
     if s == "":
         return None
-    if not _decimal(s, signed=lo < 0):
+    if (_SIGNED_DECIMAL if lo < 0 else _DECIMAL).fullmatch(s) is None:
         raise NmeaError("field", f"{what}: {s!r} is not a number")
     v = float(s)  # safe: the grammar above is a subset of what float() reads exactly
     if not math.isfinite(v) or not lo <= v <= hi:
@@ -170,6 +215,7 @@ def _float(s: str, what: str, lo: float = -math.inf, hi: float = math.inf) -> fl
     return v
 
 
+@_field_cache
 def _int(s: str, what: str, lo: int, hi: int) -> int | None:
     if s == "":
         return None
@@ -181,6 +227,7 @@ def _int(s: str, what: str, lo: int, hi: int) -> int | None:
     return v
 
 
+@_field_cache
 def _time(s: str) -> str | None:
     """hhmmss[.sss] checked and normalised to ``hh:mm:ss.sss``."""
     if s == "":
@@ -197,6 +244,7 @@ def _time(s: str) -> str | None:
     return f"{hh:02d}:{mm:02d}:{ss:02d}.{ms:03d}"
 
 
+@_field_cache
 def _angle(value: str, hemi: str, deg_digits: int, what: str) -> float | None:
     """(d)ddmm.mmmm plus hemisphere to signed degrees."""
     if value == "" and hemi == "":
@@ -222,6 +270,7 @@ def _angle(value: str, hemi: str, deg_digits: int, what: str) -> float | None:
     return v
 
 
+@_field_cache
 def _date(s: str) -> str | None:
     """ddmmyy to ``20yy-mm-dd`` (RMC)."""
     if s == "":
@@ -298,10 +347,14 @@ def decode(s: Sentence) -> Decoded | None:
 
     :raises NmeaError: reasons ``truncated`` and ``field``.
     """
-    k, f = s.kind, s.fields
-    if s.talker == "P" and k == "TNL" and f and f[0] == "AVR":
+    return _decode(s.talker, s.kind, s.fields)
+
+
+def _decode(talker: str, k: str, f: tuple[str, ...]) -> Decoded | None:
+    """:func:`decode` of a sentence's talker, kind and fields."""
+    if talker == "P" and k == "TNL" and f and f[0] == "AVR":
         return _avr(f)
-    if s.talker in ("P", "") or k not in DECODED:
+    if talker in ("P", "") or k not in DECODED:
         return None
     if k == "GGA":
         _need(f, 14, k)
@@ -309,9 +362,9 @@ def decode(s: Sentence) -> Decoded | None:
         q = 0 if q is None else q
         lat, lon = _angle(f[1], f[2], 2, "latitude"), _angle(f[3], f[4], 3, "longitude")
         sats = _int(f[6], "satellites", 0, 255)
-        return Decoded(
-            s.talker, k, time_utc=_time(f[0]), lat_deg=lat, lon_deg=lon, quality=q,
-            satellites=sats, hdop=_float(f[7], "hdop", 0, 100),
+        return build(
+            Decoded, talker=talker, kind=k, time_utc=_time(f[0]), lat_deg=lat, lon_deg=lon,
+            quality=q, satellites=sats, hdop=_float(f[7], "hdop", 0, 100),
             alt_m=_float(f[8], "altitude", -2000, 100000), age_s=_float(f[12], "age", 0, 1e6),
             no_fix=_gga_no_fix(q, sats, lat, lon),
         )
@@ -336,20 +389,21 @@ def decode(s: Sentence) -> Decoded | None:
             no_fix = "rmc_unsafe"
         elif lat is None or lon is None:
             no_fix = "rmc_no_position"
-        return Decoded(
-            s.talker, k, time_utc=_time(f[0]), lat_deg=lat, lon_deg=lon,
+        return build(
+            Decoded, talker=talker, kind=k, time_utc=_time(f[0]), lat_deg=lat, lon_deg=lon,
             speed_mps=None if knots is None else knots * KNOT_MPS,
             course_deg=_float(f[7], "course", 0, 360), date=_date(f[8]),
             quality=mq if status == "A" else 0, valid=status == "A", no_fix=no_fix,
         )
     if k == "GNS":
-        return _gns(s.talker, f)
+        return _gns(talker, f)
     if k == "GSA":
         # selection (M/A), fix type (1 none, 2 2-D, 3 3-D), 12 PRNs, PDOP, HDOP, VDOP
         # [, system id]: one per constellation on multi-GNSS receivers
         _need(f, 2, k)
         fix_type = _int(f[1], "GSA fix type", 1, 3)
-        return Decoded(s.talker, k, no_fix="gsa_no_fix" if fix_type == 1 else None)
+        return build(Decoded, talker=talker, kind=k,
+                     no_fix="gsa_no_fix" if fix_type == 1 else None)
     if k == "VTG":
         _need(f, 8, k)
         knots = _float(f[4], "speed", 0, 1000)
@@ -358,23 +412,25 @@ def decode(s: Sentence) -> Decoded | None:
         if spd is None and kmh is not None:
             spd = kmh * KMH_MPS
         mode = f[8] if len(f) > 8 else ""
-        return Decoded(s.talker, k, speed_mps=spd, course_deg=_float(f[0], "course", 0, 360),
-                       valid=mode[:1] not in ("N",))
+        return build(Decoded, talker=talker, kind=k, speed_mps=spd,
+                     course_deg=_float(f[0], "course", 0, 360), valid=mode[:1] not in ("N",))
     if k == "GST":
         _need(f, 8, k)
-        return Decoded(
-            s.talker, k, time_utc=_time(f[0]), sigma_lat_m=_float(f[5], "sigma lat", 0, 1e6),
+        return build(
+            Decoded, talker=talker, kind=k, time_utc=_time(f[0]),
+            sigma_lat_m=_float(f[5], "sigma lat", 0, 1e6),
             sigma_lon_m=_float(f[6], "sigma lon", 0, 1e6),
             sigma_alt_m=_float(f[7], "sigma alt", 0, 1e6),
         )
     if k == "HDT":
         _need(f, 2, k)
-        return Decoded(s.talker, k, heading_deg=_float(f[0], "heading", 0, 360))
+        return build(Decoded, talker=talker, kind=k,
+                     heading_deg=_float(f[0], "heading", 0, 360))
     # THS: heading, mode (A autonomous, E estimated, M manual, S simulator, V invalid)
     _need(f, 2, k)
     ok = f[1] in ("A", "E")
-    return Decoded(s.talker, k, heading_deg=_float(f[0], "heading", 0, 360) if ok else None,
-                   valid=ok)
+    return build(Decoded, talker=talker, kind=k,
+                 heading_deg=_float(f[0], "heading", 0, 360) if ok else None, valid=ok)
 
 
 def _gns(talker: str, f: tuple[str, ...]) -> Decoded:
@@ -401,10 +457,10 @@ def _gns(talker: str, f: tuple[str, ...]) -> Decoded:
         no_fix = "gns_no_satellites"
     elif lat is None or lon is None:
         no_fix = "gns_no_position"
-    return Decoded(talker, "GNS", time_utc=_time(f[0]), lat_deg=lat, lon_deg=lon,
-                   alt_m=_float(f[8], "altitude", -2000, 100000), quality=q, satellites=sats,
-                   hdop=_float(f[7], "hdop", 0, 100), age_s=_float(f[10], "age", 0, 1e6),
-                   no_fix=no_fix)
+    return build(Decoded, talker=talker, kind="GNS", time_utc=_time(f[0]), lat_deg=lat,
+                 lon_deg=lon, alt_m=_float(f[8], "altitude", -2000, 100000), quality=q,
+                 satellites=sats, hdop=_float(f[7], "hdop", 0, 100),
+                 age_s=_float(f[10], "age", 0, 1e6), no_fix=no_fix)
 
 
 AVR_QUALITY_OK = (2, 3)  # RTK float, RTK fixed: the antennas' baseline is resolved
@@ -423,7 +479,8 @@ def _avr(f: tuple[str, ...]) -> Decoded:
     roll = _float(f[6], "roll", -90, 90) if f[7] == "Roll" else None
     q = _int(f[9], "AVR quality", 0, 9)
     ok = q in AVR_QUALITY_OK and roll is not None
-    return Decoded("P", "AVR", time_utc=_time(f[1]), roll_deg=roll if ok else None, valid=ok)
+    return build(Decoded, talker="P", kind="AVR", time_utc=_time(f[1]),
+                 roll_deg=roll if ok else None, valid=ok)
 
 
 # --------------------------------------------------------------------------- streams
@@ -459,6 +516,14 @@ class LineSplitter:
                     return
                 if j > i:
                     counters["skipped_bytes"] += j - i
+                # the whole line in ``data`` (the usual case): straight out of it
+                m = _LINE_SPECIAL.search(data, j + 1)
+                if m is not None:
+                    k = m.start()
+                    if k - j <= MAX_LINE_BYTES and data[k] != 0x24:  # not too long, CR/LF
+                        yield bytes(data[j:k])
+                        i = k + 1
+                        continue
                 self._in_line = True
                 buf.clear()
                 buf.append(0x24)
@@ -514,11 +579,13 @@ EPOCH_POSITION_TOLERANCE_PRECISE_M = 0.05
 M_PER_DEG = 111_320.0  # a degree of latitude, near enough for a tolerance
 
 
+@functools.lru_cache(maxsize=64)
 def _ms_of_day(t: str) -> int:
     """``hh:mm:ss.sss`` (as :func:`_time` writes it) to milliseconds."""
     return (int(t[0:2]) * 3600 + int(t[3:5]) * 60 + int(t[6:8])) * 1000 + int(t[9:12])
 
 
+@functools.lru_cache(maxsize=16)
 def _day(date: str) -> int:
     """``yyyy-mm-dd`` (as :func:`_date` writes it, a real date) to a day number."""
     return datetime.date.fromisoformat(date).toordinal()
@@ -602,7 +669,11 @@ class FixAssembler:
         changed, so that every distinct fix has its own (a consumer that checks
         "new" by seq, or records a sample once per seq, sees each version)."""
         # unchanged as a dataclass compares its fields: the same object or equal
-        if all((v is (w := getattr(f, k))) or v == w for k, v in changes.items()):
+        for k, v in changes.items():
+            w = getattr(f, k)
+            if v is not w and v != w:
+                break
+        else:
             return f
         self.seq += 1
         return evolve(f, seq=self.seq, **changes)
@@ -630,11 +701,11 @@ class FixAssembler:
         if m is not None and m.time_utc == self._epoch:
             return m
         self.seq += 1
-        m = GnssFix(t_rx_ns=t_rx_ns, seq=self.seq, time_utc=self._epoch, lat_deg=None,
-                    lon_deg=None, alt_m=None, quality=0, satellites=None, hdop=None,
-                    age_s=None, speed_mps=None, course_deg=None, heading_deg=None,
-                    sigma_lat_m=None, sigma_lon_m=None, sigma_alt_m=None,
-                    not_fixed_epochs=self.not_fixed_epochs)
+        m = build(GnssFix, t_rx_ns=t_rx_ns, seq=self.seq, time_utc=self._epoch, lat_deg=None,
+                  lon_deg=None, alt_m=None, quality=0, satellites=None, hdop=None,
+                  age_s=None, speed_mps=None, course_deg=None, heading_deg=None,
+                  sigma_lat_m=None, sigma_lon_m=None, sigma_alt_m=None,
+                  not_fixed_epochs=self.not_fixed_epochs)
         self._no_fix_marker = m
         return m
 
@@ -645,8 +716,8 @@ class FixAssembler:
         self._quality_from = "gga" if d.kind == "GGA" else "none" if d.quality is None \
             else "mode"
         # (a VTG joins the epoch it comes in: one from before this epoch is not used)
-        return GnssFix(
-            t_rx_ns=t_rx_ns, seq=self.seq, time_utc=d.time_utc, lat_deg=d.lat_deg,
+        return build(
+            GnssFix, t_rx_ns=t_rx_ns, seq=self.seq, time_utc=d.time_utc, lat_deg=d.lat_deg,
             lon_deg=d.lon_deg, alt_m=d.alt_m, quality=1 if d.quality is None else d.quality,
             satellites=d.satellites, hdop=d.hdop, age_s=d.age_s,
             speed_mps=d.speed_mps, course_deg=d.course_deg,
@@ -680,17 +751,22 @@ class FixAssembler:
 
     def rejects(self, d: Decoded) -> str | None:
         """The reason :meth:`add` would reject ``d`` (pure), None if it takes it."""
+        return self._verdict(d)[0]
+
+    def _verdict(self, d: Decoded) -> tuple[str | None, str | None]:
+        """:meth:`rejects`, and the sentence's :meth:`_order` when it has one (pure)."""
         if d.kind not in POSITION_KINDS:
-            return None
+            return None, None
         if d.time_utc is None:
-            return "no_time" if d.no_fix is None else None
-        if self._order(d) != "stale":
-            return None
+            return "no_time" if d.no_fix is None else None, None
+        order = self._order(d)
+        if order != "stale":
+            return None, order
         ms = _ms_of_day(d.time_utc)
         newer = self._stale_ms is None or ms > self._stale_ms
         if newer and self._stale_run + 1 >= RESYNC_EPOCHS:
-            return None
-        return "stale_epoch"
+            return None, order
+        return "stale_epoch", order
 
     def _open_epoch(self, d: Decoded, t_rx_ns: int, order: str
                     ) -> tuple[GnssFix | None, GnssFix | None]:
@@ -768,7 +844,11 @@ class FixAssembler:
 
     def add(self, d: Decoded, t_rx_ns: int) -> tuple[GnssFix | None, GnssFix | None]:
         """Feed one sentence. Returns (updated current fix or None, completed fix or None)."""
-        why = self.rejects(d)
+        return self._add(d, t_rx_ns, *self._verdict(d))
+
+    def _add(self, d: Decoded, t_rx_ns: int, why: str | None, order: str | None
+             ) -> tuple[GnssFix | None, GnssFix | None]:
+        """:meth:`add` with ``d``'s :meth:`_verdict` (``why``, ``order``)."""
         if why is not None:
             self.counters[f"rejected:{why}"] += 1
             if why == "stale_epoch" and d.time_utc is not None:
@@ -786,7 +866,7 @@ class FixAssembler:
                 completed, self._fix = self._fix, None
                 self._no_fix = d.no_fix
                 return None, completed
-            order = self._order(d)
+            assert order is not None  # (a position sentence with a time has one)
             if order == "stale":
                 self.counters["epoch_resync"] += 1
                 order = "resync"
@@ -873,22 +953,22 @@ class NmeaReader:
     def feed_line(self, line: bytes, t_rx_ns: int) -> tuple[GnssFix | None, GnssFix | None]:
         """One candidate line; rejected lines are counted, never raised."""
         c = self.counters
+        a = self.assembler
         try:
-            s = split(line)
-            d = decode(s)
-            if d is not None and self.assembler.rejects(d) is None:
-                c["sentences"] += 1
-                if self.accepted is not None:
-                    self.accepted.append(line)
+            d = _decode(*_split(line))
             if d is None:
                 c["ignored"] += 1
                 return None, None
-            fix, completed = self.assembler.add(d, t_rx_ns)
+            why, order = a._verdict(d)
+            if why is None:
+                c["sentences"] += 1
+                if self.accepted is not None:
+                    self.accepted.append(line)
+            fix, completed = a._add(d, t_rx_ns, why, order)
         except NmeaError as exc:
             c[f"rejected:{exc.reason}"] += 1
             return None, None
         if d.kind in POSITION_KINDS or d.kind == "GSA":
-            a = self.assembler
             self.latest = fix if fix is not None else a.fix if a.fix is not None \
                 else a.no_fix_report(t_rx_ns)
         elif fix is not None:
@@ -908,3 +988,12 @@ class NmeaReader:
 def format_sentence(body: str) -> str:
     """``$body*HH\\r\\n`` with the checksum (for tests and mocks)."""
     return f"${body}*{checksum(body):02X}\r\n"
+
+
+def sentence_bytes(body: str) -> bytes:
+    """:func:`format_sentence` as ASCII bytes (a simulated receiver's output).
+
+    :raises UnicodeEncodeError: ``body`` is not ASCII.
+    """
+    raw = body.encode("ascii")
+    return b"$%b*%02X\r\n" % (raw, _xor_bytes(raw))
