@@ -30,7 +30,7 @@ import numpy as np
 from pynmeagps import GET, NMEAMessage
 
 from drivers.geodesy import TangentPlane
-from drivers.nmea import checksum, format_sentence
+from drivers.nmea import checksum, sentence_bytes
 from drivers.samples import CorrectionState, CorrectionStatus
 from drivers.settings import Antenna
 from drivers.sim.clock import SimClock
@@ -128,9 +128,9 @@ class SimGnss:
         self.sync: Callable[[int], None] | None = None
         self.sink: Callable[[bytes], None] | None = None
         self.fault = GnssFaultState()
-        # the slow error, one per fix quality: a receiver that regains its fix is
-        # back to centimetres at once, it does not carry the float's decimetres
-        self.walk: dict[int, np.ndarray] = {}
+        # the slow error (east, north m), one per fix quality: a receiver that regains
+        # its fix is back to centimetres at once, it does not carry the float's decimetres
+        self.walk: dict[int, list[float]] = {}
         self.epochs = 0
         self.t0_ns = clock.now_ns
         self.correction_timeout_s = correction_timeout_s
@@ -139,6 +139,7 @@ class SimGnss:
         phase_s = float(np.random.default_rng(seed + 104729).uniform(0.0, CORRECTION_PERIOD_S))
         self.link = SimCorrectionLink(clock.now_ns + int(phase_s * 1e9) - int(
             CORRECTION_PERIOD_S * 1e9))
+        self._lever: tuple[Antenna | None, np.ndarray] = (None, np.zeros(3))  # (of, its vector)
         self.task = clock.every(1.0 / RATE_HZ, self._emit, "gnss", phase_s=0.004)
         self.last_truth: tuple[float, float] | None = None
 
@@ -149,8 +150,10 @@ class SimGnss:
                 os.close(fd)
 
     def antenna_world(self, pose: Pose) -> tuple[float, float, float]:
-        a = np.array([self.antenna.x_m, self.antenna.y_m, self.antenna.z_m])
-        p = np.array([pose.x, pose.y, pose.z]) + pose.rotation() @ a
+        ant = self.antenna
+        if self._lever[0] is not ant:
+            self._lever = (ant, np.array([ant.x_m, ant.y_m, ant.z_m]))
+        p = np.array([pose.x, pose.y, pose.z]) + pose.rotation() @ self._lever[1]
         return float(p[0]), float(p[1]), float(p[2])
 
     def _emit(self, now_ns: int) -> None:
@@ -177,13 +180,19 @@ class SimGnss:
             return
         sigma = self.rtk_sigma_m if q == 4 else NOISE_M.get(q, 1.5)
         dt = 1.0 / RATE_HZ
-        walk = self.walk.setdefault(q, np.zeros(2))
-        walk += (-walk * dt / WALK_TAU_S
-                 + self.rng.standard_normal(2) * sigma * math.sqrt(2 * dt / WALK_TAU_S))
-        n = self.rng.standard_normal(2) * sigma * 0.7 + walk * 0.7
-        e = x + n[0] + f.jump_m
-        nn = y + n[1]
-        up = z + float(self.rng.standard_normal()) * sigma * 2
+        # the noise's draws in one call (a Generator's array of n is its n draws one by
+        # one), worked on as Python floats: each operation the one numpy's element-wise
+        # ufuncs would do on float64, in the same order, so the same bits
+        g0, g1, g2, g3, g4 = self.rng.standard_normal(5).tolist()
+        walk = self.walk.setdefault(q, [0.0, 0.0])
+        step = math.sqrt(2 * dt / WALK_TAU_S)
+        w0, w1 = walk
+        w0 += -w0 * dt / WALK_TAU_S + g0 * sigma * step
+        w1 += -w1 * dt / WALK_TAU_S + g1 * sigma * step
+        walk[0], walk[1] = w0, w1
+        e = x + (g2 * sigma * 0.7 + w0 * 0.7) + f.jump_m
+        nn = y + (g3 * sigma * 0.7 + w1 * 0.7)
+        up = z + g4 * sigma * 2
         lat, lon, h = self.plane.to_geodetic(e, nn, up)
         self._write(self._sentences(now_ns, (lat, lon, h), q, speed, pose.yaw, age, sigma,
                                     pose.roll))
@@ -225,12 +234,14 @@ def _dmm(deg: float, width: int) -> str:
     return f"{int(d * 100) + minutes:.7f}".zfill(width)
 
 
-def _hhmmss(t: datetime.time) -> str:
+def _hhmmss(t: datetime.time | datetime.datetime) -> str:
     """hhmmss.ss, the hundredths truncated (as pynmeagps writes them)."""
     return f"{t.hour:02d}{t.minute:02d}{t.second:02d}.{t.microsecond // 10000:02d}"
 
 
-_nmea = format_sentence
+_nmea = sentence_bytes
+#: GGA quality to the RMC/VTG mode indicator
+MODE_OF_QUALITY = {4: "R", 5: "F", 2: "D", 1: "A"}
 
 
 def nmea_epoch(utc: datetime.datetime, pos: tuple[float, float, float] | None, q: int,
@@ -242,26 +253,27 @@ def nmea_epoch(utc: datetime.datetime, pos: tuple[float, float, float] | None, q
     opposite, the speed positive). Written here, not by pynmeagps, for speed: the
     same bytes (``hil_tests/test_sim_gnss.py`` holds it to :func:`nmea_epoch_pynmeagps`).
     """
-    t = _hhmmss(utc.time())
+    t = _hhmmss(utc)
     if pos is None:
-        return _nmea(f"GNGGA,{t},,N,,E,0,0,0.0,0.0,,0.0,,0.0,0").encode("ascii")
+        return _nmea(f"GNGGA,{t},,N,,E,0,0,0.0,0.0,,0.0,,0.0,0")
     course = heading_deg if speed_mps >= 0 else (heading_deg + 180.0) % 360.0
     speed = abs(speed_mps)
     lat, lon, h = pos
     la = f"{_dmm(lat, 12)},{'S' if lat < 0 else 'N'}"
     lo = f"{_dmm(lon, 13)},{'W' if lon < 0 else 'E'}"
-    mode = {4: "R", 5: "F", 2: "D", 1: "A"}.get(q, "A")
+    mode = MODE_OF_QUALITY.get(q, "A")
     kn = round(speed / KNOT_MPS, 3)
     cog = round(course, 2)
     sg = round(sigma_m, 4)
     out = (_nmea(f"GNGGA,{t},{la},{lo},{q},18,0.6,{round(h, 3)},M,-31.4,M,{round(age_s, 1)},133")
-           + _nmea(f"GNRMC,{t},A,{la},{lo},{kn},{cog},{utc:%d%m%y},0.0,,{mode},V")
+           + _nmea(f"GNRMC,{t},A,{la},{lo},{kn},{cog},"
+                   f"{utc.day:02d}{utc.month:02d}{utc.year % 100:02d},0.0,,{mode},V")
            + _nmea(f"GNVTG,{cog},T,0.0,,{kn},N,{round(speed * 3.6, 3)},K,{mode}")
            + _nmea(f"GNGST,{t},{round(sigma_m * 1.4, 4)},{sg},{sg},0.0,{sg},{sg},"
                    f"{round(2 * sigma_m, 4)}"))
     if dual:
         out += _nmea(f"GNHDT,{round(heading_deg, 2)},T")
-    return out.encode("ascii")
+    return out
 
 
 def nmea_epoch_pynmeagps(utc: datetime.datetime, pos: tuple[float, float, float] | None,
@@ -278,7 +290,7 @@ def nmea_epoch_pynmeagps(utc: datetime.datetime, pos: tuple[float, float, float]
     speed = abs(speed_mps)
     lat, lon, h = pos
     kw = {"hpnmeamode": True}
-    mode = {4: "R", 5: "F", 2: "D", 1: "A"}.get(q, "A")
+    mode = MODE_OF_QUALITY.get(q, "A")
     msgs = [
         NMEAMessage(talker, "GGA", GET, time=t, lat=lat, NS="N" if lat >= 0 else "S",
                     lon=lon, EW="E" if lon >= 0 else "W", quality=q, numSV=18,
