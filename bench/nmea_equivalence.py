@@ -402,38 +402,59 @@ def sim_epochs(n: int) -> list[tuple[Any, ...]]:
              0.012, False) for i in range(n)]
 
 
-def cpu_ms(fn: Callable[[], Any], repeat: int) -> float:
-    times = []
-    for _ in range(repeat):
-        t = time.process_time()
-        fn()
-        times.append(time.process_time() - t)
-    return statistics.median(times) * 1e3
+def timed(fn: Callable[[], Any]) -> float:
+    """CPU s of ``fn()``."""
+    t = time.process_time()
+    fn()
+    return time.process_time() - t
 
 
 def timing(old: types.ModuleType, old_gnss: types.ModuleType, repeat: int) -> None:
-    """CPU ms for 500 epochs (50 s simulated at 10 Hz): formatting and parsing."""
+    """CPU ms for 500 epochs (50 s simulated at 10 Hz): formatting, parsing, and the
+    simulated receiver's whole epoch into the driver's parser; interleaved, medians."""
     args = sim_epochs(500)
     data = [new_gnss.nmea_epoch(*a) for a in args]
 
-    def parse(mod: types.ModuleType) -> Callable[[], None]:
+    def form(gnss: types.ModuleType) -> Callable[[], float]:
+        return lambda: timed(lambda: [gnss.nmea_epoch(*a) for a in args])
+
+    def parse(nmea: types.ModuleType) -> Callable[[], float]:
         def run() -> None:
-            r = mod.NmeaReader()
+            r = nmea.NmeaReader()
             for k, d in enumerate(data):
                 r.feed(d, k * 100_000_000)
-        return run
+        return lambda: timed(run)
 
-    def form(mod: types.ModuleType) -> Callable[[], None]:
-        return lambda: [mod.nmea_epoch(*a) for a in args]
+    def emit(gnss: types.ModuleType, nmea: types.ModuleType) -> Callable[[], float]:
+        def run() -> float:
+            clock = SimClock()
+            pose = Pose(3.0, -4.0, 0.1, 0.7, 0.02, -0.01)
+            sim = gnss.SimGnss(clock, TangentPlane(52.1, 5.2, 10.0),
+                               Antenna(x_m=0.4, y_m=-0.2, z_m=2.9),
+                               lambda _t: (pose, 1.5), 3)
+            reader = nmea.NmeaReader()
+            sim.sink = lambda b: reader.feed(b, clock.now_ns)
+
+            def epochs() -> None:
+                for _ in range(500):
+                    sim._emit(clock.now_ns)
+                    clock.now_ns += 100_000_000
+            try:
+                return timed(epochs)  # (without the pty's set-up)
+            finally:
+                sim.close()
+        return run
 
     rows = []
     for label, o, n in (("nmea_epoch x 500", form(old_gnss), form(new_gnss)),
-                        ("NmeaReader.feed x 500", parse(old), parse(new_nmea))):
+                        ("NmeaReader.feed x 500", parse(old), parse(new_nmea)),
+                        ("SimGnss._emit + parse x 500", emit(old_gnss, old),
+                         emit(new_gnss, new_nmea))):
         to, tn = [], []
         for _ in range(repeat):  # interleaved: both see the same load
-            to.append(cpu_ms(o, 1))
-            tn.append(cpu_ms(n, 1))
-        rows.append((label, statistics.median(to), statistics.median(tn)))
+            to.append(o())
+            tn.append(n())
+        rows.append((label, statistics.median(to) * 1e3, statistics.median(tn) * 1e3))
     print(f"\n{'CPU ms per 50 s simulated':28s} {'reference':>10s} {'now':>8s}")
     for label, a, b in rows:
         print(f"{label:28s} {a:10.2f} {b:8.2f}  ({a / b:.2f}x)")

@@ -424,6 +424,44 @@ def test_the_checksum_is_the_xor_of_the_body() -> None:
     assert format_sentence("GPHDT,274.07,T") == "$GPHDT,274.07,T*03\r\n"
 
 
+def test_the_checksum_of_bytes_is_the_same_xor_at_every_length() -> None:
+    import functools
+    import operator
+    import random
+
+    from drivers.nmea import _xor_bytes, sentence_bytes
+    rng = random.Random(3)
+    for n in [*range(0, 520), 1000, 4096]:
+        data = bytes(rng.randrange(256) for _ in range(n))
+        assert _xor_bytes(data) == functools.reduce(operator.xor, data, 0), n
+    assert sentence_bytes("GPHDT,274.07,T") == b"$GPHDT,274.07,T*03\r\n"
+
+
+SPLIT_CASES = [
+    "$GPHDT,274.07,T*03", "$GPHDT,274.07,T*3", "$GPHDT,274.07,T*003", "$GPHDT,274.07,T*0g",
+    "$GPHDT,274.07,T*13", "$GPHDT,274.07,T*1a", "$gphdt,274.07,T*23", "$GPHDT,274.07,T",
+    "GPHDT,274.07,T*03",
+    "$GPHDT,274.07,T*03\r\n", "$GPHDT,274!07,T*22", "$GPHDT,274$07,T*27", "$GP*HDT*03",
+    "$GPHDT,274.07,\x7f*7C", "$GPHDT,274.07,\tT*0A", "$*00", "$", "", "$,*2C", "$P*50",
+    "$PTNL,AVR*31", "$GYOACC,1*2A", "$GPHDT,274.07,T*03 ", " $GPHDT,274.07,T*03",
+]
+
+
+@pytest.mark.parametrize("line", SPLIT_CASES)
+def test_a_line_of_bytes_gets_the_answer_of_the_checks_one_by_one(line: str) -> None:
+    """split() takes a well-formed line of bytes in one regex; what it answers (the
+    sentence, or the error's reason and message) is what the checks one by one give
+    for the same text."""
+    def answer(x: str | bytes) -> object:
+        try:
+            s = split(x)
+        except NmeaError as exc:
+            return exc.reason, str(exc)
+        return s.talker, s.kind, s.fields
+
+    assert answer(line.encode("ascii")) == answer(line)
+
+
 # ------------------------------------------------------------------ the byte stream
 
 

@@ -153,8 +153,9 @@ class SimGnss:
         ant = self.antenna
         if self._lever[0] is not ant:
             self._lever = (ant, np.array([ant.x_m, ant.y_m, ant.z_m]))
-        p = np.array([pose.x, pose.y, pose.z]) + pose.rotation() @ self._lever[1]
-        return float(p[0]), float(p[1]), float(p[2])
+        # (the sum element by element as numpy's would be: each an IEEE addition)
+        r0, r1, r2 = (pose.rotation() @ self._lever[1]).tolist()
+        return float(pose.x + r0), float(pose.y + r1), float(pose.z + r2)
 
     def _emit(self, now_ns: int) -> None:
         f = self.fault
