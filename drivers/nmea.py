@@ -196,13 +196,6 @@ _DECIMAL = re.compile(r"[0-9]+(?:\.[0-9]*)?|\.[0-9]+")
 _SIGNED_DECIMAL = re.compile(r"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)")
 
 
-#: the field readers are pure: their results are kept (a receiver repeats most values:
-#: an epoch's GGA and RMC share the position, RMC and VTG speed and course, and HDOP,
-#: sigmas and time stay for many epochs); an error is raised anew each time
-_field_cache = functools.lru_cache(maxsize=256)
-
-
-@_field_cache
 def _float(s: str, what: str, lo: float = -math.inf, hi: float = math.inf) -> float | None:
     """A decimal field; a sign is allowed only when the range has negative values."""
     if s == "":
@@ -215,7 +208,6 @@ def _float(s: str, what: str, lo: float = -math.inf, hi: float = math.inf) -> fl
     return v
 
 
-@_field_cache
 def _int(s: str, what: str, lo: int, hi: int) -> int | None:
     if s == "":
         return None
@@ -227,7 +219,6 @@ def _int(s: str, what: str, lo: int, hi: int) -> int | None:
     return v
 
 
-@_field_cache
 def _time(s: str) -> str | None:
     """hhmmss[.sss] checked and normalised to ``hh:mm:ss.sss``."""
     if s == "":
@@ -244,7 +235,6 @@ def _time(s: str) -> str | None:
     return f"{hh:02d}:{mm:02d}:{ss:02d}.{ms:03d}"
 
 
-@_field_cache
 def _angle(value: str, hemi: str, deg_digits: int, what: str) -> float | None:
     """(d)ddmm.mmmm plus hemisphere to signed degrees."""
     if value == "" and hemi == "":
@@ -270,7 +260,6 @@ def _angle(value: str, hemi: str, deg_digits: int, what: str) -> float | None:
     return v
 
 
-@_field_cache
 def _date(s: str) -> str | None:
     """ddmmyy to ``20yy-mm-dd`` (RMC)."""
     if s == "":
@@ -579,13 +568,11 @@ EPOCH_POSITION_TOLERANCE_PRECISE_M = 0.05
 M_PER_DEG = 111_320.0  # a degree of latitude, near enough for a tolerance
 
 
-@functools.lru_cache(maxsize=64)
 def _ms_of_day(t: str) -> int:
     """``hh:mm:ss.sss`` (as :func:`_time` writes it) to milliseconds."""
     return (int(t[0:2]) * 3600 + int(t[3:5]) * 60 + int(t[6:8])) * 1000 + int(t[9:12])
 
 
-@functools.lru_cache(maxsize=16)
 def _day(date: str) -> int:
     """``yyyy-mm-dd`` (as :func:`_date` writes it, a real date) to a day number."""
     return datetime.date.fromisoformat(date).toordinal()
