@@ -92,7 +92,6 @@ TIMED: tuple[tuple[str, Any, str], ...] = (
     ("render: march", render, "_raycast"), ("render: march", render, "_wavefront"),
     ("render: disparity", render, "_disparity"),
     ("render: disparity", render, "_disparity_rows"),
-    ("render: disparity", render, "_disparity_sloped"),
     ("VCU firmware (100 Hz)", sim_vcu.SimulatedVcu, "_step"),
     ("GNSS NMEA + driver wait", sim_gnss.SimGnss, "_emit"),
     ("service step (perception, guidance, safety)", step.Pipeline, "step"),

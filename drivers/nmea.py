@@ -86,7 +86,7 @@ class Sentence:
 
 def checksum(body: str) -> int:
     """XOR of the characters between ``$`` and ``*``."""
-    return functools.reduce(operator.xor, body.encode("ascii"), 0)
+    return _xor_bytes(body.encode("ascii"))
 
 
 #: all-ones masks of 8, 16, 32 ... 2048 bits (:func:`_xor_bytes` folds with them)
@@ -94,9 +94,8 @@ _FOLD_MASKS = tuple((1 << (8 << k)) - 1 for k in range(9))
 
 
 def _xor_bytes(data: bytes) -> int:
-    """XOR of the bytes (:func:`checksum` of an ASCII body, faster): the bytes read as
-    one integer, folded in halves down to a byte (the XOR of the two halves' bytes is
-    the XOR of all)."""
+    """XOR of the bytes: read as one integer, folded in halves down to a byte (the XOR
+    of the two halves' bytes is the XOR of all)."""
     if len(data) > 1 << (len(_FOLD_MASKS) - 1):
         return functools.reduce(operator.xor, data, 0)
     x = int.from_bytes(data, "little")
@@ -131,12 +130,10 @@ def _split(line: str | bytes) -> tuple[str, str, tuple[str, ...]]:
         m = _WELL_FORMED.fullmatch(line)
         if m is not None:  # every check up to the checksum's value passed
             raw, ck = m.groups()
-            want = int(ck, 16)
-            if _xor_bytes(raw) == want:
+            got = _xor_bytes(raw)
+            if got == int(ck, 16):
                 return _fields(raw.decode("ascii"))
-            body = raw.decode("ascii")
-            raise NmeaError("checksum", f"checksum {ck.decode()} does not match "
-                                        f"{checksum(body):02X}")
+            raise NmeaError("checksum", f"checksum {ck.decode()} does not match {got:02X}")
     if isinstance(line, bytes):
         try:
             text = line.decode("ascii")

@@ -557,8 +557,7 @@ class VcuFirmware:
         torque = io.steering_torque_nm()
         self.torque_nm = torque if type(torque) is float else float(torque)
         in_range = p.min_counts <= c <= p.max_counts
-        lin = (c - p.zero_counts) / p.counts_per_deg  # counts_to_angle, inline
-        angle = lin + p.ackermann * lin * abs(lin)
+        angle = counts_to_angle(c, p)
         # at least one nominal period: a late step followed by an early one must not
         # turn sensor noise into an impossible rate
         rate_dt = dt if dt >= _MIN_RATE_DT_S else _MIN_RATE_DT_S

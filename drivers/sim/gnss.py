@@ -139,7 +139,6 @@ class SimGnss:
         phase_s = float(np.random.default_rng(seed + 104729).uniform(0.0, CORRECTION_PERIOD_S))
         self.link = SimCorrectionLink(clock.now_ns + int(phase_s * 1e9) - int(
             CORRECTION_PERIOD_S * 1e9))
-        self._lever: tuple[Antenna | None, np.ndarray] = (None, np.zeros(3))  # (of, its vector)
         self.task = clock.every(1.0 / RATE_HZ, self._emit, "gnss", phase_s=0.004)
         self.last_truth: tuple[float, float] | None = None
 
@@ -150,11 +149,9 @@ class SimGnss:
                 os.close(fd)
 
     def antenna_world(self, pose: Pose) -> tuple[float, float, float]:
-        ant = self.antenna
-        if self._lever[0] is not ant:
-            self._lever = (ant, np.array([ant.x_m, ant.y_m, ant.z_m]))
+        a = self.antenna
         # (the sum element by element as numpy's would be: each an IEEE addition)
-        r0, r1, r2 = (pose.rotation() @ self._lever[1]).tolist()
+        r0, r1, r2 = (pose.rotation() @ np.array([a.x_m, a.y_m, a.z_m])).tolist()
         return float(pose.x + r0), float(pose.y + r1), float(pose.z + r2)
 
     def _emit(self, now_ns: int) -> None:

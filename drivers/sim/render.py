@@ -339,82 +339,30 @@ def _wavefront_loop(g: npt.NDArray[np.float32], bmax: npt.NDArray[np.float32], b
 _wavefront = jit(_wavefront_loop)
 
 
-def _disparity_rows_loop(zc: npt.NDArray[np.float32], scale: int, k_px_m: float,
-                         min_disp: float, noise: npt.NDArray[np.float32], offset: int,
-                         sigma_px: float, col0: npt.NDArray[np.int64],
-                         out: npt.NDArray[np.uint16]) -> None:
-    """As :func:`_disparity_loop`, bit for bit: the left-right check of a row of
-    ray blocks is done once for its ``scale`` pixel rows (they see the same depths),
-    ``f * b / z`` once per ray, then noise and quantisation per pixel. The rays left
-    of ``col0`` (per ray row) were not cast: their pixels are invalid."""
-    H = out.shape[0]
-    W = out.shape[1]
-    w = zc.shape[1]
-    mask = noise.shape[0] - 1  # a power of two
-    d = np.zeros(W)
-    ok = np.zeros(W, np.bool_)
-    for vz in range(H // scale):
-        c0 = min(col0[vz], w)
-        if c0 == w:  # nothing cast in this row
-            for r in range(scale):
-                out[vz * scale + r, :] = 0
-            continue
-        reach = 1e18  # leftmost right-image column seen so far, scanning right to left
-        for ul in range(w - 1, c0 - 1, -1):
-            z = zc[vz, ul]
-            dd = k_px_m / z if z > 0.0 else 0.0
-            for k in range(scale - 1, -1, -1):
-                u = ul * scale + k
-                d[u] = dd
-                ok[u] = False
-                if z <= 0.0:
-                    continue
-                xr = u - dd
-                if xr >= reach - 0.5:  # hidden from the right camera by something nearer
-                    continue
-                reach = min(reach, xr)
-                ok[u] = xr >= 0.0  # else outside the right camera's view
-        u0 = c0 * scale
-        for r in range(scale):
-            v = vz * scale + r
-            for u in range(u0):
-                out[v, u] = 0
-            start = (offset + v * W) & mask
-            if start + W <= mask + 1:  # the row's noise is contiguous in the bank
-                for u in range(u0, W):
-                    dn = d[u] + sigma_px * noise[start + u]
-                    q = np.int32(min(max(dn * SUBPX + 0.5, 0.0), RAW_MAX))
-                    out[v, u] = q if ok[u] and dn >= min_disp else 0
-            else:
-                for u in range(u0, W):
-                    dn = d[u] + sigma_px * noise[(start + u) & mask]
-                    q = np.int32(min(max(dn * SUBPX + 0.5, 0.0), RAW_MAX))
-                    out[v, u] = q if ok[u] and dn >= min_disp else 0
-
-
-_disparity_rows = jit(_disparity_rows_loop)
-
-
 #: a pixel's disparity where it has none (no hit, hidden, outside the right camera):
 #: far below any minimum disparity, so the quantisation's test drops it
 _NO_DISPARITY = -1e9
 
 
-def _disparity_sloped_loop(zc: npt.NDArray[np.float32], slope: npt.NDArray[np.float32],
-                           scale: int, k_px_m: float, min_disp: float,
-                           noise: npt.NDArray[np.float32], offset: int, sigma_px: float,
-                           col0: npt.NDArray[np.int64], out: npt.NDArray[np.uint16]) -> None:
-    """As :func:`_disparity_rows_loop`, with each block's pixels on the tangent plane
-    of the surface at its ray's hit (sloped blocks): ``slope`` holds per ray the
-    disparity's change per pixel across and down (:func:`_wavefront_loop`). The
-    left-right check on the middle of each block row."""
+def _disparity_rows_loop(zc: npt.NDArray[np.float32], sloped: bool,
+                         slope: npt.NDArray[np.float32], scale: int, k_px_m: float,
+                         min_disp: float, noise: npt.NDArray[np.float32], offset: int,
+                         sigma_px: float, col0: npt.NDArray[np.int64],
+                         out: npt.NDArray[np.uint16]) -> None:
+    """As :func:`_disparity_loop`, bit for bit with flat blocks: the left-right check
+    of a row of ray blocks is done once for its ``scale`` pixel rows (on the block
+    row's middle), ``f * b / z`` once per ray, then noise and quantisation per pixel.
+    With ``sloped`` each block's pixels lie on the tangent plane of the surface at its
+    ray's hit: ``slope`` holds per ray the disparity's change per pixel across and
+    down (:func:`_wavefront_loop`). The rays left of ``col0`` (per ray row) were not
+    cast: their pixels are invalid."""
     W = out.shape[1]
     h = zc.shape[0]
     w = zc.shape[1]
     mask = noise.shape[0] - 1  # a power of two
     half = 0.5 * (scale - 1)
     d = np.zeros(W)  # the block row's middle, per pixel column (px, or _NO_DISPARITY)
-    sv_u = np.zeros(W)
+    sv_u = np.zeros(W)  # the slope down, per pixel column (px/px; 0: flat)
     for vz in range(h):
         c0 = min(col0[vz], w)
         if c0 == w:  # nothing cast in this row
@@ -425,8 +373,8 @@ def _disparity_sloped_loop(zc: npt.NDArray[np.float32], slope: npt.NDArray[np.fl
         for ul in range(w - 1, c0 - 1, -1):
             z = zc[vz, ul]
             dd = k_px_m / z if z > 0.0 else 0.0
-            su = slope[vz, ul, 0]
-            sv = slope[vz, ul, 1]
+            su = slope[vz, ul, 0] if sloped else 0.0
+            sv = slope[vz, ul, 1] if sloped else 0.0
             for k in range(scale - 1, -1, -1):
                 u = ul * scale + k
                 sv_u[u] = sv
@@ -460,7 +408,7 @@ def _disparity_sloped_loop(zc: npt.NDArray[np.float32], slope: npt.NDArray[np.fl
                     orow[u] = q if dn >= min_disp else 0
 
 
-_disparity_sloped = jit(_disparity_sloped_loop)
+_disparity_rows = jit(_disparity_rows_loop)
 
 
 @dataclass(frozen=True)
@@ -499,7 +447,7 @@ class StereoRenderer:
             raise ValueError("sloped blocks need the wavefront renderer")
         self.renderer = renderer
         #: each block's pixels on the disparity's slope (wavefront renderer, scale > 1)
-        self.sloped = blocks == "sloped" and render_scale > 1 and renderer == "wavefront"
+        self.sloped = blocks == "sloped" and render_scale > 1
         #: pixel rows above the block row holding this one are not rendered (0: invalid); see
         #: ``sim.camera_rows``
         self.first_row_px = 0
@@ -616,10 +564,8 @@ class StereoRenderer:
         offset = int(frame_index * 104729) % self.noise.shape[0]
         args = (zc, self.scale, self.k_px_m, self.min_disparity_px, self.noise, offset,
                 self.noise_px)
-        if self.sloped:
-            _disparity_sloped(zc, self._slope, *args[1:], self._view_cols(), out)
-        elif self.renderer == "wavefront":
-            _disparity_rows(*args, self._view_cols(), out)
+        if self.renderer == "wavefront":
+            _disparity_rows(zc, self.sloped, self._slope, *args[1:], self._view_cols(), out)
         else:
             _disparity(*args, out)
         return out
