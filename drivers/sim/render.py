@@ -369,43 +369,54 @@ def _disparity_rows_loop(zc: npt.NDArray[np.float32], sloped: bool,
             for r in range(scale):
                 out[vz * scale + r, :] = 0
             continue
-        reach = 1e18  # leftmost right-image column seen so far, scanning right to left
-        for ul in range(w - 1, c0 - 1, -1):
-            z = zc[vz, ul]
-            dd = k_px_m / z if z > 0.0 else 0.0
-            su = slope[vz, ul, 0] if sloped else 0.0
-            sv = slope[vz, ul, 1] if sloped else 0.0
-            for k in range(scale - 1, -1, -1):
-                u = ul * scale + k
-                sv_u[u] = sv
-                d[u] = _NO_DISPARITY
-                if z <= 0.0:
-                    continue
-                du = dd + su * (k - half)
-                xr = u - du
-                if xr >= reach - 0.5:  # hidden from the right camera by something nearer
-                    continue
-                reach = xr
-                if xr >= 0.0:  # else outside the right camera's view
-                    d[u] = du
         u0 = c0 * scale
+        n = W - u0
+        # views from 0: the compiler then knows that no index is negative (and
+        # vectorises the per-pixel loop below)
+        d_v = d[u0:]
+        sv_v = sv_u[u0:]
+        for j in range(w - c0):  # each ray's disparity on its block's pixel columns
+            z = zc[vz, c0 + j]
+            sv = slope[vz, c0 + j, 1] if sloped else 0.0
+            su = slope[vz, c0 + j, 0] if sloped else 0.0
+            dd = k_px_m / z if z > 0.0 else 0.0
+            for k in range(scale):
+                sv_v[j * scale + k] = sv
+                d_v[j * scale + k] = dd + su * (k - half) if z > 0.0 else _NO_DISPARITY
+        # the left-right check, right to left: a pixel with a disparity (> -1 px:
+        # d > 0 and |su| * (k - half) <= SLOPE_MAX_PX * 1.5) keeps it if it is the
+        # leftmost in the right image so far and inside the right image
+        reach = 1e18  # leftmost right-image column seen so far
+        for i in range(n - 1, -1, -1):
+            du = d_v[i]
+            if du == _NO_DISPARITY:
+                continue
+            xr = (u0 + i) - du
+            if xr >= reach - 0.5:  # hidden from the right camera by something nearer
+                d_v[i] = _NO_DISPARITY
+                continue
+            reach = xr
+            if xr < 0.0:  # outside the right camera's view
+                d_v[i] = _NO_DISPARITY
         for r in range(scale):
             v = vz * scale + r
             dv = r - half
             orow = out[v]
             for u in range(u0):
                 orow[u] = 0
-            start = (offset + v * W) & mask
-            if start + W <= mask + 1:  # the row's noise is contiguous in the bank
-                for u in range(u0, W):
-                    dn = d[u] + sv_u[u] * dv + sigma_px * noise[start + u]
+            o_v = orow[u0:]
+            start = (offset + v * W + u0) & mask
+            if start + n <= mask + 1:  # the row's noise is contiguous in the bank
+                nz = noise[start:start + n]
+                for i in range(n):
+                    dn = d_v[i] + sv_v[i] * dv + sigma_px * nz[i]
                     q = np.int32(min(max(dn * SUBPX + 0.5, 0.0), RAW_MAX))
-                    orow[u] = q if dn >= min_disp else 0
+                    o_v[i] = q if dn >= min_disp else 0
             else:
-                for u in range(u0, W):
-                    dn = d[u] + sv_u[u] * dv + sigma_px * noise[(start + u) & mask]
+                for i in range(n):
+                    dn = d_v[i] + sv_v[i] * dv + sigma_px * noise[(start + i) & mask]
                     q = np.int32(min(max(dn * SUBPX + 0.5, 0.0), RAW_MAX))
-                    orow[u] = q if dn >= min_disp else 0
+                    o_v[i] = q if dn >= min_disp else 0
 
 
 _disparity_rows = jit(_disparity_rows_loop)
