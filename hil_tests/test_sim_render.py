@@ -380,3 +380,12 @@ def test_sloped_disparity_refuses_a_depth_other_than_the_last_one() -> None:
     zf = flat.depth(fld, a)
     flat.depth(fld, b)
     assert np.array_equal(flat.disparity(zf, 1), flat.render(fld, a, 1))
+
+
+def test_a_warmed_up_renderer_renders_the_same_frames() -> None:
+    fld = field()
+    cold, warm = renderers(scale=4, blocks="sloped")["wavefront"], \
+        renderers(scale=4, blocks="sloped")["wavefront"]
+    warm.warm_up(fld)
+    for i, pose in enumerate(poses(fld, 2)):
+        assert np.array_equal(cold.render(fld, pose, i), warm.render(fld, pose, i))

@@ -581,6 +581,15 @@ class StereoRenderer:
             _disparity(*args, out)
         return out
 
+    def warm_up(self, fld: Field) -> None:
+        """Load (or compile) the renderer's machine code now, with one frame rendered
+        and dropped, so that the first frame of a run does not pay for it (a frame
+        leaves nothing behind that the next one reads)."""
+        try:
+            self.render(fld, Pose(fld.x0, fld.y0, fld.z_max + 1.0, 0.0), 0)
+        finally:
+            self._slope_of = None
+
     def render(self, fld: Field, pose: Pose, frame_index: int) -> npt.NDArray[np.uint16]:
         """OAK-D raw subpixel disparity of the field seen from ``pose`` (world frame);
         ``frame_index`` picks the frame's noise."""

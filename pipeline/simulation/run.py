@@ -241,6 +241,7 @@ class SimRun:
             det = getattr(guide, "detector", None) or build_detector(self.machine, self.cal,
                                                                    warm=False)
             self.world.renderer.set_view(*det.proj.row_reach())
+        self.world.renderer.warm_up(self.world.field)
         self.pipeline = Pipeline(self.machine, _FaultyGuide(guide, self.world))
         self.recorder: Recorder | None = None
         if record is not None:
