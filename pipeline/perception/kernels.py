@@ -52,13 +52,18 @@ def _make_max_loop(kind: int) -> Callable[..., tuple[int, int]]:
     constant): the points, cells and heights of the one-pass loop
     (:func:`_make_count_loop`'s arithmetic), bit for bit.
 
-    Three passes per image row over the row's candidate span ``ulo[v] <= u <
-    uhi[v]``: z_c by table, division or as is (scalar: a table read is a
-    gather); then the window test, the point and its cell, branch-free so that
-    the compiler vectorises it (float32 throughout; counts summed as float32
-    and cell numbers computed as float32, exact below :data:`F32_EXACT_INT`);
-    then the max into the cells (scalar, skipping :data:`NO_CELL`; the max does
-    not depend on the order). Returns (pixels in their window, points binned).
+    Per image row, over the row's candidate span ``ulo[v] <= u < uhi[v]``:
+    first the window test alone, for the first and last pixel in their window
+    (branch-free, vectorised): the passes after it visit only the stretch
+    between them, since no pixel outside it can be counted or binned (the same
+    points, counts and cells; a third of a typical span is cut). Then three
+    passes over that stretch: z_c by table, division or as is (scalar: a table
+    read is a gather); then the window test, the point and its cell,
+    branch-free so that the compiler vectorises it (float32 throughout; counts
+    summed as float32 and cell numbers computed as float32, exact below
+    :data:`F32_EXACT_INT`); then the max into the cells (scalar, skipping
+    :data:`NO_CELL`; the max does not depend on the order). Returns (pixels in
+    their window, points binned).
     """
 
     def max_loop(frame: Any, table: Any, k_px_m: float, wlo: Any, whi: Any, us: Any,
@@ -87,6 +92,21 @@ def _make_max_loop(kind: int) -> Callable[..., tuple[int, int]]:
             if n <= 0:
                 continue
             # views from 0: the compiler then knows that no index is negative
+            raw_v = frame[v, a:a + n]
+            lo_v = wlo[v, a:a + n]
+            hi_v = whi[v, a:a + n]
+            # the first and last pixel in their window (int32 lanes: 8 to a vector;
+            # the row is narrower than F32_EXACT_INT); none: nothing in this row
+            first = np.int32(n)
+            last = np.int32(-1)
+            for i in range(n):
+                ok = (raw_v[i] >= lo_v[i]) & (raw_v[i] <= hi_v[i])
+                first = min(first, np.int32(i) if ok else np.int32(n))
+                last = max(last, np.int32(i) if ok else np.int32(-1))
+            if last < first:
+                continue
+            a += first
+            n = last + 1 - first
             raw_v = frame[v, a:a + n]
             lo_v = wlo[v, a:a + n]
             hi_v = whi[v, a:a + n]
