@@ -78,10 +78,6 @@ def _line_fit(x: F64, y: F64) -> tuple[float, float]:
     return float(ym - b * xm), b
 
 
-def _section_index(f: SectionFit) -> int:
-    return f.index
-
-
 def search_order(n: int) -> list[int]:
     """Centre first, then alternately below and above: c, c-1, c+1, c-2, ..."""
     c = n // 2
@@ -254,15 +250,18 @@ class RowDetector:
         # (Python floats from here: the same IEEE operations as numpy's on each element,
         # without numpy's cost per scalar)
         thr, ri = cfg.threshold, ref.index
-        fits = [ref] + [self._fit(i, b, t) for i, b, t in zip(self._heading_index,
-                                                             best.tolist(), tau.tolist(),
-                                                             strict=True)
-                        if i != ri and b > thr]
-        if len(fits) < cfg.min_heading_sections:
-            return None, tuple(fits), None
-        fits.sort(key=_section_index)
+        others = [self._fit(i, b, t) for i, b, t in zip(self._heading_index,
+                                                       best.tolist(), tau.tolist(),
+                                                       strict=True)
+                  if i != ri and b > thr]
+        if len(others) + 1 < cfg.min_heading_sections:
+            return None, (ref, *others), None
+        # in index order: the heading rows are in order, the reference goes among them
+        k0 = 0
+        while k0 < len(others) and others[k0].index < ri:
+            k0 += 1
+        fits = [*others[:k0], ref, *others[k0:]]
         # unwrap by whole row spacings, outward from the reference section
-        k0 = next(k for k, f in enumerate(fits) if f is ref)
         x = [f.x_m for f in fits]
         y = [f.y_m for f in fits]
         for order in (range(k0 + 1, len(fits)), range(k0 - 1, -1, -1)):
