@@ -33,6 +33,7 @@ from drivers.errors import (
     DriverProtocolError,
     DriverTimeoutError,
 )
+from drivers.frozen import build
 from drivers.samples import Direction, SteeringCommand, VcuState, VcuStatus
 from drivers.settings import CanopenVcuSettings, WasCalibration
 from firmware_bridge import contract as C
@@ -57,6 +58,7 @@ RESTART_PREOP_MIN_INTERVAL_S = 1.0
 #: the status a read reports is the worst of the VCU's frames over this window (one
 #: host tick): a forged frame after a real one cannot hide what the real one said
 STATUS_WORST_WINDOW_S = 0.2
+_WORST_WINDOW_NS = int(STATUS_WORST_WINDOW_S * 1e9)
 WORST_KEEP_FRAMES = 64  # frames kept for it (at the shortest status period, 5 ms)
 #: how bad a reported state is: over the window the worst frame wins
 _STATE_RANK = {C.State.ENGAGED: 0, C.State.READY: 1, C.State.BOOT: 2, C.State.FAULT: 3}
@@ -65,9 +67,16 @@ BOOT_POLL_S = 0.005
 _TPDO1_SIZE, _TPDO1_UNPACK = C.TPDO1.size, C.TPDO1.unpack
 _TPDO2_SIZE, _TPDO2_UNPACK = C.TPDO2.size, C.TPDO2.unpack
 _STATES = tuple(C.State(v) for v in range(4))  # by bits 0-1 of the status word
+_VCU_STATES = tuple(VcuState(int(s)) for s in _STATES)  # VcuState(int(state)), by state
 _ENGAGE_SWITCH = int(C.StatusBit.ENGAGE_SWITCH)
 _HOST_ALIVE = int(C.StatusBit.HOST_ALIVE)
 _OVERRIDE = int(C.StatusBit.OVERRIDE)
+_VALVE_READY = int(C.StatusBit.VALVE_READY)
+_WAS_VALID = int(C.StatusBit.WAS_VALID)
+_FORWARD, _REVERSE = int(C.Input.FORWARD), int(C.Input.REVERSE)
+#: the members _status names, looked up once (an enum member's lookup runs Python code)
+_V_BOOT, _V_FAULT, _V_OFFLINE = VcuState.BOOT, VcuState.FAULT, VcuState.OFFLINE
+_D_FORWARD, _D_REVERSE, _D_UNKNOWN = Direction.FORWARD, Direction.REVERSE, Direction.UNKNOWN
 HEARTBEAT_SIZE = 1  # bytes: the NMT state (CiA 301); another length is refused
 EMCY_KEEP = 32  # EMCY frames remembered for the status and the log
 
@@ -94,6 +103,20 @@ def _worst_of(latest: tuple[C.State, bool, bool, int],
             state = st
         alive, override, fault = alive and al, override or ov, fault or fa
     return state, alive, override, fault
+
+
+def _since(frames: collections.deque[Any], t_ns: int) -> list[Any]:
+    """The frames (t_ns first) stamped at ``t_ns`` or later, oldest first: what
+    ``[f for f in frames if f[0] >= t_ns]`` gives, from the newest back to the first
+    older one (the frames are appended in time order: each is stamped under the lock,
+    on a clock that never steps back)."""
+    out = []
+    for f in reversed(frames):
+        if f[0] < t_ns:
+            break
+        out.append(f)
+    out.reverse()
+    return out
 
 
 def parameter_writes(s: CanopenVcuSettings, was: WasCalibration | None
@@ -471,11 +494,17 @@ class CanopenVcu(SteeringVCU):
             switch = (self._switch if (now - self._switch_since_ns >= SWITCH_STABLE_S * 1e9
                                        and self._switch_frames >= SWITCH_STABLE_FRAMES)
                       else None)
-            t_win = now - int(STATUS_WORST_WINDOW_S * 1e9)
-            recent = [r for r in self._recent if r[0] >= t_win]
+            t_win = now - _WORST_WINDOW_NS
+            recent = _since(self._recent, t_win)
             # an input word that does not say forward wins over the others of the window
-            not_fwd = [i for t_, i in self._recent_inputs
-                       if t_ >= t_win and i != int(C.Input.FORWARD)]
+            # (the newest such; None: all of them say forward)
+            not_fwd = None
+            for t_, i in reversed(self._recent_inputs):  # (in time order, as in _since)
+                if t_ < t_win:
+                    break
+                if i != _FORWARD:
+                    not_fwd = i
+                    break
             frames, self._frames = self._frames, 0
             since = self._last_read_ns
             self._last_read_ns = now
@@ -502,25 +531,28 @@ class CanopenVcu(SteeringVCU):
                              fault_code=0, heartbeat_age_s=age, valve_ready=False,
                              emcy_code=last_emcy, foreign_commands=foreign)
         word, angle, pwm, fault = t1
-        state, bits, echo = C.decode_status(word)
+        # C.decode_status and its bits' tests, without the flag objects
+        echo = (word >> 8) & 0xFF
         state, host_alive, override, fault = _worst_of(
-            (state, bool(bits & C.StatusBit.HOST_ALIVE), bool(bits & C.StatusBit.OVERRIDE),
+            (_STATES[word & 0x3], (word & _HOST_ALIVE) != 0, (word & _OVERRIDE) != 0,
              fault), recent)
-        vstate = VcuState(int(state))
+        vstate = _VCU_STATES[state]
         if age > self.settings.heartbeat_timeout_s:
-            vstate = VcuState.OFFLINE
+            vstate = _V_OFFLINE
         elif (hb_state != C.NMT_OPERATIONAL or not_op or configuring) \
-                and vstate is not VcuState.FAULT:
-            vstate = VcuState.BOOT  # a VCU that is not operational, or says so now and then
+                and vstate is not _V_FAULT:
+            vstate = _V_BOOT  # a VCU that is not operational, or says so now and then
         counts = t2[0] if t2 is not None else 0
-        inputs = C.Input(not_fwd[-1] if not_fwd else t2[3] & 0x3 if t2 is not None else 0)
-        fwd, rev = bool(inputs & C.Input.FORWARD), bool(inputs & C.Input.REVERSE)
-        direction = (Direction.FORWARD if fwd and not rev else
-                     Direction.REVERSE if rev and not fwd else Direction.UNKNOWN)
-        return VcuStatus(
+        inputs = (not_fwd if not_fwd is not None else t2[3] & 0x3 if t2 is not None else 0)
+        fwd, rev = (inputs & _FORWARD) != 0, (inputs & _REVERSE) != 0
+        direction = (_D_FORWARD if fwd and not rev else
+                     _D_REVERSE if rev and not fwd else _D_UNKNOWN)
+        # (built without the frozen dataclass's per-field __setattr__: the same object)
+        return build(
+            VcuStatus,
             t_rx_ns=t_rx, seq=self._seq, state=vstate, actual_angle_deg=angle / C.CENTI,
             was_raw_counts=counts, pwm_duty_pct=pwm / C.CENTI, fault_code=fault,
-            heartbeat_age_s=age, valve_ready=bool(bits & C.StatusBit.VALVE_READY),
+            heartbeat_age_s=age, valve_ready=(word & _VALVE_READY) != 0,
             override=override,
             engage_switch=switch, emcy_code=last_emcy,
             echo_seq=echo, host_alive=host_alive,
@@ -530,7 +562,7 @@ class CanopenVcu(SteeringVCU):
         """The VCU's own verdict on its wheel-angle sensor (status bit 6)."""
         with self._lock:
             t1 = self._tpdo1
-        return t1 is not None and bool(C.decode_status(t1[0])[1] & C.StatusBit.WAS_VALID)
+        return t1 is not None and (t1[0] & _WAS_VALID) != 0  # (status bit, as an int)
 
     def torque_nm(self) -> float:
         with self._lock:

@@ -14,6 +14,7 @@ from drivers.base import WheelAngleSensor
 from drivers.canopen_vcu import CanopenVcu
 from drivers.clock import Clock
 from drivers.errors import DriverConnectError, DriverProtocolError
+from drivers.frozen import build
 from drivers.isobus_vcu import IsobusVcu
 from drivers.samples import WheelAngle
 from drivers.settings import CanopenAiWasSettings, VcuWasSettings, WasCalibration
@@ -50,8 +51,9 @@ class VcuWheelAngle(WheelAngleSensor):
         in_range = isinstance(self._vcu, IsobusVcu) or \
             c.min_counts <= st.was_raw_counts <= c.max_counts
         valid = self._vcu.was_valid() and in_range
-        return WheelAngle(t_rx_ns=st.t_rx_ns, seq=st.seq, angle_deg=st.actual_angle_deg,
-                          raw_counts=st.was_raw_counts, valid=valid)
+        # (built without the frozen dataclass's per-field __setattr__: the same object)
+        return build(WheelAngle, t_rx_ns=st.t_rx_ns, seq=st.seq, angle_deg=st.actual_angle_deg,
+                     raw_counts=st.was_raw_counts, valid=valid)
 
 
 class CanopenAiWheelAngle(WheelAngleSensor):

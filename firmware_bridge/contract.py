@@ -12,6 +12,7 @@ positive steers left), rates in 0.01 deg/s, torque in 0.01 N m.
 from __future__ import annotations
 
 import enum
+import pickle
 import struct
 from dataclasses import dataclass
 from pathlib import Path
@@ -498,11 +499,26 @@ def doc_text() -> str:
     return "\n".join(out)
 
 
+#: the shipped EDS parsed, pickled, by (node id, the file's bytes): a parse takes ~6 ms
+#: (the simulator's host driver parses it again at every open), a copy from the pickle
+#: under a tenth of that (our own pickle, made in this process), each caller getting a
+#: dictionary of its own
+_OD_PICKLES: dict[tuple[int, bytes], bytes] = {}
+
+
 def load_od(node_id: int = DEFAULT_NODE_ID) -> canopen.ObjectDictionary:
-    """The object dictionary from the shipped EDS."""
+    """The object dictionary from the shipped EDS (a new one at every call: the same
+    objects as canopen's parse of the file, which is parsed again when it changes)."""
     import canopen
 
-    return canopen.import_od(str(EDS_PATH), node_id)
+    key = (node_id, EDS_PATH.read_bytes())
+    blob = _OD_PICKLES.get(key)
+    if blob is None:
+        od = canopen.import_od(str(EDS_PATH), node_id)
+        _OD_PICKLES[key] = pickle.dumps(od)
+        return od
+    parsed: canopen.ObjectDictionary = pickle.loads(blob)
+    return parsed
 
 
 def status_word(state: State, bits: StatusBit | int, seq: int) -> int:

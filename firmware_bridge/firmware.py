@@ -34,6 +34,7 @@ from typing import Any, Protocol
 
 import canopen
 from canopen import SdoAbortedError
+from canopen.nmt import NMT_STATES
 
 from drivers.clock import NS_PER_S, Clock
 from firmware_bridge import contract as C
@@ -83,15 +84,21 @@ _CONFIGURED = int(C.StatusBit.CONFIGURED)
 _FORWARD = int(C.Input.FORWARD)
 _DIRECTION_MASK = int(C.Input.FORWARD | C.Input.REVERSE)
 _HEARTBEAT_CODES = {"OPERATIONAL": C.NMT_OPERATIONAL, "STOPPED": C.NMT_STOPPED}
-#: the heartbeat's one byte by NMT state, made once (the loop sends it every 20 ms)
-_HEARTBEAT_FRAMES = {k: bytes([v]) for k, v in _HEARTBEAT_CODES.items()}
+#: canopen's NMT state codes by name: the loop compares the node's code (``nmt.state``
+#: is a property that looks the name up, three times a step), the same test
+_NMT_CODE = {name: code for code, name in NMT_STATES.items()}
+_NMT_INITIALISING, _NMT_OPERATIONAL = _NMT_CODE["INITIALISING"], _NMT_CODE["OPERATIONAL"]
+#: the heartbeat's one byte by NMT state code, made once (the loop sends it every 20 ms)
+_HEARTBEAT_FRAMES = {_NMT_CODE[k]: bytes([v]) for k, v in _HEARTBEAT_CODES.items()}
 _HEARTBEAT_PREOPERATIONAL = bytes([C.NMT_PREOPERATIONAL])
+_HOST_OPERATIONAL = bytes([C.NMT_OPERATIONAL])  # the only live host's heartbeat
 _CONFIGURED_ALL = frozenset({0x2200, 0x2300, 0x2400})  # the objects the host must write
 #: the states, for the loop's tests (a module lookup, not two)
 _BOOT, _READY, _ENGAGED, _FAULT = C.State.BOOT, C.State.READY, C.State.ENGAGED, C.State.FAULT
 _TPDO1_PACK, _TPDO2_PACK = C.TPDO1.pack, C.TPDO2.pack
 _CENTI = C.CENTI
 _MIN_RATE_DT_S = 1.0 / INNER_LOOP_HZ  # a rate is taken over at least one nominal period
+_copysign = math.copysign  # (looked up once: the loop calls it every step)
 
 #: the PDOs' COB-IDs, transmission types and mappings (index: subindices; None: all):
 #: the VCU sends and reads its PDOs as the contract fixes them (C.RPDO1, C.TPDO1,
@@ -182,6 +189,7 @@ class VcuFirmware:
         self.node_id = node_id
         self.lock = threading.RLock()
         self.node = canopen.LocalNode(node_id, C.load_od(node_id))
+        self._nmt = self.node.nmt  # (the loop reads its state code every step)
         self.defaults = _defaults_from_od(self.node.object_dictionary)
         # the library would start a timer thread for the heartbeat: we send it ourselves
         self.node.nmt.start_heartbeat = self._set_heartbeat_period  # type: ignore[method-assign,assignment]
@@ -391,7 +399,7 @@ class VcuFirmware:
             if not plus_one:
                 self.rejected["sequence"] += 1
                 self._break_sequence()
-                if talking and self.state is not C.State.FAULT:
+                if talking and self.state is not _FAULT:
                     self._enter_fault(C.Fault.SEQUENCE_ERROR)
                 return
             test = C.is_valve_test(word)
@@ -412,7 +420,7 @@ class VcuFirmware:
                 self.test_duty = target
             else:
                 self.target_deg = target
-            if self.state is C.State.ENGAGED and test is not self.valve_test:
+            if self.state is _ENGAGED and test is not self.valve_test:
                 self._disengage()  # a test never turns into steering, nor back
             if engage and self.prev_engage_req is False:
                 self.rising_edge = True
@@ -426,8 +434,8 @@ class VcuFirmware:
         """A command with the engage bit clear: out of ENGAGED at once, request dropped."""
         self.engage_req = False
         self.rising_edge = False
-        if self.state is C.State.ENGAGED:
-            self.state = C.State.READY
+        if self.state is _ENGAGED:
+            self.state = _READY
             self._neutral()
 
     def _break_sequence(self) -> None:
@@ -451,7 +459,7 @@ class VcuFirmware:
         if not self.powered:
             return
         with self.lock:
-            if bytes(data) == bytes([C.NMT_OPERATIONAL]):
+            if bytes(data) == _HOST_OPERATIONAL:
                 self.last_host_hb_ns = self.clock.monotonic_ns()
             else:  # stopped, pre-operational, boot-up or malformed: not a live host, now
                 self.rejected["host_heartbeat"] += 1
@@ -536,7 +544,8 @@ class VcuFirmware:
             if not dt > MIN_STEP_DT_S:  # max(MIN_STEP_DT_S, dt), as a comparison
                 dt = MIN_STEP_DT_S
             self.last_step_ns = now
-            if self.node.nmt.state == "INITIALISING":  # NMT reset node / communication
+            # (the NMT state's code: ``nmt.state`` is its name looked up by a property)
+            if self._nmt._state == _NMT_INITIALISING:  # NMT reset node / communication
                 self.boot(keep_fault=self.nmt_reset_command == NMT_RESET_COMMUNICATION)
                 return
             self._sense(now, dt)
@@ -644,25 +653,29 @@ class VcuFirmware:
 
     def _supervise(self, now: int) -> None:
         p = self.p
-        operational = self.node.nmt.state == "OPERATIONAL"
-        if self.state is _BOOT and operational and self.is_configured and self.was_valid:
-            self.state = _READY
-        if not operational and self.state in (_READY, _ENGAGED):
-            self.state = _BOOT  # FAULT stays FAULT: only a reset node clears it
+        operational = self._nmt._state == _NMT_OPERATIONAL  # (as in step)
+        # (the state read once, and again after each call that may send a frame: the
+        # frame's receivers run before it returns, on the simulator's hub)
+        state = self.state
+        if state is _BOOT and operational and self.is_configured and self.was_valid:
+            self.state = state = _READY
+        if not operational and state in (_READY, _ENGAGED):
+            self.state = state = _BOOT  # FAULT stays FAULT: only a reset node clears it
             self._neutral()
-        hb_lost = (self.last_host_hb_ns is None
-                   or now - self.last_host_hb_ns > p.host_timeout_s * NS_PER_S)
-        cmd_lost = (self.last_valid_cmd_ns is None
-                    or now - self.last_valid_cmd_ns > p.cmd_timeout_s * NS_PER_S)
+        hb = self.last_host_hb_ns
+        hb_lost = hb is None or now - hb > p.host_timeout_s * NS_PER_S
+        cmd = self.last_valid_cmd_ns
+        cmd_lost = cmd is None or now - cmd > p.cmd_timeout_s * NS_PER_S
         edge, self.rising_edge = self.rising_edge, False
         reset, self.reset_edge = self.reset_edge, False
         # operator: torque on the wheel, or the wheel away from the target and moving
         # against the valve (a wheel that only lags behind the valve is not an override)
         torque = abs(self.torque_nm) >= p.override_torque_nm
-        against = (abs(self.pwm) >= p.min_pwm and self.pwm * self.angle_rate < 0
-                   and abs(self.angle_rate) > OVERRIDE_MIN_RATE_DEG_S)
+        pwm, rate = self.pwm, self.angle_rate
+        against = (abs(pwm) >= p.min_pwm and pwm * rate < 0
+                   and abs(rate) > OVERRIDE_MIN_RATE_DEG_S)
         dev = abs(self.angle_deg - self.target_rl_deg) > p.override_tol_deg and against
-        if self.state is _ENGAGED and (torque or dev):
+        if state is _ENGAGED and (torque or dev):
             if self.override_since_ns is None:
                 self.override_since_ns = now
             if now - self.override_since_ns >= p.override_time_s * NS_PER_S:
@@ -671,6 +684,7 @@ class VcuFirmware:
                 self.override_until_ns = now + int(OVERRIDE_HOLD_S * NS_PER_S)
                 self.last_fault = C.Fault.OPERATOR_OVERRIDE
                 self._emcy(C.Fault.OPERATOR_OVERRIDE)
+                state = self.state
         else:
             self.override_since_ns = None
         if self.override and now > self.override_until_ns and not torque:
@@ -679,7 +693,7 @@ class VcuFirmware:
         # whatever the host (or a forged status frame) says
         d = self.io.direction_input()
         forward = ((d if type(d) is int else int(d)) & 0x3) == _FORWARD
-        if self.state is _ENGAGED:
+        if state is _ENGAGED:
             if hb_lost:
                 self._enter_fault(C.Fault.HOST_HEARTBEAT_LOST)
             elif cmd_lost:
@@ -693,14 +707,14 @@ class VcuFirmware:
                 self.state = _READY
                 self.last_fault = C.Fault.NOT_FORWARD
                 self._emcy(C.Fault.NOT_FORWARD)
-        elif self.state is _FAULT:
+        elif state is _FAULT:
             # left only by a fault reset edge once the cause is gone, to READY (an engage
             # edge in the same step is dropped: never straight to ENGAGED)
             if reset and self.was_valid and not hb_lost and not cmd_lost and self.is_configured:
                 self.state = _READY
                 self.fault = C.Fault.NONE
                 self._emcy(C.Fault.NONE)  # error reset
-        elif self.state is _READY and edge and self.engage_req:
+        elif state is _READY and edge and self.engage_req:
             ok = (self.was_valid and not hb_lost and not cmd_lost and not self.override
                   and not torque and self.is_configured and forward
                   and (not self.test_req or self.io.engage_switch()))
@@ -712,7 +726,7 @@ class VcuFirmware:
                 self._reset_stuck()
             elif not self.is_configured:
                 self._emcy(C.Fault.NOT_CONFIGURED)
-        elif self.state is _BOOT and edge and not self.is_configured:
+        elif state is _BOOT and edge and not self.is_configured:
             self._emcy(C.Fault.NOT_CONFIGURED)
 
     def _control(self, dt: float) -> None:
@@ -727,18 +741,19 @@ class VcuFirmware:
             return
         step = p.max_rate_deg_s * dt
         # the target rate-limited: max(-step, min(step, error)), as comparisons
-        err_t = self.target_deg - self.target_rl_deg
+        rl = self.target_rl_deg
+        err_t = self.target_deg - rl
         if not err_t < step:
             err_t = step
         if not err_t > -step:
             err_t = -step
-        self.target_rl_deg += err_t
-        err = self.target_rl_deg - self.angle_deg
+        self.target_rl_deg = rl = rl + err_t
+        err = rl - self.angle_deg
         if abs(err) <= p.deadband_deg:
             self.pwm = 0.0
             return
         # deadband compensation: the minimum duty opens the valve, P + I act beyond it
-        u = math.copysign(p.min_pwm, err) + p.kp * err + p.ki * self.integrator
+        u = _copysign(p.min_pwm, err) + p.kp * err + p.ki * self.integrator
         hi = p.max_pwm
         if abs(u) < hi:  # integrate only when not saturated (anti-windup)
             self.integrator += err * dt
@@ -759,29 +774,31 @@ class VcuFirmware:
         self.pwm = duty
 
     def _transmit(self, now: int) -> None:
-        nmt = self.node.nmt
+        nmt = self._nmt  # (its state's code, as in step)
         # (the parameters are read again after each send: a frame's receivers run
         # before it returns, on the simulator's hub, and may have written one)
         if now >= self.next_hb_ns and self.p.heartbeat_period_s > 0:
             self.network.send_message(C.HEARTBEAT_BASE + self.node_id,
-                                      _HEARTBEAT_FRAMES.get(nmt.state, _HEARTBEAT_PREOPERATIONAL))
+                                      _HEARTBEAT_FRAMES.get(nmt._state, _HEARTBEAT_PREOPERATIONAL))
             period = int(self.p.heartbeat_period_s * NS_PER_S)
             # max(next + period, now - period): never more than a period behind
             due = self.next_hb_ns + period
             self.next_hb_ns = now - period if now - period > due else due
-        if now >= self.next_tpdo_ns and nmt.state == "OPERATIONAL":
+        if now >= self.next_tpdo_ns and nmt._state == _NMT_OPERATIONAL:
             # the status PDOs' bytes straight from the loop's values (what _status_word,
             # _cmd_age_ms and _digital_inputs give, clamped as _i16 does)
             state = self.state
             seq = self.accepted_seq or 0
-            word = ((int(state) & 0x3) | (self._status_bits_int() & 0xFC)
+            # (``state & 0x3`` is ``int(state) & 0x3``: an IntEnum's bits are its value's,
+            # without int()'s conversion of the enum; the fault likewise packs as its value)
+            word = ((state & 0x3) | (self._status_bits_int() & 0xFC)
                     | ((seq & 0xFF) << 8))
             # (the angle, duty and torque clamped as _i16 does, inline)
             pwm = round(self.pwm * _CENTI) if state is _ENGAGED else 0
             angle = round(self.angle_deg * _CENTI)
             t1 = _TPDO1_PACK(word, -32768 if angle < -32768 else 32767 if angle > 32767 else angle,
                              -32768 if pwm < -32768 else 32767 if pwm > 32767 else pwm,
-                             int(self.last_fault))
+                             self.last_fault)
             counts = self.counts
             torque = round(self.torque_nm * _CENTI)
             last_cmd = self.last_valid_cmd_ns

@@ -35,6 +35,7 @@ SLCAN_TTY_BAUD = 115200  # a pty ignores it; a real USB-serial adapter may not
 NOTIFIER_TIMEOUT_S = 0.05  # the Notifier thread wakes this often to notice a shutdown
 
 _channel_ids = itertools.count()
+_wall_time = time.time  # (looked up once: the hub stamps every frame with it)
 
 #: a raw frame's receiver: (29- or 11-bit identifier, data, extended identifier)
 FrameHandler = Callable[[int, bytes, bool], None]
@@ -199,7 +200,7 @@ class SyncHub:
         order, without its passes."""
         # what the virtual bus hands each receiver: the data as a bytearray, the
         # wall-clock time of the send (nothing here steers by it)
-        payload, timestamp = bytearray(data), time.time()
+        payload, timestamp = bytearray(data), _wall_time()
         lock = self._lock
         lock.acquire()  # (not ``with``: it costs twice as much, for every frame)
         try:
@@ -230,10 +231,13 @@ class SyncHub:
                                 self.handler_errors += 1
                                 log.warning("frame 0x%X: handler failed", can_id,
                                             exc_info=True)
-                        for n in self._open:
-                            if n.rx:  # the handlers sent frames: the pump's passes, from here
-                                self._drain(False, resume=other)
-                                break
+                        # the handlers sent frames: the pump's passes, from here (the
+                        # open networks are still a and b unless a handler opened or
+                        # closed one: then any of them)
+                        opened = self._open
+                        if (a.rx or b.rx) if opened is nets and len(opened) == 2 \
+                                else any(n.rx for n in opened):
+                            self._drain(False, resume=other)
                     finally:
                         self._pumping = False
                     return True

@@ -42,7 +42,7 @@ class PlantParams:
     rate_scale_right: float = 1.0  # the right (negative duty) flow, times max_rate_deg_s
 
 
-_isfinite = math.isfinite
+_isfinite, _copysign = math.isfinite, math.copysign  # (the loop's, looked up once)
 
 #: the sensor's noise is drawn this many samples at a time (the same stream as one by one)
 NOISE_BLOCK = 1024
@@ -90,7 +90,9 @@ class SteeringPlant:
             noise += reversed(self.rng.standard_normal(NOISE_BLOCK).tolist())
         c += p.noise_counts * noise.pop()
         r = round(c)  # clipped to the ADC: min(ADC_MAX_COUNTS, max(0, r)), as comparisons
-        return int(r if 0 < r < ADC_MAX_COUNTS else 0 if r <= 0 else ADC_MAX_COUNTS)
+        if type(r) is not int:  # (round() of a float is an int: int() only when it is not)
+            r = int(r)
+        return r if 0 < r < ADC_MAX_COUNTS else 0 if r <= 0 else ADC_MAX_COUNTS
 
     def steering_torque_nm(self) -> float:
         return self.torque_nm
@@ -119,7 +121,7 @@ class SteeringPlant:
         if not frac < 1.0:  # min(1.0, frac), as a comparison
             frac = 1.0
         scale = p.rate_scale_left if duty > 0 else p.rate_scale_right
-        return math.copysign(frac * p.max_rate_deg_s * scale, duty)
+        return _copysign(frac * p.max_rate_deg_s * scale, duty)
 
     def advance(self, dt_s: float) -> None:
         """Integrate ``dt_s``: the delayed duties that take effect within the step flow

@@ -69,11 +69,12 @@ class Vehicle:
             omega = -omega
         yaw = self.yaw
         c, s = _cos(yaw), _sin(yaw)
-        slip = self.slip_per_roll * _tan(self.roll) * abs(speed_mps)  # downhill (right)
+        a_speed = abs(speed_mps)
+        slip = self.slip_per_roll * _tan(self.roll) * a_speed  # downhill (right)
         self.ax += (c * speed_mps + s * slip) * dt
         self.ay += (s * speed_mps - c * slip) * dt
         self.yaw = yaw + omega * dt
-        self.odometer_m += abs(speed_mps) * dt
+        self.odometer_m += a_speed * dt
         steps = self._steps = self._steps + 1
         if steps % ATTITUDE_EVERY == 0:  # the ground changes slowly under the wheels
             self._attitude(fld)

@@ -280,13 +280,11 @@ class World:
         a = (t_ns - t0) / (t1 - t0) if t1 > t0 else 0.0
         x0, y0, z0, yaw0, roll0, pitch0, s0 = self._hist[k - 1]
         x1, y1, z1, yaw1, roll1, pitch1, s1 = self._hist[k]
-
-        def lerp(u: float, w: float) -> float:
-            return u + a * (w - u)
-
-        return (Pose(lerp(x0, x1), lerp(y0, y1), lerp(z0, z1), lerp(yaw0, yaw1),
-                     lerp(roll0, roll1), lerp(pitch0, pitch1)),
-                lerp(s0, s1))
+        # each u + a * (w - u), written out (a nested function's seven calls cost more)
+        return (Pose(x0 + a * (x1 - x0), y0 + a * (y1 - y0), z0 + a * (z1 - z0),
+                     yaw0 + a * (yaw1 - yaw0), roll0 + a * (roll1 - roll0),
+                     pitch0 + a * (pitch1 - pitch0)),
+                s0 + a * (s1 - s0))
 
     def render(self, t_capture_ns: int, frame_index: int) -> np.ndarray:
         pose, _ = self.pose_speed_at(t_capture_ns)
