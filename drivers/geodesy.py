@@ -6,6 +6,7 @@ well below a millimetre over a field. Angles in degrees, lengths in metres.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -53,22 +54,27 @@ class TangentPlane:
         la, lo = math.radians(self.lat0_deg), math.radians(self.lon0_deg)
         return math.sin(la), math.cos(la), math.sin(lo), math.cos(lo)
 
+    @functools.cached_property
+    def _frame(self) -> tuple[float, float, float, float, float, float, float]:
+        """:meth:`_rot` and the origin's ECEF position, worked out on first use (a
+        plane that cannot be, e.g. at an infinite latitude, raises at each use, as
+        before) and kept: every conversion needs them."""
+        return (*self._rot(), *geodetic_to_ecef(self.lat0_deg, self.lon0_deg, self.h0_m))
+
     def to_enu(self, lat_deg: float, lon_deg: float, h_m: float | None = None
                ) -> tuple[float, float, float]:
         h = self.h0_m if h_m is None else h_m
         x, y, z = geodetic_to_ecef(lat_deg, lon_deg, h)
-        x0, y0, z0 = geodetic_to_ecef(self.lat0_deg, self.lon0_deg, self.h0_m)
+        sl, cl, so, co, x0, y0, z0 = self._frame
         dx, dy, dz = x - x0, y - y0, z - z0
-        sl, cl, so, co = self._rot()
         e = -so * dx + co * dy
         n = -sl * co * dx - sl * so * dy + cl * dz
         u = cl * co * dx + cl * so * dy + sl * dz
         return e, n, u
 
     def to_geodetic(self, e: float, n: float, u: float = 0.0) -> tuple[float, float, float]:
-        sl, cl, so, co = self._rot()
+        sl, cl, so, co, x0, y0, z0 = self._frame
         dx = -so * e - sl * co * n + cl * co * u
         dy = co * e - sl * so * n + cl * so * u
         dz = cl * n + sl * u
-        x0, y0, z0 = geodetic_to_ecef(self.lat0_deg, self.lon0_deg, self.h0_m)
         return ecef_to_geodetic(x0 + dx, y0 + dy, z0 + dz)

@@ -65,6 +65,7 @@ class NmeaSerialGnss(GnssReceiver):
         self.counters = self.reader.counters  # one set of counters: the reader's
         self._lock = threading.Lock()
         self._cond = threading.Condition(self._lock)
+        self._waiting = 0  # threads in wait_consumed (under the lock): feed wakes them
         self._port: serial.Serial | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -147,7 +148,7 @@ class NmeaSerialGnss(GnssReceiver):
 
     def feed(self, data: bytes, t_rx_ns: int) -> None:
         """Parse bytes received at ``t_rx_ns`` (the reader thread, or a test)."""
-        with self._cond:
+        with self._lock:
             done = self.reader.feed(data, t_rx_ns)
             lines = self.reader.accepted
             if lines:
@@ -160,17 +161,22 @@ class NmeaSerialGnss(GnssReceiver):
                 self.completed.extend(done)
                 del self.completed[:-COMPLETED_KEEP]
             self.bytes_consumed += len(data)
-            self._cond.notify_all()
+            if self._waiting:  # (a notify without waiters costs as much as the rest)
+                self._cond.notify_all()
 
     def wait_consumed(self, n_bytes: int, timeout_s: float = 1.0) -> bool:
         """Block until ``n_bytes`` in total have been parsed (real time)."""
         deadline = time.monotonic() + timeout_s
         with self._cond:
-            while self.bytes_consumed < n_bytes:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return False
-                self._cond.wait(left)
+            self._waiting += 1
+            try:
+                while self.bytes_consumed < n_bytes:
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        return False
+                    self._cond.wait(left)
+            finally:
+                self._waiting -= 1
         return True
 
     def write_rtcm(self, frame: bytes) -> None:

@@ -89,21 +89,28 @@ def checksum(body: str) -> int:
     return _xor_bytes(body.encode("ascii"))
 
 
-#: all-ones masks of 8, 16, 32 ... 2048 bits (:func:`_xor_bytes` folds with them)
-_FOLD_MASKS = tuple((1 << (8 << k)) - 1 for k in range(9))
+_FOLD_MAX_BYTES = 256  # what the 8 folds below cover (2**8 bytes); longer: byte by byte
 
 
 def _xor_bytes(data: bytes) -> int:
     """XOR of the bytes: read as one integer, folded in halves down to a byte (the XOR
-    of the two halves' bytes is the XOR of all)."""
-    if len(data) > 1 << (len(_FOLD_MASKS) - 1):
+    of the two halves' bytes is the XOR of all; the bits above each fold's lower half
+    are left as they are and cut off at the end)."""
+    if len(data) > _FOLD_MAX_BYTES:
         return functools.reduce(operator.xor, data, 0)
     x = int.from_bytes(data, "little")
-    k = max(len(data) - 1, 0).bit_length()  # the smallest 2**k bytes >= len(data)
-    while k:
-        k -= 1
-        x = (x >> (8 << k)) ^ (x & _FOLD_MASKS[k])
-    return x
+    # the folds from 256 bytes written out (every sentence goes through here, twice in
+    # the simulator: a loop's own work was most of it); folding bytes that are not
+    # there (zeros) changes nothing
+    x ^= x >> 1024
+    x ^= x >> 512
+    x ^= x >> 256
+    x ^= x >> 128
+    x ^= x >> 64
+    x ^= x >> 32
+    x ^= x >> 16
+    x ^= x >> 8
+    return x & 0xFF
 
 
 #: a character a sentence's body must not hold: a control or non-ASCII character, or
@@ -111,6 +118,9 @@ def _xor_bytes(data: bytes) -> int:
 _BAD_CHAR = re.compile(r"[^\x20-\x7e]|[$*!]")
 #: the bytes that end a line's run of ordinary bytes (LineSplitter)
 _LINE_SPECIAL = re.compile(rb"[$\r\n]")
+#: one or more lines, each ``$``, at most MAX_LINE_BYTES in all without '$', CR or LF
+#: after it, and CR LF (LineSplitter.feed's fast path)
+_WHOLE_LINES = re.compile(rb"(?:\$[^$\r\n]{0,%d}\r\n)+" % (MAX_LINE_BYTES - 1))
 #: a line that passes every check of :func:`split` up to the checksum's value: ``$``,
 #: a body of printable ASCII without ``$``, ``*`` or ``!``, ``*``, two hex digits
 _WELL_FORMED = re.compile(rb"\$([ \x22\x23\x25-\x29\x2b-\x7e]*)\*([0-9A-Fa-f]{2})")
@@ -193,6 +203,12 @@ _DECIMAL = re.compile(r"[0-9]+(?:\.[0-9]*)?|\.[0-9]+")
 _SIGNED_DECIMAL = re.compile(r"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)")
 
 
+#: hhmmss[.sss]: six ASCII digits, then nothing, or a point and any number of digits
+_HHMMSS = re.compile(r"([0-9]{2})([0-9]{2})([0-9]{2})(?:\.([0-9]*))?")
+#: (d)ddmm[.mmm] by the degrees' digits (2 latitude, 3 longitude): the degrees, the minutes
+_DEGREES_MINUTES = {n: re.compile(rf"([0-9]{{{n}}})([0-9]{{2}}(?:\.[0-9]*)?)") for n in (2, 3)}
+
+
 def _float(s: str, what: str, lo: float = -math.inf, hi: float = math.inf) -> float | None:
     """A decimal field; a sign is allowed only when the range has negative values."""
     if s == "":
@@ -220,16 +236,20 @@ def _time(s: str) -> str | None:
     """hhmmss[.sss] checked and normalised to ``hh:mm:ss.sss``."""
     if s == "":
         return None
-    head, _, frac = s.partition(".")
-    if len(head) != 6 or not _digits(head) or (frac and not _digits(frac)):
+    m = _HHMMSS.fullmatch(s)
+    if m is None:
         raise NmeaError("field", f"time {s!r} is not hhmmss.ss")
-    hh, mm, ss = int(head[:2]), int(head[2:4]), int(head[4:])
-    if hh > 23 or mm > 59 or ss > 60:
+    # (two ASCII digits each: as strings they compare as their numbers do, and are
+    # already written as the result wants them)
+    hh, mm, ss, frac = m.groups("")
+    if hh > "23" or mm > "59" or ss > "60":
         raise NmeaError("field", f"time {s!r} out of range")
-    ms = int(round(float("0." + frac) * 1000)) if frac else 0
+    if len(frac) <= 3:  # whole milliseconds: the digits are the rounding's result
+        return f"{hh}:{mm}:{ss}.{frac:0<3}"
+    ms = int(round(float("0." + frac) * 1000))
     if ms >= 1000:  # .9995 and up
         ms = 999
-    return f"{hh:02d}:{mm:02d}:{ss:02d}.{ms:03d}"
+    return f"{hh}:{mm}:{ss}.{ms:03d}"
 
 
 def _angle(value: str, hemi: str, deg_digits: int, what: str) -> float | None:
@@ -238,11 +258,11 @@ def _angle(value: str, hemi: str, deg_digits: int, what: str) -> float | None:
         return None
     if value == "" or hemi == "":
         raise NmeaError("field", f"{what}: value and hemisphere must both be present")
-    head, _, frac = value.partition(".")
-    if len(head) != deg_digits + 2 or not _digits(head) or (frac and not _digits(frac)):
+    m = _DEGREES_MINUTES[deg_digits].fullmatch(value)
+    if m is None:
         raise NmeaError("field", f"{what}: {value!r} is not {'d' * deg_digits}mm.mmm")
-    deg = int(head[:deg_digits])
-    minutes = float(head[deg_digits:] + ("." + frac if frac else ""))
+    deg = int(m[1])
+    minutes = float(m[2])  # ("mm." reads as "mm")
     if minutes >= 60.0:
         raise NmeaError("field", f"{what}: {minutes} minutes")
     v = deg + minutes / 60.0
@@ -268,10 +288,10 @@ def _date(s: str) -> str | None:
         raise NmeaError("field", f"date {s!r} out of range")
     year = 2000 + yy if yy < 80 else 1900 + yy
     try:
-        datetime.date(year, mm, dd)
+        day = datetime.date(year, mm, dd)
     except ValueError as exc:  # 31 April, 29 February of 2026
         raise NmeaError("field", f"date {s!r} does not exist") from exc
-    return f"{year:04d}-{mm:02d}-{dd:02d}"
+    return day.isoformat()  # yyyy-mm-dd
 
 
 # --------------------------------------------------------------------------- decoded
@@ -340,82 +360,103 @@ def _decode(talker: str, k: str, f: tuple[str, ...]) -> Decoded | None:
     """:func:`decode` of a sentence's talker, kind and fields."""
     if talker == "P" and k == "TNL" and f and f[0] == "AVR":
         return _avr(f)
-    if talker in ("P", "") or k not in DECODED:
+    if talker in ("P", ""):
         return None
-    if k == "GGA":
-        _need(f, 14, k)
-        q = _int(f[5], "quality", 0, 8)
-        q = 0 if q is None else q
-        lat, lon = _angle(f[1], f[2], 2, "latitude"), _angle(f[3], f[4], 3, "longitude")
-        sats = _int(f[6], "satellites", 0, 255)
-        return build(
-            Decoded, talker=talker, kind=k, time_utc=_time(f[0]), lat_deg=lat, lon_deg=lon,
-            quality=q, satellites=sats, hdop=_float(f[7], "hdop", 0, 100),
-            alt_m=_float(f[8], "altitude", -2000, 100000), age_s=_float(f[12], "age", 0, 1e6),
-            no_fix=_gga_no_fix(q, sats, lat, lon),
-        )
-    if k == "RMC":
-        _need(f, 11, k)
-        status = f[1]
-        if status not in ("A", "V", ""):
-            raise NmeaError("field", f"RMC status {status!r}")
-        mode = f[11] if len(f) > 11 else ""
-        if mode[:1] not in MODE_QUALITY and mode != "":
-            raise NmeaError("field", f"RMC mode {mode!r}")
-        nav = _nav_status(f, 12, k)
-        knots = _float(f[6], "speed", 0, 1000)
-        lat, lon = _angle(f[2], f[3], 2, "latitude"), _angle(f[4], f[5], 3, "longitude")
-        mq = MODE_QUALITY.get(mode[:1]) if mode else None
-        no_fix: str | None = None
-        if status != "A":
-            no_fix = f"rmc_status_{status or 'empty'}"
-        elif mq is not None and mq not in FIX_QUALITIES:
-            no_fix = f"rmc_mode_{mode[:1]}"
-        elif nav == "U":
-            no_fix = "rmc_unsafe"
-        elif lat is None or lon is None:
-            no_fix = "rmc_no_position"
-        return build(
-            Decoded, talker=talker, kind=k, time_utc=_time(f[0]), lat_deg=lat, lon_deg=lon,
-            speed_mps=None if knots is None else knots * KNOT_MPS,
-            course_deg=_float(f[7], "course", 0, 360), date=_date(f[8]),
-            quality=mq if status == "A" else 0, valid=status == "A", no_fix=no_fix,
-        )
-    if k == "GNS":
-        return _gns(talker, f)
-    if k == "GSA":
-        # selection (M/A), fix type (1 none, 2 2-D, 3 3-D), 12 PRNs, PDOP, HDOP, VDOP
-        # [, system id]: one per constellation on multi-GNSS receivers
-        _need(f, 2, k)
-        fix_type = _int(f[1], "GSA fix type", 1, 3)
-        return build(Decoded, talker=talker, kind=k,
-                     no_fix="gsa_no_fix" if fix_type == 1 else None)
-    if k == "VTG":
-        _need(f, 8, k)
-        knots = _float(f[4], "speed", 0, 1000)
-        kmh = _float(f[6], "speed", 0, 2000)
-        spd = knots * KNOT_MPS if knots is not None else None
-        if spd is None and kmh is not None:
-            spd = kmh * KMH_MPS
-        mode = f[8] if len(f) > 8 else ""
-        return build(Decoded, talker=talker, kind=k, speed_mps=spd,
-                     course_deg=_float(f[0], "course", 0, 360), valid=mode[:1] not in ("N",))
-    if k == "GST":
-        _need(f, 8, k)
-        return build(
-            Decoded, talker=talker, kind=k, time_utc=_time(f[0]),
-            sigma_lat_m=_float(f[5], "sigma lat", 0, 1e6),
-            sigma_lon_m=_float(f[6], "sigma lon", 0, 1e6),
-            sigma_alt_m=_float(f[7], "sigma alt", 0, 1e6),
-        )
-    if k == "HDT":
-        _need(f, 2, k)
-        return build(Decoded, talker=talker, kind=k,
-                     heading_deg=_float(f[0], "heading", 0, 360))
-    # THS: heading, mode (A autonomous, E estimated, M manual, S simulator, V invalid)
-    _need(f, 2, k)
+    decoder = _DECODERS.get(k)
+    return None if decoder is None else decoder(talker, f)
+
+
+def _gga(talker: str, f: tuple[str, ...]) -> Decoded:
+    """``GGA,time,lat,N,lon,E,quality,sats,hdop,alt,M,sep,M,age,station``."""
+    _need(f, 14, "GGA")
+    q = _int(f[5], "quality", 0, 8)
+    q = 0 if q is None else q
+    lat, lon = _angle(f[1], f[2], 2, "latitude"), _angle(f[3], f[4], 3, "longitude")
+    sats = _int(f[6], "satellites", 0, 255)
+    return build(
+        Decoded, talker=talker, kind="GGA", time_utc=_time(f[0]), lat_deg=lat, lon_deg=lon,
+        quality=q, satellites=sats, hdop=_float(f[7], "hdop", 0, 100),
+        alt_m=_float(f[8], "altitude", -2000, 100000), age_s=_float(f[12], "age", 0, 1e6),
+        no_fix=_gga_no_fix(q, sats, lat, lon),
+    )
+
+
+def _rmc(talker: str, f: tuple[str, ...]) -> Decoded:
+    """``RMC,time,status,lat,N,lon,E,knots,course,date,magvar,E[,mode[,navstatus]]``."""
+    _need(f, 11, "RMC")
+    status = f[1]
+    if status not in ("A", "V", ""):
+        raise NmeaError("field", f"RMC status {status!r}")
+    mode = f[11] if len(f) > 11 else ""
+    if mode[:1] not in MODE_QUALITY and mode != "":
+        raise NmeaError("field", f"RMC mode {mode!r}")
+    nav = _nav_status(f, 12, "RMC")
+    knots = _float(f[6], "speed", 0, 1000)
+    lat, lon = _angle(f[2], f[3], 2, "latitude"), _angle(f[4], f[5], 3, "longitude")
+    mq = MODE_QUALITY.get(mode[:1]) if mode else None
+    no_fix: str | None = None
+    if status != "A":
+        no_fix = f"rmc_status_{status or 'empty'}"
+    elif mq is not None and mq not in FIX_QUALITIES:
+        no_fix = f"rmc_mode_{mode[:1]}"
+    elif nav == "U":
+        no_fix = "rmc_unsafe"
+    elif lat is None or lon is None:
+        no_fix = "rmc_no_position"
+    return build(
+        Decoded, talker=talker, kind="RMC", time_utc=_time(f[0]), lat_deg=lat, lon_deg=lon,
+        speed_mps=None if knots is None else knots * KNOT_MPS,
+        course_deg=_float(f[7], "course", 0, 360), date=_date(f[8]),
+        quality=mq if status == "A" else 0, valid=status == "A", no_fix=no_fix,
+    )
+
+
+def _gsa(talker: str, f: tuple[str, ...]) -> Decoded:
+    """``GSA``: selection (M/A), fix type (1 none, 2 2-D, 3 3-D), 12 PRNs, PDOP, HDOP,
+    VDOP [, system id]: one per constellation on multi-GNSS receivers."""
+    _need(f, 2, "GSA")
+    fix_type = _int(f[1], "GSA fix type", 1, 3)
+    return build(Decoded, talker=talker, kind="GSA",
+                 no_fix="gsa_no_fix" if fix_type == 1 else None)
+
+
+def _vtg(talker: str, f: tuple[str, ...]) -> Decoded:
+    """``VTG,course,T,magnetic,M,knots,N,km/h,K[,mode]``."""
+    _need(f, 8, "VTG")
+    knots = _float(f[4], "speed", 0, 1000)
+    kmh = _float(f[6], "speed", 0, 2000)
+    spd = knots * KNOT_MPS if knots is not None else None
+    if spd is None and kmh is not None:
+        spd = kmh * KMH_MPS
+    mode = f[8] if len(f) > 8 else ""
+    return build(Decoded, talker=talker, kind="VTG", speed_mps=spd,
+                 course_deg=_float(f[0], "course", 0, 360), valid=mode[:1] not in ("N",))
+
+
+def _gst(talker: str, f: tuple[str, ...]) -> Decoded:
+    """``GST,time,rms,major,minor,orientation,sigma lat,sigma lon,sigma alt``."""
+    _need(f, 8, "GST")
+    return build(
+        Decoded, talker=talker, kind="GST", time_utc=_time(f[0]),
+        sigma_lat_m=_float(f[5], "sigma lat", 0, 1e6),
+        sigma_lon_m=_float(f[6], "sigma lon", 0, 1e6),
+        sigma_alt_m=_float(f[7], "sigma alt", 0, 1e6),
+    )
+
+
+def _hdt(talker: str, f: tuple[str, ...]) -> Decoded:
+    """``HDT,heading,T``."""
+    _need(f, 2, "HDT")
+    return build(Decoded, talker=talker, kind="HDT",
+                 heading_deg=_float(f[0], "heading", 0, 360))
+
+
+def _ths(talker: str, f: tuple[str, ...]) -> Decoded:
+    """``THS,heading,mode``: mode A autonomous, E estimated, M manual, S simulator,
+    V invalid."""
+    _need(f, 2, "THS")
     ok = f[1] in ("A", "E")
-    return build(Decoded, talker=talker, kind=k,
+    return build(Decoded, talker=talker, kind="THS",
                  heading_deg=_float(f[0], "heading", 0, 360) if ok else None, valid=ok)
 
 
@@ -469,6 +510,12 @@ def _avr(f: tuple[str, ...]) -> Decoded:
                  roll_deg=roll if ok else None, valid=ok)
 
 
+#: the decoder of each kind in DECODED
+_DECODERS = {"GGA": _gga, "RMC": _rmc, "GNS": _gns, "GSA": _gsa, "VTG": _vtg, "GST": _gst,
+             "HDT": _hdt, "THS": _ths}
+assert _DECODERS.keys() == DECODED
+
+
 # --------------------------------------------------------------------------- streams
 
 
@@ -488,8 +535,19 @@ class LineSplitter:
     def feed(self, data: bytes) -> Iterator[bytes]:
         """Yield each complete ``$...`` line found in ``data`` (and before)."""
         self.bytes_in += len(data)
-        buf = self._buf
         counters = self.counters
+        if not self._in_line and _WHOLE_LINES.fullmatch(data) is not None:
+            # whole lines only (a receiver's epoch written at once): what the loop below
+            # does with them, each line's LF skipped before the next line or at the end
+            lines = data.split(b"\r\n")
+            lines.pop()  # (the empty piece after the last CR LF)
+            for k, line in enumerate(lines):
+                if k:
+                    counters["skipped_bytes"] += 1
+                yield line
+            counters["skipped_bytes"] += 1
+            return
+        buf = self._buf
         n = len(data)
         i = 0
         # a run of ordinary bytes at a time: outside a line, up to the next '$' (the
@@ -936,7 +994,7 @@ class NmeaReader:
 
     def feed_line(self, line: bytes, t_rx_ns: int) -> tuple[GnssFix | None, GnssFix | None]:
         """One candidate line; rejected lines are counted, never raised."""
-        c = self.counters
+        c = self.splitter.counters  # (self.counters, without the property's call)
         a = self.assembler
         try:
             d = _decode(*_split(line))
@@ -969,6 +1027,9 @@ class NmeaReader:
             return [last]
         return []
 
+_HEX2 = tuple(b"%02X" % k for k in range(256))  # a checksum's two hex digits, by value
+
+
 def format_sentence(body: str) -> str:
     """``$body*HH\\r\\n`` with the checksum (for tests and mocks)."""
     return f"${body}*{checksum(body):02X}\r\n"
@@ -980,4 +1041,4 @@ def sentence_bytes(body: str) -> bytes:
     :raises UnicodeEncodeError: ``body`` is not ASCII.
     """
     raw = body.encode("ascii")
-    return b"$%b*%02X\r\n" % (raw, _xor_bytes(raw))
+    return b"".join((b"$", raw, b"*", _HEX2[_xor_bytes(raw)], b"\r\n"))

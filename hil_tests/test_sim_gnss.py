@@ -4,11 +4,15 @@ pynmeagps (the independent reference) writes for the same epoch."""
 from __future__ import annotations
 
 import datetime
+import math
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
-from drivers.sim.gnss import UTC_BASE, nmea_epoch, nmea_epoch_pynmeagps
+from drivers.settings import Antenna
+from drivers.sim.gnss import UTC_BASE, SimGnss, nmea_epoch, nmea_epoch_pynmeagps
+from drivers.sim.render import Pose
 from pipeline.config.scenario import load_scenario
 from pipeline.simulation.run import SimRun
 
@@ -45,6 +49,30 @@ EDGES = [
 def test_the_receiver_writes_what_pynmeagps_writes() -> None:
     for args in EDGES + epochs(400, 7):
         assert nmea_epoch(*args) == nmea_epoch_pynmeagps(*args), args  # type: ignore[arg-type]
+
+
+def test_the_antenna_is_where_the_pose_rotation_puts_it_bit_for_bit() -> None:
+    """antenna_world writes part of the rotation out: the same bits as
+    ``pose.rotation() @ lever + pose`` (zeros' signs too), level, tilted and turned."""
+    rng = np.random.default_rng(11)
+    special = (0.0, -0.0, math.pi / 2, -math.pi / 2, math.pi, 1e-300, -1e-17)
+    for k in range(4000):
+        yaw, roll, pitch = (float(v) for v in rng.uniform(-4, 4, 3) * [1, 0.05, 0.05])
+        if k % 3 == 0:
+            pitch = special[k // 3 % len(special)]
+        if k % 5 == 0:
+            roll = special[k // 5 % len(special)]
+        if k % 7 == 0:
+            yaw = special[k // 7 % len(special)]
+        lever = (0.0, 0.0, 0.0) if k % 11 == 0 else tuple(
+            float(v) for v in rng.uniform(-3, 3, 3))
+        at = (0.0, 0.0, 0.0) if k % 2 else tuple(float(v) for v in rng.uniform(-500, 500, 3))
+        pose = Pose(*at, yaw, roll, pitch)
+        sim = SimpleNamespace(antenna=Antenna(x_m=lever[0], y_m=lever[1], z_m=lever[2]))
+        got = SimGnss.antenna_world(sim, pose)  # type: ignore[arg-type]
+        r = (pose.rotation() @ np.array(lever)).tolist()
+        want = (pose.x + r[0], pose.y + r[1], pose.z + r[2])
+        assert [v.hex() for v in got] == [float(v).hex() for v in want], (pose, lever)
 
 
 def test_the_direct_link_gives_the_run_the_pty_gives(tmp_path: Path) -> None:

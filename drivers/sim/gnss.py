@@ -30,6 +30,7 @@ import numpy as np
 from pynmeagps import GET, NMEAMessage
 
 from drivers.geodesy import TangentPlane
+from drivers.geometry import rot_x
 from drivers.nmea import checksum, sentence_bytes
 from drivers.samples import CorrectionState, CorrectionStatus
 from drivers.settings import Antenna
@@ -149,9 +150,20 @@ class SimGnss:
                 os.close(fd)
 
     def antenna_world(self, pose: Pose) -> tuple[float, float, float]:
+        """The antenna's phase centre in the world: ``pose.rotation() @ lever + pose``,
+        the same bits (``hil_tests/test_sim_gnss.py`` holds it to that)."""
         a = self.antenna
+        # rot_z(yaw) @ rot_y(pitch) written out: each of its elements has one product
+        # that is not an exact zero, which the matrix product's sum gives as it is, or
+        # a zero, which it gives as +0.0 (hence the "+ 0.0" and "0.0 -"); the rest is
+        # numpy's, whose BLAS sums with fused multiply-adds that Python cannot repeat
+        cz, sz = math.cos(pose.yaw), math.sin(pose.yaw)
+        cy, sy = math.cos(pose.pitch), math.sin(pose.pitch)
+        zy = np.array([[cz * cy + 0.0, 0.0 - sz, cz * sy + 0.0],
+                       [sz * cy + 0.0, cz + 0.0, sz * sy + 0.0],
+                       [0.0 - sy, 0.0, cy + 0.0]])
+        r0, r1, r2 = (zy @ rot_x(pose.roll) @ np.array([a.x_m, a.y_m, a.z_m])).tolist()
         # (the sum element by element as numpy's would be: each an IEEE addition)
-        r0, r1, r2 = (pose.rotation() @ np.array([a.x_m, a.y_m, a.z_m])).tolist()
         return float(pose.x + r0), float(pose.y + r1), float(pose.z + r2)
 
     def _emit(self, now_ns: int) -> None:
@@ -260,9 +272,11 @@ def nmea_epoch(utc: datetime.datetime, pos: tuple[float, float, float] | None, q
     la = f"{_dmm(lat, 12)},{'S' if lat < 0 else 'N'}"
     lo = f"{_dmm(lon, 13)},{'W' if lon < 0 else 'E'}"
     mode = MODE_OF_QUALITY.get(q, "A")
-    kn = round(speed / KNOT_MPS, 3)
-    cog = round(course, 2)
-    sg = round(sigma_m, 4)
+    # a value written more than once is written to a string once (str() of a float is
+    # what an f-string field without a format spec gives)
+    kn = str(round(speed / KNOT_MPS, 3))
+    cog = str(round(course, 2))
+    sg = str(round(sigma_m, 4))
     out = (_nmea(f"GNGGA,{t},{la},{lo},{q},18,0.6,{round(h, 3)},M,-31.4,M,{round(age_s, 1)},133")
            + _nmea(f"GNRMC,{t},A,{la},{lo},{kn},{cog},"
                    f"{utc.day:02d}{utc.month:02d}{utc.year % 100:02d},0.0,,{mode},V")
