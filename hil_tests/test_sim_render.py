@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from drivers.sim.field import Field, FieldSpec
-from drivers.sim.render import NOISE_BANK_SIZE, Pose, StereoRenderer
+from drivers.sim.render import NOISE_BANK_SIZE, SLOPE_MAX_PX, SLOPE_MIN_FACING, Pose, StereoRenderer
 from pipeline.config.loader import ConfigError
 from pipeline.config.scenario import load_scenario
 from pipeline.simulation.run import run_scenario
@@ -274,6 +274,51 @@ def test_sloped_blocks_are_every_pixel_s_own_ray_on_a_plane() -> None:
         (within, mean, one)
     _, flat_mean, _ = _against_every_pixel(fld, 4, "flat")
     assert flat_mean > 10 * mean, (flat_mean, mean)
+
+
+#: share of the rays whose slopes must match the tangent plane's worked out here (the
+#: rest: hits within float32 rounding of a height cell's edge or of a limit)
+SLOPES_MATCH = 0.999
+#: relative, and absolute in px/px: float32 depths against the renderer's float64 hits
+SLOPE_REL_TOL, SLOPE_ABS_TOL_PX = 1e-4, 1e-7
+
+
+def test_a_sloped_block_s_slopes_are_the_tangent_plane_at_its_ray_s_hit() -> None:
+    """Each ray's slopes, worked out again in numpy from its depth, its direction and
+    the field's bilinear heights (an oracle of its own: the formula of
+    drivers/sim/render.py's docstring, not its code)."""
+    fld = Field(FieldSpec(length_m=40.0, bump_height_m=0.1, ground_roll_deg=3.0,
+                          ground_pitch_deg=-2.0), 5)
+    r = renderers(scale=4, blocks="sloped")["wavefront"]
+    kx, ky = r.k_px_m / r.cal.fx_px, r.k_px_m / r.cal.fy_px
+    for pose in poses(fld, 3):
+        z = r.depth(fld, pose).astype(np.float64)
+        R, o = r.camera_pose(pose)
+        D = r.rays @ R.T  # world directions of z_c = 1 rays
+        hit = z > 0
+        P = o + z[..., None] * D
+        inv = 1.0 / fld.cell
+        fi, fj = (P[..., 0] - fld.x0) * inv, (P[..., 1] - fld.y0) * inv
+        i = np.clip(np.floor(fi).astype(np.int64), 0, fld.height.shape[1] - 2)
+        j = np.clip(np.floor(fj).astype(np.int64), 0, fld.height.shape[0] - 2)
+        a, b = fi - i, fj - j
+        g = fld.height.astype(np.float64)
+        g00, g01, g10, g11 = g[j, i], g[j, i + 1], g[j + 1, i], g[j + 1, i + 1]
+        gx = ((1 - b) * (g01 - g00) + b * (g11 - g10)) * inv
+        gy = ((1 - a) * (g10 - g00) + a * (g11 - g01)) * inv
+        nd = D[..., 2] - gx * D[..., 0] - gy * D[..., 1]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            su = kx * (R[2, 0] - gx * R[0, 0] - gy * R[1, 0]) / (z * nd)
+            sv = ky * (R[2, 1] - gx * R[0, 1] - gy * R[1, 1]) / (z * nd)
+        keep = hit & (nd < -SLOPE_MIN_FACING) & (np.abs(su) <= SLOPE_MAX_PX) \
+            & (np.abs(sv) <= SLOPE_MAX_PX)
+        su, sv = np.where(keep, su, 0.0), np.where(keep, sv, 0.0)
+        got = r._slope.astype(np.float64)
+        ok = np.ones(hit.shape, bool)
+        for c, ref in ((0, su), (1, sv)):
+            ok &= np.abs(got[..., c] - ref) <= SLOPE_REL_TOL * np.abs(ref) + SLOPE_ABS_TOL_PX
+        assert hit.sum() > 0.5 * hit.size and np.count_nonzero(keep) > 0.5 * hit.sum()
+        assert float(ok[hit].mean()) >= SLOPES_MATCH, float(ok[hit].mean())
 
 
 def test_sloped_4x4_blocks_are_about_as_near_every_pixel_s_ray_as_flat_2x2_in_the_crop(
