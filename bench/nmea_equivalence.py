@@ -162,6 +162,14 @@ def mutate_fields(rng: np.random.Generator, line: bytes) -> bytes:
         return ("$" + ",".join(parts) + "*00\r\n").encode("utf-8")
 
 
+_HEX = frozenset(b"0123456789abcdefABCDEF")
+
+
+def _is_hex(ck: bytes) -> bool:
+    """Two hex digits (a checksum int() can read)."""
+    return len(ck) == 2 and all(c in _HEX for c in ck)
+
+
 def mutate_checksum(rng: np.random.Generator, line: bytes) -> bytes:
     """The checksum in lower case, wrong, or both."""
     star = line.rfind(b"*")
@@ -169,7 +177,7 @@ def mutate_checksum(rng: np.random.Generator, line: bytes) -> bytes:
         return line
     ck = line[star + 1:star + 3]
     if rng.random() < 0.5:
-        ck = b"%02X" % (int(ck, 16) ^ int(rng.integers(1, 256))) if ck.isalnum() else ck
+        ck = b"%02X" % (int(ck, 16) ^ int(rng.integers(1, 256))) if _is_hex(ck) else ck
     if rng.random() < 0.7:
         ck = ck.lower()
     return line[:star + 1] + ck + line[star + 3:]
@@ -319,7 +327,9 @@ def compare_stream(old: types.ModuleType, chunks: list[bytes], keep: bool) -> tu
     lines = 0
     for k, c in enumerate(chunks):
         t = 1_000_000_000 + k * 100_000_000
-        check(f"feed of chunk {k} {c!r}", norm(ro.feed(c, t)), norm(rn.feed(c, t)))
+        # every third chunk as a bytearray (a reader's own buffer), to each its own
+        co, cn = (bytearray(c), bytearray(c)) if k % 3 == 2 else (c, c)
+        check(f"feed of chunk {k} {c!r}", norm(ro.feed(co, t)), norm(rn.feed(cn, t)))
         check(f"state after chunk {k} {c!r}", state(ro), state(rn))
     check("finish", norm(ro.finish()), norm(rn.finish()))
     check("state after finish", state(ro), state(rn))

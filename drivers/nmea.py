@@ -534,6 +534,8 @@ class LineSplitter:
 
     def feed(self, data: bytes) -> Iterator[bytes]:
         """Yield each complete ``$...`` line found in ``data`` (and before)."""
+        if type(data) is not bytes:  # a bytearray or memoryview (a reader's own buffer)
+            data = bytes(memoryview(data))
         self.bytes_in += len(data)
         counters = self.counters
         if not self._in_line and _WHOLE_LINES.fullmatch(data) is not None:

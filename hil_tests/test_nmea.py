@@ -206,6 +206,21 @@ def test_truncated_sentence_does_not_merge_with_the_next() -> None:
     assert r.latest is not None and r.latest.quality == 4
 
 
+@pytest.mark.parametrize("kind", [bytes, bytearray, memoryview])
+def test_whole_lines_in_any_bytes_like_buffer_parse_as_bytes_do(kind: type) -> None:
+    """A chunk of whole lines (a receiver's epoch written at once) in a reader's own
+    buffer gives the same fixes and counters as the same bytes."""
+    epoch = (format_sentence("GPGGA,123519,4807.038,N,01131.000,E,4,08,0.9,545.4,M,46.9,M,"
+                             "1.0,0001")
+             + format_sentence("GPGGA,123520,4807.038,N,01131.000,E,4,08,0.9,545.4,M,46.9,M,"
+                               "1.0,0001")).encode()
+    ref, r = NmeaReader(), NmeaReader()
+    want = ref.feed(epoch, 0)
+    got = r.feed(bytes(epoch) if kind is bytes else kind(bytearray(epoch)), 0)
+    assert got == want and r.counters == ref.counters and r.latest == ref.latest
+    assert r.counters["sentences"] == 2
+
+
 def test_pynmeagps_generated_sentences_parse_to_the_same_values() -> None:
     from pynmeagps import NMEAMessage
 
