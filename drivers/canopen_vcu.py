@@ -66,7 +66,8 @@ BOOT_POLL_S = 0.005
 #: the status frames' decoding, once (the receive path runs at the frames' rate)
 _TPDO1_SIZE, _TPDO1_UNPACK = C.TPDO1.size, C.TPDO1.unpack
 _TPDO2_SIZE, _TPDO2_UNPACK = C.TPDO2.size, C.TPDO2.unpack
-_STATES = tuple(C.State(v) for v in range(4))  # by bits 0-1 of the status word
+_STATE_MASK = C.STATUS_STATE_MASK
+_STATES = tuple(C.State(v) for v in range(_STATE_MASK + 1))  # by the status word's state bits
 _VCU_STATES = tuple(VcuState(int(s)) for s in _STATES)  # VcuState(int(state)), by state
 _ENGAGE_SWITCH = int(C.StatusBit.ENGAGE_SWITCH)
 _HOST_ALIVE = int(C.StatusBit.HOST_ALIVE)
@@ -389,7 +390,7 @@ class CanopenVcu(SteeringVCU):
             return
         word, angle, pwm, fault = _TPDO1_UNPACK(data)
         # C.decode_status, without the flag objects (the state is the enum's member)
-        state = _STATES[word & 0x3]
+        state = _STATES[word & _STATE_MASK]
         switch = (word & _ENGAGE_SWITCH) != 0
         host_alive = (word & _HOST_ALIVE) != 0
         override = (word & _OVERRIDE) != 0
@@ -532,9 +533,9 @@ class CanopenVcu(SteeringVCU):
                              emcy_code=last_emcy, foreign_commands=foreign)
         word, angle, pwm, fault = t1
         # C.decode_status and its bits' tests, without the flag objects
-        echo = (word >> 8) & 0xFF
+        echo = (word >> C.STATUS_ECHO_SHIFT) & 0xFF
         state, host_alive, override, fault = _worst_of(
-            (_STATES[word & 0x3], (word & _HOST_ALIVE) != 0, (word & _OVERRIDE) != 0,
+            (_STATES[word & _STATE_MASK], (word & _HOST_ALIVE) != 0, (word & _OVERRIDE) != 0,
              fault), recent)
         vstate = _VCU_STATES[state]
         if age > self.settings.heartbeat_timeout_s:

@@ -525,8 +525,14 @@ def status_word(state: State, bits: StatusBit | int, seq: int) -> int:
     return (int(state) & 0x3) | (int(bits) & 0xFC) | ((seq & 0xFF) << 8)
 
 
+#: the status word: the state in bits 0-1, StatusBit flags in bits 2-7, the echoed
+#: sequence counter in bits 8-15
+STATUS_STATE_MASK, STATUS_BITS_MASK, STATUS_ECHO_SHIFT = 0x3, 0xFC, 8
+
+
 def decode_status(word: int) -> tuple[State, StatusBit, int]:
-    return State(word & 0x3), StatusBit(word & 0xFC), (word >> 8) & 0xFF
+    return (State(word & STATUS_STATE_MASK), StatusBit(word & STATUS_BITS_MASK),
+            (word >> STATUS_ECHO_SHIFT) & 0xFF)
 
 
 def control_word(engage: bool, seq: int, fault_reset: bool = False,

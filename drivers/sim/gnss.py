@@ -30,7 +30,6 @@ import numpy as np
 from pynmeagps import GET, NMEAMessage
 
 from drivers.geodesy import TangentPlane
-from drivers.geometry import rot_x
 from drivers.nmea import checksum, sentence_bytes
 from drivers.samples import CorrectionState, CorrectionStatus
 from drivers.settings import Antenna
@@ -150,19 +149,9 @@ class SimGnss:
                 os.close(fd)
 
     def antenna_world(self, pose: Pose) -> tuple[float, float, float]:
-        """The antenna's phase centre in the world: ``pose.rotation() @ lever + pose``,
-        the same bits (``hil_tests/test_sim_gnss.py`` holds it to that)."""
+        """The antenna's phase centre in the world (m): ``pose.rotation() @ lever + pose``."""
         a = self.antenna
-        # rot_z(yaw) @ rot_y(pitch) written out: each of its elements has one product
-        # that is not an exact zero, which the matrix product's sum gives as it is, or
-        # a zero, which it gives as +0.0 (hence the "+ 0.0" and "0.0 -"); the rest is
-        # numpy's, whose BLAS sums with fused multiply-adds that Python cannot repeat
-        cz, sz = math.cos(pose.yaw), math.sin(pose.yaw)
-        cy, sy = math.cos(pose.pitch), math.sin(pose.pitch)
-        zy = np.array([[cz * cy + 0.0, 0.0 - sz, cz * sy + 0.0],
-                       [sz * cy + 0.0, cz + 0.0, sz * sy + 0.0],
-                       [0.0 - sy, 0.0, cy + 0.0]])
-        r0, r1, r2 = (zy @ rot_x(pose.roll) @ np.array([a.x_m, a.y_m, a.z_m])).tolist()
+        r0, r1, r2 = (pose.rotation() @ np.array([a.x_m, a.y_m, a.z_m])).tolist()
         # (the sum element by element as numpy's would be: each an IEEE addition)
         return float(pose.x + r0), float(pose.y + r1), float(pose.z + r2)
 

@@ -21,6 +21,7 @@ by a line through the navigation points of several accepted cross-sections.
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -76,6 +77,10 @@ def _line_fit(x: F64, y: F64) -> tuple[float, float]:
         sxx, sxy = detmath.dot(dxa, dxa), detmath.dot(dxa, y - ym)
     b = sxy / sxx if sxx > 0 else 0.0
     return float(ym - b * xm), b
+
+
+def _section_index(f: SectionFit) -> int:
+    return f.index
 
 
 def search_order(n: int) -> list[int]:
@@ -257,9 +262,7 @@ class RowDetector:
         if len(others) + 1 < cfg.min_heading_sections:
             return None, (ref, *others), None
         # in index order: the heading rows are in order, the reference goes among them
-        k0 = 0
-        while k0 < len(others) and others[k0].index < ri:
-            k0 += 1
+        k0 = bisect.bisect_left(others, ri, key=_section_index)
         fits = [*others[:k0], ref, *others[k0:]]
         # unwrap by whole row spacings, outward from the reference section
         x = [f.x_m for f in fits]
